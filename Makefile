@@ -1,0 +1,57 @@
+# h2df: one command to set up (make setup), one to run the main job (make demo),
+# one for the test suite (make test). Everything installs into .venv and ros_ws/install.
+#
+# With ROS 2 Jazzy from apt already installed:  make setup ROS_UNDERLAY=/opt/ros/jazzy
+
+SHELL := /bin/bash
+PYTHON ?= $(shell command -v python3.11 || command -v python3)
+VENV := .venv
+ROS_UNDERLAY ?=
+PYTEST_ARGS ?=
+
+VENV_STAMP := $(VENV)/.h2df-installed
+BUILD_STAMP := ros_ws/install/.h2df-built
+WORKSPACE_SOURCES := $(shell find ros_ws/src -type f -not -name '*.pyc' -not -path '*/__pycache__/*' 2>/dev/null)
+
+.PHONY: setup demo test clean help
+
+help:
+	@echo "make setup  - create .venv, install pinned dependencies, build ros_ws (idempotent)"
+	@echo "make demo   - set up if needed, then run the main end-to-end job"
+	@echo "make test   - set up if needed, then run the whole test suite"
+	@echo "make clean  - remove .venv and the workspace build"
+
+setup: $(BUILD_STAMP)
+
+$(VENV_STAMP): requirements/base.txt requirements/ros.txt training/pyproject.toml scripts/fix_ros_cmake_paths.py
+	@$(PYTHON) -c 'import sys; assert sys.version_info[:2] == (3, 11), "h2df needs Python 3.11 (the ROS 2 Jazzy wheels are cp311); set PYTHON=/path/to/python3.11"'
+	@if [ -n "$(ROS_UNDERLAY)" ]; then \
+	    test -f "$(ROS_UNDERLAY)/setup.bash" || { echo "ROS_UNDERLAY=$(ROS_UNDERLAY) has no setup.bash"; exit 1; }; \
+	    test -x $(VENV)/bin/python || $(PYTHON) -m venv --system-site-packages $(VENV); \
+	    echo "$(ROS_UNDERLAY)" > $(VENV)/h2df-ros-underlay; \
+	else \
+	    test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV); \
+	    rm -f $(VENV)/h2df-ros-underlay; \
+	fi
+	$(VENV)/bin/python -m pip install --quiet --upgrade pip==24.3.1
+	$(VENV)/bin/python -m pip install --quiet -r requirements/base.txt
+	@if [ -z "$(ROS_UNDERLAY)" ]; then \
+	    echo "$(VENV)/bin/python -m pip install -r requirements/ros.txt"; \
+	    $(VENV)/bin/python -m pip install --quiet -r requirements/ros.txt && \
+	    $(VENV)/bin/python scripts/fix_ros_cmake_paths.py $(VENV); \
+	fi
+	$(VENV)/bin/python -m pip install --quiet --no-deps --no-build-isolation -e training
+	touch $@
+
+$(BUILD_STAMP): $(VENV_STAMP) $(WORKSPACE_SOURCES)
+	scripts/build_workspace.sh
+	touch $@
+
+demo: setup
+	source env.sh && scripts/demo.sh
+
+test: setup
+	source env.sh && scripts/run_tests.sh $(PYTEST_ARGS)
+
+clean:
+	rm -rf $(VENV) ros_ws/build ros_ws/install ros_ws/log

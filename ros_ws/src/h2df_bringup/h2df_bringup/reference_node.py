@@ -1,0 +1,84 @@
+"""The reference node: publishes the load request (IMEP reference) for each engine cycle.
+
+``ros2 run h2df_bringup reference_node`` with parameters:
+
+- ``source``: ``generated`` (random steps and ramps, seeded) or ``csv`` (a load cycle file).
+- ``csv_path``: the CSV file for ``source:=csv`` (one column ``imep_ref_bar``, one row per cycle).
+- ``n_cycles``, ``seed``: length and seed of the generated reference.
+- ``period_s``: 0 (default) answers each ``EngineCycle`` k with the reference for
+  cycle k+1, so it follows the plant in real time and in lockstep; a positive
+  period publishes cycles 0, 1, 2, ... on a timer of its own.
+
+After the last cycle of the reference it keeps requesting the last value.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from h2df_agent.reference import generate_load_reference, read_load_cycle_csv
+from h2df_msgs.msg import EngineCycle, LoadReference
+from h2df_plant.graph import CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, run_node
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+
+SOURCES = {"generated": LoadReference.ORIGIN_GENERATED, "csv": LoadReference.ORIGIN_CSV}
+
+
+class ReferenceNode(Node):
+    """Publishes ``LoadReference`` on ``/h2df/reference``, one per cycle."""
+
+    def __init__(self) -> None:
+        super().__init__("reference")
+        source = self.declare_parameter(
+            "source", "generated", ParameterDescriptor(description="generated | csv")).value
+        csv_path = self.declare_parameter(
+            "csv_path", "", ParameterDescriptor(description="load cycle CSV (column imep_ref_bar) for source:=csv")).value
+        n_cycles = self.declare_parameter(
+            "n_cycles", 5000, ParameterDescriptor(description="cycles of the generated reference")).value
+        seed = self.declare_parameter(
+            "seed", 0, ParameterDescriptor(description="seed of the generated reference")).value
+        period_s = self.declare_parameter(
+            "period_s", 0.0, ParameterDescriptor(
+                description="0: answer each engine cycle k with cycle k+1; >0: publish on a timer")).value
+
+        if source not in SOURCES:
+            raise ValueError(f"parameter source={source!r}; use one of {', '.join(SOURCES)}")
+        if source == "csv":
+            if not csv_path:
+                raise ValueError("source:=csv needs csv_path:=<file with column imep_ref_bar>")
+            self._reference = read_load_cycle_csv(csv_path)
+        else:
+            self._reference = generate_load_reference(n_cycles, np.random.default_rng(seed))
+        self._origin = SOURCES[source]
+        self._publisher = self.create_publisher(LoadReference, REFERENCE_TOPIC, CYCLE_QOS)
+        self._next_timer_cycle = 0
+        if period_s > 0.0:
+            self.create_timer(period_s, self._on_timer)
+        else:
+            self.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, self._on_engine_cycle, CYCLE_QOS)
+        self.get_logger().info(
+            f"{source} reference of {len(self._reference)} cycles, "
+            f"{self._reference.min():.2f}..{self._reference.max():.2f} bar")
+
+    def _publish(self, cycle: int) -> None:
+        message = LoadReference()
+        message.header.stamp = self.get_clock().now().to_msg()
+        message.cycle = cycle
+        message.origin = self._origin
+        message.imep_ref_bar = float(self._reference[min(cycle, len(self._reference) - 1)])
+        self._publisher.publish(message)
+
+    def _on_engine_cycle(self, cycle: EngineCycle) -> None:
+        self._publish(cycle.cycle + 1)
+
+    def _on_timer(self) -> None:
+        self._publish(self._next_timer_cycle)
+        self._next_timer_cycle += 1
+
+
+def main(args: list[str] | None = None) -> None:
+    run_node(ReferenceNode, args)
+
+
+if __name__ == "__main__":
+    main()

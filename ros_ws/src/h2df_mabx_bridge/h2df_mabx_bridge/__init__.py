@@ -1,0 +1,1 @@
+"""The MABX UDP protocol codec, the bridge node and the virtual MABX."""

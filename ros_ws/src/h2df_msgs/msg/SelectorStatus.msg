@@ -1,0 +1,23 @@
+# What the selector decided for cycle k+1 and why; published with every Actuation.
+
+std_msgs/Header header          # stamp: when the decision was published
+uint64 cycle                    # the cycle the decision is for (k+1)
+uint64 answers_cycle            # the engine cycle it answers (k)
+uint8 source                    # Actuation.SOURCE_* of the applied command
+string chosen                   # name of the chosen agent, "fallback" or "hold"
+string leader                   # the agent the cascade tried first in this cycle
+string reason                   # why this source was chosen, in words (e.g. "ppo late; td3 passed")
+string operating_state          # the operating state that set the order (e.g. "transient", "steady", "near_limit")
+
+string[] candidates             # agents considered, in cascade order
+string[] rejections             # for each candidate: "" if accepted or not reached, else why it was rejected
+
+# The GRU's one-step prediction of cycle k+1 under the applied command (NaN when unavailable)
+float64 predicted_imep_bar
+float64 predicted_nox_ppm
+float64 predicted_soot_mg_m3
+float64 predicted_mprr_bar_per_deg
+
+uint32 shield_flags             # Actuation.SHIELD_* bits of the applied command
+uint32 interventions            # shield interventions (clips, rate limits, rejections) in this cycle
+float64 turnaround_us           # engine cycle received to Actuation published, microseconds

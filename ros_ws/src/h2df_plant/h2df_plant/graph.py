@@ -1,0 +1,61 @@
+"""What every h2df node shares: topic names, the QoS of cycle-level topics, stamps, and the node main loop.
+
+This is the only module of the pure packages that imports rclpy; the cores
+(signals, plant models, objective, codec) never do.
+"""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Callable
+
+import rclpy
+from builtin_interfaces.msg import Time
+from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+ENGINE_CYCLE_TOPIC = "/h2df/engine_cycle"
+ACTUATION_TOPIC = "/h2df/actuation"
+REFERENCE_TOPIC = "/h2df/reference"
+CANDIDATE_TOPIC = "/h2df/candidates"
+SELECTOR_STATUS_TOPIC = "/h2df/selector_status"
+DIAGNOSTICS_TOPIC = "/diagnostics"
+
+CYCLE_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
+"""Reliable, with a queue long enough that a lockstep run at full speed loses nothing."""
+
+
+def stamp_from_ns(nanoseconds: int) -> Time:
+    """A ``builtin_interfaces/Time`` for an absolute time in nanoseconds."""
+    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+
+
+def ns_from_stamp(stamp: Time) -> int:
+    """Nanoseconds of a ``builtin_interfaces/Time``."""
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> None:
+    """Create the node, spin it until Ctrl-C or shutdown, and exit.
+
+    A ``ValueError`` or ``FileNotFoundError`` while the node is made (a bad
+    parameter, a missing file) is printed as one line and exits with status 2,
+    before anything was published.
+    """
+    rclpy.init(args=args)
+    node = None
+    status = 0
+    try:
+        node = make_node()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    except (ValueError, FileNotFoundError) as error:
+        print(f"error: {error}", file=sys.stderr)
+        status = 2
+    finally:
+        if node is not None:
+            node.destroy_node()
+        rclpy.try_shutdown()
+    sys.exit(status)

@@ -1,0 +1,32 @@
+"""Shared test setup: DDS on loopback in a domain of this test run's own, and where the engine data is."""
+
+from __future__ import annotations
+
+import os
+import pathlib
+
+import pytest
+
+# Every ROS process of the tests (this one and the nodes it starts) stays on
+# loopback, in a domain id no other test run on this machine uses at the same time.
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+
+from h2df_training.engine_data import TEST_502, default_data_dir  # noqa: E402
+
+
+@pytest.fixture(scope="session")
+def engine_data_dir() -> pathlib.Path:
+    """The folder of the real engine data; tests that need it skip, saying why, when it is absent."""
+    data_dir = default_data_dir()
+    if not (data_dir / TEST_502).is_file():
+        pytest.skip(f"real engine data not found at {data_dir} (set H2DF_DATA_DIR to the folder with {TEST_502})")
+    return data_dir
+
+
+@pytest.fixture(scope="session")
+def test_502(engine_data_dir):
+    """Test_502 read and aligned (24,892 samples)."""
+    from h2df_training.engine_data import read_test_file
+
+    return read_test_file(engine_data_dir / TEST_502)

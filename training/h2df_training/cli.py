@@ -1,0 +1,52 @@
+"""The ``h2df`` command: one entry point, one subcommand group per part of the workflow.
+
+Each group lives in its own module with ``add_commands(subparsers)``, which
+adds its subcommands; each subcommand sets ``func(args) -> int`` (the exit
+status). Errors a user can fix (a missing file, a bad value) are raised as
+:class:`UserError` and printed as one line, exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+GROUPS = {
+    "data": ("h2df_training.data_commands", "import and inspect engine data"),
+}
+"""Subcommand group -> (module that adds its commands, one-line help)."""
+
+
+class UserError(Exception):
+    """A problem the user can fix; its message says what to do."""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The parser of ``h2df`` with every group's subcommands."""
+    parser = argparse.ArgumentParser(
+        prog="h2df", description="Safe RL control of hydrogen-diesel dual-fuel engines: data to plant model "
+                                 "to agents to the ROS 2 node graph. Run `source env.sh` first.")
+    groups = parser.add_subparsers(dest="group", metavar="GROUP", required=True)
+    for name, (module_name, help_text) in GROUPS.items():
+        group = groups.add_parser(name, help=help_text, description=help_text)
+        commands = group.add_subparsers(dest="command", metavar="COMMAND", required=True)
+        importlib.import_module(module_name).add_commands(commands)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``h2df`` with ``argv`` (default: the command line); return the exit status."""
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except (UserError, FileNotFoundError) as error:
+        print(f"h2df {args.group} {args.command}: error: {error}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,143 @@
+"""Logged test-bench files of the public H2DF data (MATLAB v7.3) as aligned per-cycle arrays.
+
+The file layout, the row filter and the one-row alignment follow
+``shared/data/h2df_engine/README.md`` and the public training code
+(``getDatasets_480.m``):
+
+- keep rows with ``mabx_Control_Mode == 2`` (random excitation) and ``mabx_DOI_H2 > 0``;
+- the FPGA outputs are logged one row late: the inputs of row t pair with
+  IMEP and MPRR of row t+1 and with NOx and soot of row t; the previous IMEP
+  of that sample is the IMEP of row t.
+
+Everything is converted to the units of the ROS messages (``h2df_plant.signals``).
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+from dataclasses import dataclass
+
+import h5py
+import numpy as np
+
+DATA_DIR_VARIABLE = "H2DF_DATA_DIR"
+"""Environment variable naming the folder of the engine data (default ``../shared/data/h2df_engine``)."""
+
+TEST_502 = "Test_502_NoPress.mat"
+
+ROW_FILTER = "mabx_Control_Mode == 2 and mabx_DOI_H2 > 0"
+ALIGNMENT = ("inputs of row t with IMEP and MPRR of row t+1 (FPGA logs one row late) "
+             "and NOx and soot of row t; previous IMEP = IMEP of row t")
+
+# file signal -> (factor to message units, what it is)
+INPUT_SIGNALS = {
+    "mabx_DOImain": 1e3,       # s -> ms
+    "mabx_P2M": 1.0,           # us
+    "mabx_SOImain": 1.0,       # deg bTDC
+    "mabx_DOI_H2": 1e3,        # s -> ms
+}
+OUTPUT_SIGNALS = {
+    "fpga_lastCycle_IMEP": 1e-5,   # Pa -> bar (logged one row late)
+    "can_NOx_NOx": 1.0,            # ppm
+    "mabx_SOOT": 1.0,              # mg/m^3
+    "fpga_lastCycle_MPRR": 1e-5,   # Pa/deg -> bar/deg (logged one row late)
+}
+CONTEXT_SIGNALS = {
+    "mabx_Engine_RPM": 1.0,
+    "mabx_H2_Energy_Percent": 1.0,
+    "fpga_lastCycle_agMFB50": 1.0,   # CA50, deg aTDC (logged one row late)
+    "mabx_RngStop_Level1": 1.0,
+    "mabx_RngStop_Level2": 1.0,
+}
+FILTER_SIGNALS = ("mabx_Control_Mode",)
+
+
+def default_data_dir() -> pathlib.Path:
+    """``$H2DF_DATA_DIR``, else ``shared/data/h2df_engine`` beside the repository."""
+    if os.environ.get(DATA_DIR_VARIABLE):
+        return pathlib.Path(os.environ[DATA_DIR_VARIABLE])
+    return pathlib.Path(__file__).resolve().parents[3] / "shared" / "data" / "h2df_engine"
+
+
+@dataclass(frozen=True)
+class AlignedCycles:
+    """Aligned samples of one test, in message units; row i of every array is one engine cycle."""
+
+    actuation: np.ndarray
+    """(N, 4) applied DOI main [ms], P2M [us], SOI main [deg bTDC], DOI H2 [ms]."""
+    outputs: np.ndarray
+    """(N, 4) measured IMEP [bar], NOx [ppm], soot [mg/m^3], MPRR [bar/deg]."""
+    imep_prev_bar: np.ndarray
+    """(N,) IMEP of the previous cycle [bar], the model's fifth input."""
+    engine_speed_rpm: np.ndarray
+    """(N,) engine speed."""
+    h2_energy_share_pct: np.ndarray
+    """(N,) hydrogen share of the fuel energy, percent."""
+    ca50_deg: np.ndarray
+    """(N,) crank angle of 50 % mass fraction burned."""
+    safety_stop_level1: np.ndarray
+    """(N,) bool, the bench's level-1 range stop."""
+    safety_stop_level2: np.ndarray
+    """(N,) bool, the bench's level-2 range stop."""
+    row: np.ndarray
+    """(N,) row index t of the sample in the file (before filtering)."""
+
+    def __len__(self) -> int:
+        return len(self.outputs)
+
+
+def _signal(group: h5py.Group, name: str, path: pathlib.Path) -> np.ndarray:
+    if name not in group:
+        raise ValueError(f"{path}: signal {name!r} missing from group {group.name!r}; "
+                         f"is this a test-bench file of the public H2DF data?")
+    return np.asarray(group[name][()], dtype=float).ravel()
+
+
+def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
+    """The aligned samples of a logged test (e.g. ``Test_502_NoPress.mat``).
+
+    Raises ``FileNotFoundError`` if the file is absent and ``ValueError``
+    naming what is wrong for a file that is not MATLAB v7.3, has no single test
+    group, lacks a signal, or has signals of unequal length.
+    """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist (the data is at the DOI in shared/data/h2df_engine/README.md)")
+    try:
+        file = h5py.File(path, "r")
+    except OSError as error:
+        raise ValueError(f"{path}: not a MATLAB v7.3 (HDF5) file ({error})") from None
+    with file:
+        groups = [key for key in file.keys() if not key.startswith("#")]
+        if len(groups) != 1 or not isinstance(file[groups[0]], h5py.Group):
+            raise ValueError(f"{path}: expected one test group (like 'Test_502_NoPress'), found {groups}")
+        group = file[groups[0]]
+        wanted = {**INPUT_SIGNALS, **OUTPUT_SIGNALS, **CONTEXT_SIGNALS, **{s: 1.0 for s in FILTER_SIGNALS}}
+        raw = {name: _signal(group, name, path) * factor for name, factor in wanted.items()}
+    lengths = {len(v) for v in raw.values()}
+    if len(lengths) != 1:
+        raise ValueError(f"{path}: signals have different lengths {sorted(lengths)}")
+
+    keep = np.flatnonzero((raw["mabx_Control_Mode"] == 2) & (raw["mabx_DOI_H2"] > 0))
+    if len(keep) < 2:
+        raise ValueError(f"{path}: fewer than 2 rows pass the filter {ROW_FILTER}")
+    rows, late = keep[:-1], keep[1:]   # row t and the next kept row, which holds t's FPGA outputs
+
+    def stack(names: dict, at: np.ndarray) -> np.ndarray:
+        return np.column_stack([raw[name][at] for name in names])
+
+    outputs = np.column_stack([
+        raw["fpga_lastCycle_IMEP"][late], raw["can_NOx_NOx"][rows],
+        raw["mabx_SOOT"][rows], raw["fpga_lastCycle_MPRR"][late]])
+    return AlignedCycles(
+        actuation=stack(INPUT_SIGNALS, rows),
+        outputs=outputs,
+        imep_prev_bar=raw["fpga_lastCycle_IMEP"][rows],
+        engine_speed_rpm=raw["mabx_Engine_RPM"][rows],
+        h2_energy_share_pct=raw["mabx_H2_Energy_Percent"][rows],
+        ca50_deg=raw["fpga_lastCycle_agMFB50"][late],
+        safety_stop_level1=raw["mabx_RngStop_Level1"][rows] > 0,
+        safety_stop_level2=raw["mabx_RngStop_Level2"][rows] > 0,
+        row=rows,
+    )
