@@ -11,7 +11,9 @@ PYTEST_ARGS ?=
 
 VENV_STAMP := $(VENV)/.h2df-installed
 BUILD_STAMP := ros_ws/install/.h2df-built
-WORKSPACE_SOURCES := $(shell find ros_ws/src -type f -not -name '*.pyc' -not -path '*/__pycache__/*' 2>/dev/null)
+# What a rebuild needs: package manifests, messages, launch/config files; not the Python modules
+# (the symlink install links them), so editing a module costs no rebuild.
+WORKSPACE_SOURCES := $(shell find ros_ws/src -type f -not -path 'ros_ws/src/*/h2df_*/*' -not -name '*.pyc' 2>/dev/null)
 
 .PHONY: setup demo test clean help
 
