@@ -12,6 +12,7 @@ import functools
 import pathlib
 from collections.abc import Iterable, Iterator
 
+import yaml
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
@@ -102,6 +103,9 @@ def read_messages(path: str | pathlib.Path, topics: Iterable[str] | None = None)
 
 
 def bag_custom_data(path: str | pathlib.Path) -> dict[str, str]:
-    """The ``custom_data`` of a bag's ``metadata.yaml``."""
-    with Reader(pathlib.Path(path)) as reader:
-        return dict(reader.metadata.get("custom_data") or {})
+    """The ``custom_data`` of a bag's ``metadata.yaml`` (provenance such as the source file)."""
+    metadata_file = pathlib.Path(path) / "metadata.yaml"
+    if not metadata_file.is_file():
+        raise FileNotFoundError(f"{path} is not a rosbag2 bag (no metadata.yaml)")
+    metadata = yaml.safe_load(metadata_file.read_text())["rosbag2_bagfile_information"]
+    return dict(metadata.get("custom_data") or {})

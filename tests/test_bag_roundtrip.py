@@ -1,0 +1,107 @@
+"""A bag of h2df_msgs written with rosbags (rosbag2 layout, MCAP, metadata version 9) reads back equal
+with rosbags and with the mcap library's ROS 2 decoder."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import yaml
+from h2df_plant.bag import BagWriter, bag_custom_data, message_class, read_messages
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+ENGINE_CYCLE = "h2df_msgs/msg/EngineCycle"
+SELECTOR_STATUS = "h2df_msgs/msg/SelectorStatus"
+
+
+def engine_cycle(k: int):
+    Header = message_class("std_msgs/msg/Header")
+    Time = message_class("builtin_interfaces/msg/Time")
+    EngineCycle = message_class(ENGINE_CYCLE)
+    return EngineCycle(
+        header=Header(stamp=Time(sec=k, nanosec=80_000_000), frame_id="virtual_rig"),
+        cycle=k, source=EngineCycle.SOURCE_MABX,
+        imep_bar=6.0 + 0.01 * k, nox_ppm=600.0 + k, soot_mg_m3=0.3, mprr_bar_per_deg=4.5,
+        doi_main_ms=0.35, p2m_us=1000.0, soi_main_deg=-2.0 + 0.1 * k, doi_h2_ms=3.0,
+        engine_speed_rpm=1500.0, h2_energy_share_pct=55.0, ca50_deg=math.nan,
+        load_request_valid=k % 2 == 0, load_request_imep_bar=7.0 if k % 2 == 0 else math.nan,
+        status_flags=EngineCycle.STATUS_RL_ACTIVE, safety_stop_flags=0)
+
+
+def selector_status(k: int):
+    Header = message_class("std_msgs/msg/Header")
+    Time = message_class("builtin_interfaces/msg/Time")
+    return message_class(SELECTOR_STATUS)(
+        header=Header(stamp=Time(sec=k, nanosec=0), frame_id=""), cycle=k + 1, answers_cycle=k, source=0,
+        chosen="ppo", leader="ppo", reason="ppo passed", operating_state="steady",
+        candidates=["ppo", "td3"], rejections=["", ""],
+        predicted_imep_bar=6.1, predicted_nox_ppm=610.0, predicted_soot_mg_m3=0.3, predicted_mprr_bar_per_deg=4.4,
+        shield_flags=0, interventions=0, turnaround_us=250.0)
+
+
+@pytest.fixture
+def bag(tmp_path):
+    path = tmp_path / "run_bag"
+    with BagWriter(path, custom_data={"origin": "test"}) as writer:
+        writer.add_topic("/h2df/engine_cycle", ENGINE_CYCLE)
+        writer.add_topic("/h2df/selector_status", SELECTOR_STATUS)
+        for k in range(100):
+            writer.write("/h2df/engine_cycle", 1_000 + k * 80_000_000, engine_cycle(k))
+            writer.write("/h2df/selector_status", 1_001 + k * 80_000_000, selector_status(k))
+    return path
+
+
+def fields_equal(a, b) -> bool:
+    """Equal field by field, NaN equal to NaN, nested messages and lists compared recursively."""
+    if hasattr(a, "__dataclass_fields__") or hasattr(a, "__slots__"):
+        names = [n for n in dir(a) if not n.startswith("_") and not n.isupper() and not callable(getattr(a, n))]
+        return all(fields_equal(getattr(a, n), getattr(b, n)) for n in names)
+    if isinstance(a, float) and math.isnan(a):
+        return isinstance(b, float) and math.isnan(b)
+    if isinstance(a, (list, tuple)):
+        return len(a) == len(b) and all(fields_equal(x, y) for x, y in zip(a, b))
+    return a == b
+
+
+def test_bag_is_rosbag2_mcap_version_9(bag):
+    metadata = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    assert metadata["version"] == 9
+    assert metadata["storage_identifier"] == "mcap"
+    assert [f["path"] for f in metadata["files"]] == ["run_bag.mcap"]
+    counts = {t["topic_metadata"]["name"]: t["message_count"] for t in metadata["topics_with_message_count"]}
+    assert counts == {"/h2df/engine_cycle": 100, "/h2df/selector_status": 100}
+    assert bag_custom_data(bag) == {"origin": "test"}
+
+
+def test_rosbags_reads_back_every_message_equal(bag):
+    read = list(read_messages(bag))
+    assert len(read) == 200
+    cycles = [m for topic, _, m in read if topic == "/h2df/engine_cycle"]
+    statuses = [m for topic, _, m in read if topic == "/h2df/selector_status"]
+    assert all(fields_equal(m, engine_cycle(k)) for k, m in enumerate(cycles))
+    assert all(fields_equal(m, selector_status(k)) for k, m in enumerate(statuses))
+    assert not fields_equal(cycles[1], engine_cycle(2))  # the comparison can fail
+
+
+def test_mcap_reader_decodes_the_same_messages(bag):
+    with open(bag / "run_bag.mcap", "rb") as f:
+        decoded = [(channel.topic, message.log_time, ros_msg)
+                   for _, channel, message, ros_msg in make_reader(f, decoder_factories=[DecoderFactory()])
+                   .iter_decoded_messages()]
+    cycles = [m for topic, _, m in decoded if topic == "/h2df/engine_cycle"]
+    assert len(cycles) == 100
+    for k, m in enumerate(cycles):
+        expected = engine_cycle(k)
+        assert m.cycle == k
+        assert m.imep_bar == expected.imep_bar and m.soi_main_deg == expected.soi_main_deg
+        assert math.isnan(m.ca50_deg)
+        assert m.load_request_valid == expected.load_request_valid
+        assert m.header.frame_id == "virtual_rig"
+    status = next(m for topic, _, m in decoded if topic == "/h2df/selector_status")
+    assert list(status.candidates) == ["ppo", "td3"] and status.reason == "ppo passed"
+
+
+def test_writer_never_overwrites_a_bag(bag):
+    with pytest.raises(Exception, match="exists already"):
+        BagWriter(bag)
