@@ -1,4 +1,4 @@
-"""What every h2df node shares: topic names, the QoS of cycle-level topics, stamps, and the node main loop.
+"""What every h2df node shares: topic names (from :mod:`h2df_plant.topics`), the QoS of cycle-level topics, stamps, and the node main loop.
 
 This is the only module of the pure packages that imports rclpy; the cores
 (signals, plant models, objective, codec) never do.
@@ -15,12 +15,9 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
-ENGINE_CYCLE_TOPIC = "/h2df/engine_cycle"
-ACTUATION_TOPIC = "/h2df/actuation"
-REFERENCE_TOPIC = "/h2df/reference"
-CANDIDATE_TOPIC = "/h2df/candidates"
-SELECTOR_STATUS_TOPIC = "/h2df/selector_status"
-DIAGNOSTICS_TOPIC = "/diagnostics"
+from h2df_plant.topics import (  # noqa: F401  (re-exported for the nodes)
+    ACTUATION_TOPIC, CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, SELECTOR_STATUS_TOPIC)
+
 
 CYCLE_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 """Reliable, with a queue long enough that a lockstep run at full speed loses nothing."""

@@ -94,6 +94,11 @@ OUTPUTS: tuple[Output, ...] = (
            scale_mean=0.7257, scale_std=137.0635, hard_limit=15.0, soft_limit=12.0),
 )
 
+BASE_CALIBRATION = np.array([0.37, 1050.0, -2.0, 3.2])
+"""A safe mid-load actuation [doi_main ms, p2m us, soi_main deg, doi_h2 ms] near the middle of the data
+(about 6.5 bar IMEP, well inside every output limit): what a plant or a virtual MABX starts from and
+applies when no valid command arrived."""
+
 ACTUATOR_NAMES: tuple[str, ...] = tuple(a.name for a in ACTUATORS)
 OUTPUT_NAMES: tuple[str, ...] = tuple(o.name for o in OUTPUTS)
 ACTUATOR_FIELDS: tuple[str, ...] = tuple(a.field for a in ACTUATORS)
