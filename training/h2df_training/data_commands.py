@@ -8,12 +8,34 @@ import pathlib
 
 from h2df_plant.bag import bag_custom_data, read_messages
 
+from h2df_training.cli import UserError
+from h2df_training.data_import import import_test_file
+
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
     """Add the ``data`` subcommands."""
+    imports = commands.add_parser(
+        "import", help="a logged test-bench file (MATLAB v7.3, e.g. Test_502_NoPress.mat) into an MCAP bag",
+        description="Write one h2df_msgs/EngineCycle per aligned engine cycle of SRC (row filter and one-row "
+                    "alignment of shared/data/h2df_engine/README.md, message units) into a new rosbag2 MCAP bag.")
+    imports.add_argument("source", type=pathlib.Path, metavar="SRC.mat", help="logged test file")
+    imports.add_argument("--out", type=pathlib.Path, required=True, metavar="BAG_DIR",
+                         help="bag directory to create (must not exist)")
+    imports.set_defaults(func=import_command)
+
     info = commands.add_parser("info", help="summarise a bag: topics, message counts, cycle range, provenance")
     info.add_argument("bag", type=pathlib.Path, help="rosbag2 directory")
     info.set_defaults(func=info_command)
+
+
+def import_command(args: argparse.Namespace) -> int:
+    """Import ``args.source`` into the new bag ``args.out``."""
+    try:
+        count = import_test_file(args.source, args.out)
+    except (ValueError, FileExistsError) as error:
+        raise UserError(str(error)) from None
+    print(f"wrote {count} engine cycles of {args.source.name} to {args.out}")
+    return 0
 
 
 def info_command(args: argparse.Namespace) -> int:

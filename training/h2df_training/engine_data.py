@@ -7,7 +7,11 @@ The file layout, the row filter and the one-row alignment follow
 - keep rows with ``mabx_Control_Mode == 2`` (random excitation) and ``mabx_DOI_H2 > 0``;
 - the FPGA outputs are logged one row late: the inputs of row t pair with
   IMEP and MPRR of row t+1 and with NOx and soot of row t; the previous IMEP
-  of that sample is the IMEP of row t.
+  of that sample is the IMEP of row t;
+- P2M is computed from the injection timings as the public code does,
+  P2M = ((SOIpre - SOImain) / 360 / (rpm / 60) - DOIpre) * 1e6 with rpm from
+  ``fpga_lastCycle_engine_speed``: the published model was trained on it (the
+  logged ``mabx_P2M`` differs by about 7.5 us, and scores soot 1.8 % worse).
 
 Everything is converted to the units of the ROS messages (``h2df_plant.signals``).
 """
@@ -28,15 +32,18 @@ TEST_502 = "Test_502_NoPress.mat"
 
 ROW_FILTER = "mabx_Control_Mode == 2 and mabx_DOI_H2 > 0"
 ALIGNMENT = ("inputs of row t with IMEP and MPRR of row t+1 (FPGA logs one row late) "
-             "and NOx and soot of row t; previous IMEP = IMEP of row t")
+             "and NOx and soot of row t; previous IMEP = IMEP of row t; "
+             "P2M = ((SOIpre - SOImain) / 360 / (rpm / 60) - DOIpre) * 1e6 from the injection timings")
 
 # file signal -> (factor to message units, what it is)
 INPUT_SIGNALS = {
     "mabx_DOImain": 1e3,       # s -> ms
-    "mabx_P2M": 1.0,           # us
+    "mabx_P2M": 1.0,           # us (logged; replaced by the P2M computed from the timings below)
     "mabx_SOImain": 1.0,       # deg bTDC
     "mabx_DOI_H2": 1e3,        # s -> ms
 }
+TIMING_SIGNALS = ("mabx_SOIpre", "mabx_DOIpre", "fpga_lastCycle_engine_speed")
+"""What P2M is computed from: pilot start [deg bTDC], pilot duration [s], engine speed [rpm]."""
 OUTPUT_SIGNALS = {
     "fpga_lastCycle_IMEP": 1e-5,   # Pa -> bar (logged one row late)
     "can_NOx_NOx": 1.0,            # ppm
@@ -94,6 +101,11 @@ def _signal(group: h5py.Group, name: str, path: pathlib.Path) -> np.ndarray:
     return np.asarray(group[name][()], dtype=float).ravel()
 
 
+def p2m_from_timings_us(soi_pre_deg, soi_main_deg, doi_pre_s, engine_speed_rpm) -> np.ndarray:
+    """Pilot-to-main separation [us]: the time from the pilot's end to the main injection's start."""
+    return ((soi_pre_deg - soi_main_deg) / 360.0 / (engine_speed_rpm / 60.0) - doi_pre_s) * 1e6
+
+
 def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
     """The aligned samples of a logged test (e.g. ``Test_502_NoPress.mat``).
 
@@ -113,7 +125,8 @@ def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
         if len(groups) != 1 or not isinstance(file[groups[0]], h5py.Group):
             raise ValueError(f"{path}: expected one test group (like 'Test_502_NoPress'), found {groups}")
         group = file[groups[0]]
-        wanted = {**INPUT_SIGNALS, **OUTPUT_SIGNALS, **CONTEXT_SIGNALS, **{s: 1.0 for s in FILTER_SIGNALS}}
+        wanted = {**INPUT_SIGNALS, **OUTPUT_SIGNALS, **CONTEXT_SIGNALS,
+                  **{s: 1.0 for s in (*FILTER_SIGNALS, *TIMING_SIGNALS)}}
         raw = {name: _signal(group, name, path) * factor for name, factor in wanted.items()}
     lengths = {len(v) for v in raw.values()}
     if len(lengths) != 1:
@@ -127,6 +140,8 @@ def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
     def stack(names: dict, at: np.ndarray) -> np.ndarray:
         return np.column_stack([raw[name][at] for name in names])
 
+    raw["mabx_P2M"] = p2m_from_timings_us(
+        raw["mabx_SOIpre"], raw["mabx_SOImain"], raw["mabx_DOIpre"], raw["fpga_lastCycle_engine_speed"])
     outputs = np.column_stack([
         raw["fpga_lastCycle_IMEP"][late], raw["can_NOx_NOx"][rows],
         raw["mabx_SOOT"][rows], raw["fpga_lastCycle_MPRR"][late]])

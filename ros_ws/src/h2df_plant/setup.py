@@ -15,6 +15,7 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
+            "plant_node = h2df_plant.plant_node:main",
         ],
     },
 )

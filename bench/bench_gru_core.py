@@ -1,0 +1,116 @@
+"""Throughput of the NumPy GRU plant core: single steps per second and batched steps of 64 plants.
+
+Goals (issue 3): at least 50,000 single steps/s, and 64 batched plants at
+least 10x the single-step throughput per plant. Prints the figures and, with
+``--json OUT``, writes them.
+
+    python bench/bench_gru_core.py [--plant PLANT_DIR] [--json OUT.json]
+
+Without ``--plant`` it steps the published MATLAB model (imported in memory),
+or random weights of the same architecture when the engine data is absent.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import platform
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, load_plant, plant_spec, provenance, weight_shapes
+from h2df_plant.signals import ACTUATOR_LOWER, ACTUATOR_UPPER
+
+from h2df_training.engine_data import default_data_dir
+
+
+@dataclass
+class BenchConfig:
+    """What to measure."""
+
+    single_steps: int = 50_000
+    """Single steps per timed repeat."""
+    batch_size: int = 64
+    """Plants stepped together in the batched measurement."""
+    batch_steps: int = 5_000
+    """Batched steps per timed repeat."""
+    repeats: int = 5
+    """Timed repeats; the best counts (the least disturbed by other load on the machine)."""
+
+
+def default_plant() -> tuple[GruPlant, str]:
+    """The published 0271 model if the engine data is there, else random weights of its architecture."""
+    model_dir = default_data_dir() / "matlab_reference_model"
+    if model_dir.is_dir():
+        from h2df_training.matlab_model import import_matlab_model
+
+        return (GruPlant(*import_matlab_model(model_dir / "Par_2024_0008_0008_0271.mat",
+                                              model_dir / "2024_480_to_507_GRU_normalized_post.mat")),
+                "published model 0271")
+    rng = np.random.default_rng(0)
+    weights = {k: rng.normal(scale=0.3, size=s) for k, s in weight_shapes(DEFAULT_ARCHITECTURE).items()}
+    spec = plant_spec(np.zeros(5), np.ones(5), np.zeros(4), np.ones(4), provenance({}, {}, 0))
+    return GruPlant(weights, spec), "random weights"
+
+
+def best_seconds(run, repeats: int) -> float:
+    """The shortest wall time of ``repeats`` calls of ``run``."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def measure(plant: GruPlant, config: BenchConfig) -> dict:
+    """Steps/s of one plant fed back its own state, and of ``batch_size`` plants stepped together."""
+    rng = np.random.default_rng(0)
+    u = rng.uniform(ACTUATOR_LOWER, ACTUATOR_UPPER, size=(config.batch_size, 4))
+    imep_prev = rng.uniform(3.0, 10.0, size=config.batch_size)
+
+    def single():
+        h = plant.initial_state()
+        for _ in range(config.single_steps):
+            _, h = plant.step(u[0], imep_prev[0], h)
+
+    def batched():
+        h = plant.initial_state(config.batch_size)
+        for _ in range(config.batch_steps):
+            _, h = plant.step(u, imep_prev, h)
+
+    single_rate = config.single_steps / best_seconds(single, config.repeats)
+    batch_rate = config.batch_steps / best_seconds(batched, config.repeats)
+    per_plant = batch_rate * config.batch_size
+    return {
+        "single_steps_per_s": single_rate,
+        "batched_steps_per_s": batch_rate,
+        "batched_plant_steps_per_s": per_plant,
+        "batched_over_single": per_plant / single_rate,
+        "goals": {"single_steps_per_s": 50_000, "batched_over_single": 10.0},
+        "goals_met": bool(single_rate >= 50_000 and per_plant / single_rate >= 10.0),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--plant", type=pathlib.Path, help="artifact directory (default: the published model)")
+    parser.add_argument("--json", type=pathlib.Path, help="write the figures here")
+    args = parser.parse_args()
+    plant, what = (load_plant(args.plant), str(args.plant)) if args.plant else default_plant()
+    config = BenchConfig()
+    result = {"plant": what, "config": asdict(config), **measure(plant, config),
+              "machine": {"python": platform.python_version(), "numpy": np.__version__,
+                          "processor": platform.processor() or platform.machine()}}
+    print(f"{what}: {result['single_steps_per_s']:,.0f} single steps/s; {config.batch_size} plants batched: "
+          f"{result['batched_steps_per_s']:,.0f} steps/s = {result['batched_plant_steps_per_s']:,.0f} plant-steps/s "
+          f"({result['batched_over_single']:.1f}x single); goals met: {result['goals_met']}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

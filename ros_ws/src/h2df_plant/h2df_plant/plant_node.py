@@ -1,0 +1,185 @@
+"""The plant node: the engine as the graph sees it, one ``EngineCycle`` per cycle.
+
+``ros2 run h2df_plant plant_node`` with parameters:
+
+- ``mode``: ``gru`` (the learned GRU surrogate of ``plant``) or ``replay`` (the
+  ``EngineCycle`` stream of ``bag``, in cycle order, for regression runs).
+- ``clock``: ``realtime`` ticks every 0.08 s and applies whatever actuation
+  arrived last (as the MABX does); ``lockstep`` publishes cycle k, waits for the
+  ``Actuation`` for cycle k+1 up to ``deadline_s``, and then runs cycle k+1. A
+  missed deadline applies the documented fallback: the last applied actuation
+  is held and the cycle carries ``STATUS_FALLBACK_APPLIED``.
+- ``noise_std``: standard deviation of measurement noise on [IMEP, NOx, soot,
+  MPRR] in message units (gru mode), ``seed`` its seed.
+- ``n_cycles``: stop after this many cycles (0: run until stopped); the node
+  then exits with status 0.
+- ``min_subscribers``: wait until this many subscribers listen to
+  ``/h2df/engine_cycle`` before the first cycle.
+
+A bad artifact or bag is reported in one line and the node exits with status 2
+before anything is published.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from h2df_msgs.msg import Actuation, EngineCycle
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+
+from h2df_plant import signals
+from h2df_plant.graph import ACTUATION_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, run_node
+from h2df_plant.gru import load_plant
+from h2df_plant.plant_core import BagReplay, CycleRecord, GruPlantSimulation
+
+MODES = {"gru": EngineCycle.SOURCE_GRU_PLANT, "replay": EngineCycle.SOURCE_REPLAY}
+CLOCKS = ("realtime", "lockstep")
+
+
+def engine_cycle_message(record: CycleRecord, source: int, frame_id: str, stamp) -> EngineCycle:
+    """The ``EngineCycle`` message of a record."""
+    message = EngineCycle(cycle=record.cycle, source=source, status_flags=record.status_flags,
+                          safety_stop_flags=record.safety_stop_flags,
+                          engine_speed_rpm=float(record.engine_speed_rpm),
+                          h2_energy_share_pct=float(record.h2_energy_share_pct), ca50_deg=float(record.ca50_deg),
+                          load_request_valid=not math.isnan(record.load_request_imep_bar),
+                          load_request_imep_bar=float(record.load_request_imep_bar))
+    message.header.stamp = stamp
+    message.header.frame_id = frame_id
+    for name, value in zip(signals.OUTPUT_FIELDS, record.outputs):
+        setattr(message, name, float(value))
+    for name, value in zip(signals.ACTUATOR_FIELDS, record.applied):
+        setattr(message, name, float(value))
+    return message
+
+
+class PlantNode(Node):
+    """Publishes ``EngineCycle`` on ``/h2df/engine_cycle`` and applies ``Actuation`` from ``/h2df/actuation``."""
+
+    def __init__(self) -> None:
+        super().__init__("plant")
+        describe = lambda text: ParameterDescriptor(description=text)  # noqa: E731
+        mode = self.declare_parameter("mode", "gru", describe("gru | replay")).value
+        plant_path = self.declare_parameter("plant", "", describe("plant artifact directory (mode gru)")).value
+        bag_path = self.declare_parameter("bag", "", describe("bag with EngineCycle messages (mode replay)")).value
+        self._clock_mode = self.declare_parameter("clock", "lockstep", describe("realtime | lockstep")).value
+        self._deadline_s = self.declare_parameter(
+            "deadline_s", 0.2, describe("lockstep: longest wait for the next actuation, s")).value
+        noise_std = self.declare_parameter(
+            "noise_std", [0.0, 0.0, 0.0, 0.0], describe("output noise std [IMEP bar, NOx ppm, soot mg/m3, MPRR bar/deg]")).value
+        seed = self.declare_parameter("seed", 0, describe("seed of the output noise")).value
+        self._n_cycles = self.declare_parameter("n_cycles", 0, describe("stop after this many cycles (0: never)")).value
+        self._min_subscribers = self.declare_parameter(
+            "min_subscribers", 1, describe("subscribers of /h2df/engine_cycle to wait for before cycle 0")).value
+        self._frame_id = self.declare_parameter("frame_id", "h2df_plant", describe("header frame_id")).value
+
+        if mode not in MODES:
+            raise ValueError(f"parameter mode={mode!r}; use one of {', '.join(MODES)}")
+        if self._clock_mode not in CLOCKS:
+            raise ValueError(f"parameter clock={self._clock_mode!r}; use one of {', '.join(CLOCKS)}")
+        if self._deadline_s <= 0.0:
+            raise ValueError(f"parameter deadline_s={self._deadline_s} must be positive")
+        if mode == "gru":
+            if not plant_path:
+                raise ValueError("mode:=gru needs plant:=<plant artifact directory>")
+            self._source = GruPlantSimulation(load_plant(plant_path), noise_std=np.array(noise_std), seed=seed)
+        else:
+            if not bag_path:
+                raise ValueError("mode:=replay needs bag:=<bag directory>")
+            self._source = BagReplay(bag_path)
+        self._source_id = MODES[mode]
+
+        self._publisher = self.create_publisher(EngineCycle, ENGINE_CYCLE_TOPIC, CYCLE_QOS)
+        self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        self.create_subscription(Actuation, ACTUATION_TOPIC, self._on_actuation, CYCLE_QOS)
+        self._pending: Actuation | None = None
+        self._last_cycle: int | None = None
+        self._published = 0
+        self._fallback_cycles = 0
+        self._ignored_actuations = 0
+        self._started = False
+        self._start_timer = self.create_timer(0.02, self._start_when_listened)
+        self._tick_timer = None
+        self.create_timer(1.0, self._publish_diagnostics)
+        self.get_logger().info(f"mode {mode}, clock {self._clock_mode}, waiting for {self._min_subscribers} subscriber(s)")
+
+    def _start_when_listened(self) -> None:
+        if self._publisher.get_subscription_count() < self._min_subscribers:
+            return
+        self._start_timer.cancel()
+        self._started = True
+        period = signals.CYCLE_TIME_S if self._clock_mode == "realtime" else self._deadline_s
+        self._tick_timer = self.create_timer(period, self._on_tick)
+        self._run_cycle(None)
+
+    def _on_actuation(self, actuation: Actuation) -> None:
+        expected = None if self._last_cycle is None else self._last_cycle + 1
+        if self._clock_mode == "realtime":
+            self._pending = actuation
+        elif expected is not None and actuation.cycle == expected:
+            self._pending = actuation
+            self._run_cycle(self._take_pending())
+            self._tick_timer.reset()   # the deadline of the next cycle starts now
+        else:
+            self._ignored_actuations += 1
+
+    def _take_pending(self) -> np.ndarray | None:
+        if self._pending is None:
+            return None
+        u = np.array([getattr(self._pending, f) for f in signals.ACTUATOR_FIELDS])
+        self._pending = None
+        return u
+
+    def _on_tick(self) -> None:
+        """Real time: the cycle ends now. Lockstep: the deadline passed without an actuation."""
+        u = self._take_pending()
+        if u is None and self._clock_mode == "lockstep" and self._last_cycle is not None:
+            self._fallback_cycles += 1
+        self._run_cycle(u)
+
+    def _run_cycle(self, u: np.ndarray | None) -> None:
+        if u is not None and not np.all(np.isfinite(u)):
+            self.get_logger().warning(f"non-finite actuation {u} ignored; holding the last one")
+            self._ignored_actuations += 1
+            u = None
+        record = self._source.advance(u)
+        if record is None:
+            self.get_logger().info(f"replay finished after {self._published} cycles")
+            self._finish()
+            return
+        self._publisher.publish(engine_cycle_message(record, self._source_id, self._frame_id,
+                                                     self.get_clock().now().to_msg()))
+        self._last_cycle = record.cycle
+        self._published += 1
+        if self._n_cycles and self._published >= self._n_cycles:
+            self.get_logger().info(f"published {self._published} cycles; done")
+            self._finish()
+
+    def _finish(self) -> None:
+        self._publish_diagnostics()
+        if self._tick_timer is not None:
+            self._tick_timer.cancel()
+        rclpy.shutdown()
+
+    def _publish_diagnostics(self) -> None:
+        status = DiagnosticStatus(name="h2df_plant: plant", hardware_id=self._frame_id,
+                                  level=DiagnosticStatus.OK if self._started else DiagnosticStatus.WARN,
+                                  message="running" if self._started else "waiting for subscribers")
+        status.values = [KeyValue(key=k, value=str(v)) for k, v in (
+            ("cycles_published", self._published), ("last_cycle", self._last_cycle),
+            ("lockstep_deadline_misses", self._fallback_cycles), ("ignored_actuations", self._ignored_actuations))]
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._diagnostics.publish(array)
+
+
+def main(args: list[str] | None = None) -> None:
+    run_node(PlantNode, args)
+
+
+if __name__ == "__main__":
+    main()

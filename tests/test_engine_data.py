@@ -1,0 +1,63 @@
+"""The public test file read as aligned samples: filter, one-row alignment, units and P2M."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+from h2df_training.engine_data import TEST_502, read_test_file
+
+
+@pytest.fixture(scope="module")
+def raw(engine_data_dir):
+    with h5py.File(engine_data_dir / TEST_502, "r") as file:
+        return {name: data[()].ravel() for name, data in file["Test_502_NoPress"].items()}
+
+
+def test_filter_keeps_the_excitation_rows_and_drops_the_last(test_502, raw):
+    kept = np.flatnonzero((raw["mabx_Control_Mode"] == 2) & (raw["mabx_DOI_H2"] > 0))
+    assert len(kept) == 24_893
+    assert len(test_502) == 24_892
+    np.testing.assert_array_equal(test_502.row, kept[:-1])
+
+
+def test_fpga_outputs_are_taken_one_row_late(test_502, raw):
+    i = 5000
+    t, late = test_502.row[i], test_502.row[i + 1]
+    assert test_502.outputs[i, 0] == pytest.approx(raw["fpga_lastCycle_IMEP"][late] * 1e-5)
+    assert test_502.outputs[i, 3] == pytest.approx(raw["fpga_lastCycle_MPRR"][late] * 1e-5)
+    assert test_502.outputs[i, 1] == pytest.approx(raw["can_NOx_NOx"][t])
+    assert test_502.outputs[i, 2] == pytest.approx(raw["mabx_SOOT"][t])
+    assert test_502.imep_prev_bar[i] == pytest.approx(raw["fpga_lastCycle_IMEP"][t] * 1e-5)
+    assert test_502.imep_prev_bar[i + 1] == test_502.outputs[i, 0]
+
+
+def test_p2m_is_computed_from_the_timings_and_close_to_the_logged_one(test_502, raw):
+    logged = raw["mabx_P2M"][test_502.row]
+    assert np.mean(test_502.actuation[:, 1] - logged) == pytest.approx(-7.5, abs=0.5)
+    assert not np.allclose(test_502.actuation[:, 1], logged)
+
+
+def test_units_are_those_of_the_messages(test_502):
+    doi_main, _, _, doi_h2 = np.median(test_502.actuation, axis=0)
+    imep, nox, soot, mprr = np.median(test_502.outputs, axis=0)
+    assert 0.2 < doi_main < 0.5 and 2.0 < doi_h2 < 4.0          # ms
+    assert 4.0 < imep < 10.0 and 100 < nox < 1500                # bar, ppm
+    assert 0.05 < soot < 1.0 and 1.0 < mprr < 15.0               # mg/m^3, bar/deg
+
+
+@pytest.mark.parametrize("content, message", [(b"not a mat file", "not a MATLAB v7.3"), (None, "does not exist")])
+def test_bad_files_say_what_is_wrong(tmp_path, content, message):
+    path = tmp_path / "Test_999.mat"
+    if content is not None:
+        path.write_bytes(content)
+    with pytest.raises((ValueError, FileNotFoundError), match=message):
+        read_test_file(path)
+
+
+def test_a_file_without_a_signal_names_it(tmp_path):
+    path = tmp_path / "Test_998.mat"
+    with h5py.File(path, "w") as file:
+        file.create_group("Test_998").create_dataset("mabx_DOImain", data=np.zeros((10, 1)))
+    with pytest.raises(ValueError, match="signal 'mabx_P2M' missing"):
+        read_test_file(path)
