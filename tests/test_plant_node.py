@@ -56,6 +56,19 @@ class LoopPartner:
         rclpy.try_shutdown()
 
 
+def run_plant_to_exit(parameters: dict, partner: LoopPartner, log_dir) -> int:
+    """Run the plant node with ``parameters`` against ``partner`` until it exits; its exit status."""
+    try:
+        with ros_run("h2df_plant", "plant_node", parameters, log_dir) as process:
+            assert wait_until(lambda: process.poll() is not None, 60.0, partner.spin), \
+                (log_dir / "plant_node.log").read_text()
+            for _ in range(20):   # what is still in flight
+                partner.spin()
+    finally:
+        partner.close()
+    return process.returncode
+
+
 def sweep(cycle: int) -> np.ndarray:
     """A slow sweep of the diesel duration inside the bounds, the rest at the base calibration."""
     u = signals.BASE_CALIBRATION.copy()
@@ -65,16 +78,8 @@ def sweep(cycle: int) -> np.ndarray:
 
 def test_gru_lockstep_applies_each_actuation_in_its_cycle(plant_artifact, tmp_path):
     partner = LoopPartner(sweep)
-    try:
-        with ros_run("h2df_plant", "plant_node", {"plant": str(plant_artifact), "clock": "lockstep",
-                                                  "deadline_s": 2.0, "n_cycles": 300}, tmp_path) as process:
-            assert wait_until(lambda: process.poll() is not None, 60.0, partner.spin), \
-                (tmp_path / "plant_node.log").read_text()
-            assert process.returncode == 0
-            for _ in range(20):
-                partner.spin()
-    finally:
-        partner.close()
+    parameters = {"plant": str(plant_artifact), "clock": "lockstep", "deadline_s": 2.0, "n_cycles": 300}
+    assert run_plant_to_exit(parameters, partner, tmp_path) == 0
     cycles = partner.cycles
     assert [c.cycle for c in cycles] == list(range(300))
     for c in cycles[1:]:
@@ -91,14 +96,8 @@ def test_gru_lockstep_applies_each_actuation_in_its_cycle(plant_artifact, tmp_pa
 def test_gru_lockstep_holds_the_last_actuation_after_a_missed_deadline(plant_artifact, tmp_path):
     silent_after = 20
     partner = LoopPartner(lambda k: sweep(k) if k <= silent_after else None)
-    try:
-        with ros_run("h2df_plant", "plant_node", {"plant": str(plant_artifact), "deadline_s": 0.1,
-                                                  "n_cycles": 30}, tmp_path) as process:
-            assert wait_until(lambda: process.poll() is not None, 60.0, partner.spin)
-            for _ in range(20):
-                partner.spin()
-    finally:
-        partner.close()
+    parameters = {"plant": str(plant_artifact), "deadline_s": 0.1, "n_cycles": 30}
+    assert run_plant_to_exit(parameters, partner, tmp_path) == 0
     late = [c for c in partner.cycles if c.cycle > silent_after]
     assert [c.cycle for c in partner.cycles] == list(range(30))
     assert late and all(c.status_flags & EngineCycle.STATUS_FALLBACK_APPLIED for c in late)
@@ -126,16 +125,7 @@ def recorded_bag(tmp_path):
 
 def test_replay_plays_the_bag_in_cycle_order_and_exits(recorded_bag, tmp_path):
     partner = LoopPartner(sweep)
-    try:
-        with ros_run("h2df_plant", "plant_node", {"mode": "replay", "bag": str(recorded_bag),
-                                                  "deadline_s": 2.0}, tmp_path) as process:
-            assert wait_until(lambda: process.poll() is not None, 60.0, partner.spin), \
-                (tmp_path / "plant_node.log").read_text()
-            assert process.returncode == 0
-            for _ in range(20):
-                partner.spin()
-    finally:
-        partner.close()
+    assert run_plant_to_exit({"mode": "replay", "bag": str(recorded_bag), "deadline_s": 2.0}, partner, tmp_path) == 0
     assert [c.cycle for c in partner.cycles] == list(range(100, 180))
     assert [c.imep_bar for c in partner.cycles] == pytest.approx([5.0 + k / 100 for k in range(100, 180)])
     assert all(c.source == EngineCycle.SOURCE_REPLAY for c in partner.cycles)
@@ -149,11 +139,6 @@ def test_replay_plays_the_bag_in_cycle_order_and_exits(recorded_bag, tmp_path):
 ])
 def test_bad_input_exits_2_before_publishing(parameters, message, tmp_path):
     partner = LoopPartner(lambda k: None)
-    try:
-        with ros_run("h2df_plant", "plant_node", parameters, tmp_path) as process:
-            assert wait_until(lambda: process.poll() is not None, 30.0, partner.spin)
-            assert process.returncode == 2
-    finally:
-        partner.close()
+    assert run_plant_to_exit(parameters, partner, tmp_path) == 2
     assert message in (tmp_path / "plant_node.log").read_text()
     assert partner.cycles == []
