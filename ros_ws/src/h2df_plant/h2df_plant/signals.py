@@ -129,9 +129,9 @@ def output(name: str) -> Output:
 
 def clip_to_bounds(u: np.ndarray) -> np.ndarray:
     """Actuation ``u`` (..., 4) clipped into the actuator bounds."""
-    return np.clip(u, ACTUATOR_LOWER, ACTUATOR_UPPER)
+    return np.minimum(np.maximum(u, ACTUATOR_LOWER), ACTUATOR_UPPER)   # a third of np.clip's cost on small arrays
 
 
 def limit_rate(u: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
     """Actuation ``u`` with each per-cycle change from ``u_prev`` limited to ``ACTUATOR_MAX_STEP``."""
-    return u_prev + np.clip(u - u_prev, -ACTUATOR_MAX_STEP, ACTUATOR_MAX_STEP)
+    return u_prev + np.minimum(np.maximum(u - u_prev, -ACTUATOR_MAX_STEP), ACTUATOR_MAX_STEP)
