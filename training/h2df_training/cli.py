@@ -15,6 +15,7 @@ import sys
 GROUPS = {
     "data": ("h2df_training.data_commands", "import and inspect engine data"),
     "plant": ("h2df_training.plant_commands", "fit, evaluate and import plant models"),
+    "engine": ("h2df_training.engine_commands", "fit and evaluate the virtual engine"),
 }
 """Subcommand group -> (module that adds its commands, one-line help)."""
 

@@ -52,7 +52,7 @@ OUTPUT_SIGNALS = {
 }
 CONTEXT_SIGNALS = {
     "mabx_Engine_RPM": 1.0,
-    "mabx_H2_Energy_Percent": 1.0,
+    "mabx_H2_Energy_Percent": 1.0,   # computed one row late: row t+1 holds the share of row t's actuation
     "fpga_lastCycle_agMFB50": 1.0,   # CA50, deg aTDC (logged one row late)
     "mabx_RngStop_Level1": 1.0,
     "mabx_RngStop_Level2": 1.0,
@@ -150,7 +150,7 @@ def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
         outputs=outputs,
         imep_prev_bar=raw["fpga_lastCycle_IMEP"][rows],
         engine_speed_rpm=raw["mabx_Engine_RPM"][rows],
-        h2_energy_share_pct=raw["mabx_H2_Energy_Percent"][rows],
+        h2_energy_share_pct=raw["mabx_H2_Energy_Percent"][late],
         ca50_deg=raw["fpga_lastCycle_agMFB50"][late],
         safety_stop_level1=raw["mabx_RngStop_Level1"][rows] > 0,
         safety_stop_level2=raw["mabx_RngStop_Level2"][rows] > 0,

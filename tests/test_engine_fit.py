@@ -1,0 +1,94 @@
+"""Fitting and evaluating the virtual engine on Test_502, and the ``h2df engine`` commands."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+from h2df_plant.virtual_engine import DEFAULT_PARAMS_FILE, VirtualEngineParams, default_params, open_loop
+
+from h2df_training import cli
+from h2df_training.data_import import import_test_file
+from h2df_training.dataset import split_chronological
+from h2df_training.engine_data import TEST_502, AlignedCycles
+from h2df_training.engine_fit import FitConfig, as_cycles, fit_engine, run_open_loop
+from h2df_training.metrics import fit_metrics
+
+FIDELITY_GOAL_RMSPE = 8.0
+"""Issue 4's goal on Test_502's last 5 %, per output."""
+
+
+def _first(aligned: AlignedCycles, n: int) -> AlignedCycles:
+    """The first ``n`` samples of a logged test."""
+    return AlignedCycles(**{f.name: getattr(aligned, f.name)[:n] for f in dataclasses.fields(aligned)})
+
+
+def test_a_small_fit_beats_a_constant_on_held_back_cycles(test_502):
+    part = _first(test_502, 3000)
+    config = FitConfig(max_evaluations=8, joint_refinement=False, nox_delays=(4,), soot_delays=(3,))
+    params, stages = fit_engine(part, config)
+    assert set(stages) == {"fuel map", "efficiency", "phasing", "knock", "MPRR", "NOx", "soot"}
+
+    train, val, test = split_chronological(as_cycles(part))
+    simulated, _ = open_loop(params, part.actuation)
+    held_back = simulated[len(train):]
+    measured = part.outputs[len(train):]
+    constant = np.sqrt(np.mean((measured - train.outputs.mean(axis=0)) ** 2, axis=0))
+    fitted = np.sqrt(np.mean((held_back - measured) ** 2, axis=0))
+    assert np.all(fitted < constant), f"RMSE fitted {fitted} against the training mean's {constant}"
+
+
+def test_shipped_params_meet_the_fidelity_goal_on_the_test_part(test_502):
+    cycles = as_cycles(test_502)
+    train, val, test = split_chronological(cycles)
+    run = run_open_loop(default_params(), cycles.actuation, len(train) + len(val), len(cycles))
+    metrics = fit_metrics(run.deterministic, test.outputs, np.ptp(train.outputs, axis=0))
+    rmspe = {name: m["rmspe"] for name, m in metrics.items()}
+    assert all(value <= FIDELITY_GOAL_RMSPE for value in rmspe.values()), rmspe
+
+
+def test_eval_on_the_test_file_writes_metrics_and_plot(engine_data_dir, tmp_path, capsys):
+    out = tmp_path / "eval" / "engine.json"
+    assert cli.main(["engine", "eval", "--data-file", str(engine_data_dir / TEST_502), "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["samples"] == 1245 and result["split"] == "test"
+    assert set(result["deterministic"]) == {"imep", "nox", "soot", "mprr"}
+    assert all(m["rmspe"] <= FIDELITY_GOAL_RMSPE for m in result["deterministic"].values())
+    assert result["h2_energy_share_pct_rmse"] < 2.0 and result["ca50_deg_rmse"] < 3.0
+    assert (out.parent / result["plot"]).stat().st_size > 10_000
+    assert "variability off" in result["method"]
+    assert "RMSPE" in capsys.readouterr().out
+
+
+def test_eval_reads_a_bag_of_engine_cycles(engine_data_dir, tmp_path):
+    bag = tmp_path / "bag"
+    import_test_file(engine_data_dir / TEST_502, bag, limit=1500)
+    out = tmp_path / "engine.json"
+    assert cli.main(["engine", "eval", "--data", str(bag), "--split", "all", "--json", str(out)]) == 0
+    result = json.loads(out.read_text())
+    assert result["samples"] == 1499   # the first message of a bag has no previous cycle
+    assert all(np.isfinite(m["rmse"]) for m in result["with_variability"].values())
+
+
+def test_eval_says_what_is_wrong_with_a_params_file(engine_data_dir, tmp_path, capsys):
+    bad = tmp_path / "bad.json"
+    bad.write_text("[]")
+    status = cli.main(["engine", "eval", "--data-file", str(engine_data_dir / TEST_502), "--params", str(bad),
+                       "--json", str(tmp_path / "out.json")])
+    assert status == 2
+    assert "expected 'h2df-virtual-engine-params/1'" in capsys.readouterr().err
+
+
+def test_fit_refuses_to_overwrite(tmp_path, capsys):
+    out = tmp_path / "params.json"
+    out.write_text("{}")
+    assert cli.main(["engine", "fit", "--out", str(out)]) == 2
+    assert "never overwritten" in capsys.readouterr().err
+
+
+def test_shipped_params_carry_their_provenance():
+    provenance = json.loads(DEFAULT_PARAMS_FILE.read_text())["provenance"]
+    assert TEST_502 in provenance["data_sha256"]
+    assert provenance["test_metrics_deterministic"]["nox"]["rmspe"] <= FIDELITY_GOAL_RMSPE
+    assert VirtualEngineParams.load(DEFAULT_PARAMS_FILE) == default_params()
