@@ -1,0 +1,96 @@
+"""Start h2df nodes as separate processes, exactly as ``ros2 run <pkg> <exe>`` would.
+
+``ros2 run`` looks the package up in the ament index (``share/ament_index/
+resource_index/packages/<pkg>`` under a prefix of ``AMENT_PREFIX_PATH``) and runs
+the executable ``<prefix>/lib/<pkg>/<exe>``. The ``ros2`` CLI and ``launch`` are
+not on PyPI, so the demo, the ``h2df`` commands that drive a graph, and the
+tests start nodes with this module instead; on a full ROS 2 install the launch
+files of this package start the same executables.
+"""
+
+from __future__ import annotations
+
+import os
+import pathlib
+import signal
+import socket
+import subprocess
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+
+def find_executable(package: str, executable: str) -> pathlib.Path:
+    """``<prefix>/lib/<package>/<executable>`` for the prefix that the ament index names for ``package``."""
+    from ament_index_python.packages import PackageNotFoundError, get_package_prefix
+
+    try:
+        prefix = get_package_prefix(package)
+    except PackageNotFoundError:
+        raise FileNotFoundError(f"package {package!r} is not on AMENT_PREFIX_PATH; "
+                                "run `make setup` and `source env.sh`") from None
+    path = pathlib.Path(prefix) / "lib" / package / executable
+    if not os.access(path, os.X_OK):
+        raise FileNotFoundError(f"no executable {executable!r} in {path.parent}; run `make setup` to rebuild")
+    return path
+
+
+def ros_args(parameters: dict[str, object]) -> list[str]:
+    """``--ros-args -p name:=value ...`` for ``parameters`` (booleans as true/false, lists as YAML)."""
+    args = ["--ros-args"]
+    for name, value in parameters.items():
+        if isinstance(value, bool):
+            text = str(value).lower()
+        elif isinstance(value, (list, tuple)):
+            text = "[" + ", ".join(str(v) for v in value) + "]"
+        else:
+            text = str(value)
+        args += ["-p", f"{name}:={text}"]
+    return args
+
+
+def free_udp_port() -> int:
+    """A UDP port on 127.0.0.1 that is free now (the system's choice)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+        probe.bind(("127.0.0.1", 0))
+        return probe.getsockname()[1]
+
+
+def stop(process: subprocess.Popen, timeout_s: float = 10.0) -> int:
+    """Stop a process as Ctrl-C would (SIGINT), kill it if it does not end; return its exit status."""
+    if process.poll() is None:
+        process.send_signal(signal.SIGINT)
+        try:
+            process.wait(timeout_s)
+        except subprocess.TimeoutExpired:
+            process.kill()
+            process.wait()
+    return process.returncode
+
+
+@contextmanager
+def running(command: list[str], log_path: pathlib.Path | None = None) -> Iterator[subprocess.Popen]:
+    """Run ``command`` for the duration of the ``with`` block, then stop it.
+
+    Its stdout and stderr go to ``log_path`` when given. It inherits this
+    process's environment (ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE, ...).
+    """
+    log = open(log_path, "w") if log_path else subprocess.DEVNULL
+    try:
+        process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=os.environ.copy())
+        try:
+            yield process
+        finally:
+            stop(process)
+    finally:
+        if log_path:
+            log.close()
+
+
+def ros_run(package: str, executable: str, parameters: dict[str, object] | None = None,
+            log_dir: pathlib.Path | None = None):
+    """``ros2 run package executable --ros-args -p ...`` as a context manager (see :func:`running`).
+
+    The log goes to ``log_dir/<executable>.log`` when ``log_dir`` is given.
+    """
+    command = [str(find_executable(package, executable)), *ros_args(parameters or {})]
+    return running(command, log_dir / f"{executable}.log" if log_dir else None)
