@@ -15,6 +15,8 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
+            "bridge_node = h2df_mabx_bridge.bridge_node:main",
+            "virtual_mabx = h2df_mabx_bridge.virtual_mabx:main",
         ],
     },
 )
