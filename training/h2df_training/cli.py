@@ -16,6 +16,7 @@ GROUPS = {
     "data": ("h2df_training.data_commands", "import and inspect engine data"),
     "plant": ("h2df_training.plant_commands", "fit, evaluate and import plant models"),
     "engine": ("h2df_training.engine_commands", "fit and evaluate the virtual engine"),
+    "rig": ("h2df_training.rig_commands", "drive the test bench or the virtual one through the MABX bridge"),
 }
 """Subcommand group -> (module that adds its commands, one-line help)."""
 

@@ -74,6 +74,10 @@ class BagWriter:
     def __exit__(self, *exc_info) -> None:
         self._writer.close()
 
+    def set_custom_data(self, key: str, value: str) -> None:
+        """Add ``key: value`` to the bag's ``custom_data`` (written when the bag is closed)."""
+        self._writer.set_custom_data(key, value)
+
     def add_topic(self, topic: str, msgtype: str) -> None:
         """Declare ``topic`` with its type; writing to an undeclared topic raises ``KeyError``."""
         if topic not in self._connections:

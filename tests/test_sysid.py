@@ -1,0 +1,80 @@
+"""System identification: the excitation's holds and range stop, and a short run over UDP through the bridge
+and the virtual MABX whose bag the dataset reader (and so `h2df plant fit`) takes."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from h2df_plant import signals
+from h2df_plant.bag import bag_custom_data, read_messages
+from h2df_plant.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC
+from h2df_training.dataset import load_dataset
+from h2df_training.excitation import Excitation, ExcitationConfig
+from h2df_training.sysid import SysidConfig, run_sysid
+
+QUIET = np.array([5.0, 500.0, 0.3, 4.0])   # outputs well inside every limit
+
+
+def test_holds_last_about_the_configured_mean_and_stay_in_bounds():
+    excitation = Excitation(ExcitationConfig(mean_hold_cycles=19.0), seed=3)
+    levels = np.array([excitation.next_actuation(QUIET)[0] for _ in range(20_000)])
+    changes = np.flatnonzero(np.any(np.diff(levels, axis=0) != 0, axis=1))
+    assert np.mean(np.diff(changes)) == pytest.approx(19.0, rel=0.05)
+    assert np.all(levels >= signals.ACTUATOR_LOWER) and np.all(levels <= signals.ACTUATOR_UPPER)
+    assert np.all(np.ptp(levels, axis=0) > 0.9 * (signals.ACTUATOR_UPPER - signals.ACTUATOR_LOWER))
+
+
+def test_range_stop_backs_off_to_the_base_calibration_then_resumes():
+    config = ExcitationConfig(backoff_cycles=10)
+    excitation = Excitation(config, seed=1)
+    for _ in range(30):
+        excitation.next_actuation(QUIET)
+    too_much_nox = QUIET.copy()
+    too_much_nox[1] = signals.output("nox").soft_limit + 1.0
+    u, stopped = excitation.next_actuation(too_much_nox)
+    assert stopped and excitation.range_stops == 1
+    backoff = [excitation.next_actuation(QUIET)[0] for _ in range(config.backoff_cycles - 1)]
+    for level in [u, *backoff]:
+        np.testing.assert_array_equal(level, signals.BASE_CALIBRATION)
+    assert not np.array_equal(excitation.next_actuation(QUIET)[0], signals.BASE_CALIBRATION)
+
+
+@pytest.mark.parametrize("lower, message", [((0.1, 430.0, -10.0, 1.5), "leaves the actuator bounds"),
+                                            ((0.3, 1500.0, 0.0, 2.0), "lower <= upper")])
+def test_a_bad_excitation_range_is_refused(lower, message):
+    with pytest.raises(ValueError, match=message):
+        Excitation(ExcitationConfig(lower=lower))
+
+
+@pytest.fixture(scope="module")
+def sysid_bag(tmp_path_factory):
+    out = tmp_path_factory.mktemp("sysid") / "bag"
+    summary = run_sysid(SysidConfig(cycles=300, seed=5), out)
+    return out, summary
+
+
+def test_every_cycle_is_recorded_and_answered(sysid_bag):
+    bag, summary = sysid_bag
+    assert summary["cycles"] == 300 and summary["gaps"] == 0
+    cycles = [m for _, _, m in read_messages(bag, [ENGINE_CYCLE_TOPIC])]
+    commands = {m.cycle: m for _, _, m in read_messages(bag, [ACTUATION_TOPIC])}
+    assert [c.cycle for c in cycles] == list(range(cycles[0].cycle, cycles[0].cycle + 300))
+    assert all(commands[c.cycle + 1].answers_cycle == c.cycle for c in cycles)
+    # After the first command the virtual MABX applies exactly what was sent, cycle by cycle.
+    for c in cycles[1:]:
+        np.testing.assert_allclose([getattr(c, f) for f in signals.ACTUATOR_FIELDS],
+                                   [getattr(commands[c.cycle], f) for f in signals.ACTUATOR_FIELDS])
+    assert json.loads(bag_custom_data(bag)["summary"])["cycles"] == 300
+
+
+def test_the_dataset_reader_takes_the_sysid_bag(sysid_bag):
+    dataset = load_dataset(sysid_bag[0])
+    assert len(dataset.train) + len(dataset.val) + len(dataset.test) == 299   # the first cycle has no previous IMEP
+    assert np.all(np.isfinite(dataset.train.outputs))
+
+
+def test_an_existing_bag_is_never_overwritten(sysid_bag):
+    with pytest.raises(FileExistsError, match="never overwritten"):
+        run_sysid(SysidConfig(cycles=10), sysid_bag[0])
