@@ -1,4 +1,4 @@
-"""`h2df data import`: a logged test-bench file becomes a bag of EngineCycle messages, aligned as the data README says."""
+"""`h2df data import`: a logged test-bench file becomes a bag of EngineCycle messages, aligned as the README says."""
 
 from __future__ import annotations
 

@@ -50,6 +50,8 @@ def test_test_502_split_is_chronological_80_15_5(test_502_dataset, test_502):
     assert (len(data.train), len(data.val), len(data.test)) == (19912, 3734, 1245)
     assert data.train.cycle[-1] < data.val.cycle[0] and data.val.cycle[-1] < data.test.cycle[0]
     np.testing.assert_array_equal(data.test.cycle, test_502.row[-1245:])   # the last 1,245 samples of the file
+    for name in ("train", "val", "test"):
+        np.testing.assert_array_equal(data.split("all").cycle[data.rows(name)], data.split(name).cycle)
 
 
 def test_imep_prev_is_the_previous_messages_imep(test_502_dataset, test_502):

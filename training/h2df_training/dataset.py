@@ -123,13 +123,21 @@ class Dataset:
 
     def split(self, name: str) -> Cycles:
         """The part called ``name``: ``train``, ``val``, ``test`` or ``all`` (the three in time order)."""
-        if name == "all":
-            parts = (self.train, self.val, self.test)
-            return Cycles(*(np.concatenate([getattr(p, f) for p in parts])
-                            for f in ("actuation", "imep_prev", "outputs", "cycle")))
-        if name not in SPLITS:
+        self.rows(name)   # checks the name
+        if name != "all":
+            return getattr(self, name)
+        parts = (self.train, self.val, self.test)
+        return Cycles(*(np.concatenate([getattr(p, f) for p in parts])
+                        for f in ("actuation", "imep_prev", "outputs", "cycle")))
+
+    def rows(self, name: str) -> slice:
+        """Where the part called ``name`` lies in ``split("all")``."""
+        val_start, test_start = len(self.train), len(self.train) + len(self.val)
+        bounds = {"train": (0, val_start), "val": (val_start, test_start),
+                  "test": (test_start, test_start + len(self.test)), "all": (0, test_start + len(self.test))}
+        if name not in bounds:
             raise ValueError(f"unknown split {name!r}; choose one of {', '.join(SPLITS)}")
-        return getattr(self, name)
+        return slice(*bounds[name])
 
     @property
     def train_range(self) -> np.ndarray:

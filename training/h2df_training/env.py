@@ -48,13 +48,13 @@ from h2df_agent.observation import GruObserver, ObservationBuilder
 from h2df_agent.reference import ReferenceConfig, generate_load_reference
 from h2df_agent.shield import action_to_actuation, bound_and_rate_limit
 from h2df_plant import signals
-from h2df_plant.gru import GruPlant, load_plant
+from h2df_plant.gru import DEFAULT_PLANT_DIR, GruPlant, load_plant
 from h2df_plant.virtual_engine import VirtualEngine, VirtualEngineParams
 from stable_baselines3.common.vec_env import VecEnv
 
 ENV_ID = "H2DF-v0"
 
-DEFAULT_PLANT = pathlib.Path(signals.__file__).resolve().parent / "data" / "plant_test502"
+DEFAULT_PLANT = DEFAULT_PLANT_DIR
 """The plant artifact the env runs when none is given: the default shipped with ``h2df_plant``."""
 
 WARMUP_START_IMEP_BAR = signals.output("imep").scale_mean + signals.output("imep").scale_std / 2

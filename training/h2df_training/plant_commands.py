@@ -84,7 +84,7 @@ def fit_command(args: argparse.Namespace) -> int:
     print(f"wrote {args.out}: kept epoch {training['best_epoch']} of {training['epochs']} "
           f"(stopped: {training['stopped_because']}), {training['seconds']:.0f} s")
     for split in ("train", "val", "test"):
-        print(f"\n{split}: {metrics['samples'][split]} samples, open loop from a zero state")
+        print(f"\n{split}: {metrics['samples'][split]} samples of one open-loop run over the bag")
         print(format_metrics(metrics[split]))
     return 0
 
@@ -93,13 +93,15 @@ def add_eval(commands: argparse._SubParsersAction) -> None:
     """``h2df plant eval --model PLANT --data BAG_DIR [--split ...] [--json OUT.json]``."""
     parser = commands.add_parser(
         "eval", help="score a plant artifact on a bag of engine cycles",
-        description="Run the plant open loop over a split of a bag from a zero state, fed the measured previous "
-                    "IMEP, and print RMSE, RMSPE (relative to the range of the bag's training part) and R^2.")
+        description="Run the plant open loop over the whole bag from a zero state, fed the measured previous "
+                    "IMEP, and print RMSE, RMSPE (relative to the range of the bag's training part) and R^2 "
+                    "over one chronological part of it.")
     parser.add_argument("--model", type=pathlib.Path, required=True, metavar="PLANT", help="plant artifact directory")
     parser.add_argument("--data", type=pathlib.Path, required=True, metavar="BAG_DIR", help="bag of EngineCycle")
     parser.add_argument("--split", choices=SPLITS, default="test",
                         help="chronological part of the bag (80/15/5 %%) to score on (default: test)")
-    parser.add_argument("--json", type=pathlib.Path, default=None, metavar="OUT.json", help="also write the metrics here")
+    parser.add_argument("--json", type=pathlib.Path, default=None, metavar="OUT.json",
+                        help="also write the metrics here")
     parser.set_defaults(func=eval_command)
 
 
@@ -112,11 +114,11 @@ def eval_command(args: argparse.Namespace) -> int:
         data = load_dataset(args.data)
     except ValueError as error:
         raise UserError(str(error)) from None
-    cycles = data.split(args.split)
-    _, metrics = evaluate(plant, cycles, data.train_range)
-    result = {"model": str(args.model), "data": str(args.data), "split": args.split, "samples": len(cycles),
+    _, metrics = evaluate(plant, data, [args.split])[args.split]
+    samples = len(data.split(args.split))
+    result = {"model": str(args.model), "data": str(args.data), "split": args.split, "samples": samples,
               "method": EVALUATION_METHOD, "metrics": metrics}
-    print(f"{args.model} on {args.data}, {args.split}: {len(cycles)} samples, open loop from a zero state")
+    print(f"{args.model} on {args.data}, {args.split}: {samples} samples of one open-loop run over the bag")
     print(format_metrics(metrics))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)

@@ -70,6 +70,9 @@ DEFAULT_ARCHITECTURE = {
 _ZERO = np.zeros(())
 """0 as a 0-d array: ``np.maximum`` takes it faster than the float ``0.0``."""
 
+DEFAULT_PLANT_DIR = pathlib.Path(__file__).resolve().parent / "data" / "plant_test502"
+"""The plant artifact shipped with h2df_plant: the GRU fitted to Test_502 by ``make plant-model``."""
+
 REMEDY = "re-create the artifact with `h2df plant fit` or `h2df plant import-matlab`"
 
 

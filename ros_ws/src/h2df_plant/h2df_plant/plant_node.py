@@ -33,7 +33,7 @@ from rclpy.node import Node
 
 from h2df_plant import signals
 from h2df_plant.graph import ACTUATION_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, run_node
-from h2df_plant.gru import load_plant
+from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 from h2df_plant.plant_core import BagReplay, CycleRecord, GruPlantSimulation
 
 MODES = {"gru": EngineCycle.SOURCE_GRU_PLANT, "replay": EngineCycle.SOURCE_REPLAY}
@@ -64,7 +64,8 @@ class PlantNode(Node):
         super().__init__("plant")
         describe = lambda text: ParameterDescriptor(description=text)  # noqa: E731
         mode = self.declare_parameter("mode", "gru", describe("gru | replay")).value
-        plant_path = self.declare_parameter("plant", "", describe("plant artifact directory (mode gru)")).value
+        plant_path = self.declare_parameter(
+            "plant", str(DEFAULT_PLANT_DIR), describe("plant artifact directory (mode gru); default: the shipped GRU")).value
         bag_path = self.declare_parameter("bag", "", describe("bag with EngineCycle messages (mode replay)")).value
         self._clock_mode = self.declare_parameter("clock", "lockstep", describe("realtime | lockstep")).value
         self._deadline_s = self.declare_parameter(
@@ -84,8 +85,6 @@ class PlantNode(Node):
         if self._deadline_s <= 0.0:
             raise ValueError(f"parameter deadline_s={self._deadline_s} must be positive")
         if mode == "gru":
-            if not plant_path:
-                raise ValueError("mode:=gru needs plant:=<plant artifact directory>")
             self._source = GruPlantSimulation(load_plant(plant_path), noise_std=np.array(noise_std), seed=seed)
         else:
             if not bag_path:
