@@ -15,12 +15,13 @@ BUILD_STAMP := ros_ws/install/.h2df-built
 # (the symlink install links them), so editing a module costs no rebuild.
 WORKSPACE_SOURCES := $(shell find ros_ws/src -type f -not -path 'ros_ws/src/*/h2df_*/*' -not -name '*.pyc' 2>/dev/null)
 
-.PHONY: setup demo test clean help
+.PHONY: setup demo test plant-model clean help
 
 help:
 	@echo "make setup  - create .venv, install pinned dependencies, build ros_ws (idempotent)"
 	@echo "make demo   - set up if needed, then run the main end-to-end job"
 	@echo "make test   - set up if needed, then run the whole test suite"
+	@echo "make plant-model - re-fit the shipped GRU plant on Test_502 (about 10 minutes) and ship it"
 	@echo "make clean  - remove .venv and the workspace build"
 
 setup: $(BUILD_STAMP)
@@ -54,6 +55,15 @@ demo: setup
 
 test: setup
 	source env.sh && scripts/run_tests.sh $(PYTEST_ARGS)
+
+SHIPPED_PLANT := ros_ws/src/h2df_plant/h2df_plant/data/plant_test502
+plant-model: setup
+	source env.sh && run=runs/plant-model-$$(date +%Y%m%d-%H%M%S) && \
+	h2df data import "$$H2DF_DATA_DIR/Test_502_NoPress.mat" --out $$run/test502_bag && \
+	h2df plant fit --data $$run/test502_bag --out $$run/fit && \
+	rm -rf $(SHIPPED_PLANT) && cp -r $$run/fit/plant $(SHIPPED_PLANT) && \
+	cp $$run/fit/metrics.json $$run/fit/*.png docs/plant_test502/ && \
+	echo "shipped $$run/fit/plant as $(SHIPPED_PLANT)"
 
 clean:
 	rm -rf $(VENV) ros_ws/build ros_ws/install ros_ws/log
