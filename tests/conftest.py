@@ -30,3 +30,11 @@ def test_502(engine_data_dir):
     from h2df_training.engine_data import read_test_file
 
     return read_test_file(engine_data_dir / TEST_502)
+
+
+@pytest.fixture(scope="session")
+def plant_dir():
+    """The GRU plant artifact shipped with h2df_plant (fitted to Test_502), as the nodes and the env load it."""
+    from h2df_plant.gru import DEFAULT_PLANT_DIR
+
+    return DEFAULT_PLANT_DIR

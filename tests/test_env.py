@@ -12,7 +12,7 @@ from h2df_agent.observation import observation_names
 from h2df_agent.reference import ReferenceConfig
 from h2df_agent.shield import NON_FINITE
 from h2df_plant import signals
-from h2df_plant.gru import GruPlant, load_plant, save_plant
+from h2df_plant.gru import GruPlant, load_plant
 from h2df_plant.plant_core import GruPlantSimulation
 from h2df_plant.virtual_engine import VirtualEngineParams
 
@@ -20,17 +20,6 @@ from h2df_training.env import ENV_ID, GruPlantCore, H2dfEnv, H2dfVecEnv
 
 SHORT = 30
 """Cycles per episode where a test needs several episodes."""
-
-
-@pytest.fixture(scope="module")
-def plant_dir(tmp_path_factory, engine_data_dir):
-    """The published MATLAB model imported as a plant artifact."""
-    from h2df_training.matlab_model import import_matlab_model
-
-    models = engine_data_dir / "matlab_reference_model"
-    weights, spec = import_matlab_model(models / "Par_2024_0008_0008_0271.mat",
-                                        models / "2024_480_to_507_GRU_normalized_post.mat")
-    return save_plant(tmp_path_factory.mktemp("plant") / "published_0271", weights, spec)
 
 
 @pytest.fixture(scope="module")

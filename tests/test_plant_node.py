@@ -16,18 +16,6 @@ from h2df_plant.graph import ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC
 from ros_processes import ros_run, wait_until
 
 
-@pytest.fixture(scope="module")
-def plant_artifact(tmp_path_factory, engine_data_dir):
-    """The published MATLAB model imported as a plant artifact."""
-    from h2df_plant.gru import save_plant
-    from h2df_training.matlab_model import import_matlab_model
-
-    models = engine_data_dir / "matlab_reference_model"
-    weights, spec = import_matlab_model(models / "Par_2024_0008_0008_0271.mat",
-                                        models / "2024_480_to_507_GRU_normalized_post.mat")
-    return save_plant(tmp_path_factory.mktemp("plant") / "published_0271", weights, spec)
-
-
 class LoopPartner:
     """The other end of the loop: records every EngineCycle and answers cycle k with an Actuation for k+1."""
 
@@ -76,9 +64,9 @@ def sweep(cycle: int) -> np.ndarray:
     return u
 
 
-def test_gru_lockstep_applies_each_actuation_in_its_cycle(plant_artifact, tmp_path):
+def test_gru_lockstep_applies_each_actuation_in_its_cycle(plant_dir, tmp_path):
     partner = LoopPartner(sweep)
-    parameters = {"plant": str(plant_artifact), "clock": "lockstep", "deadline_s": 2.0, "n_cycles": 300}
+    parameters = {"plant": str(plant_dir), "clock": "lockstep", "deadline_s": 2.0, "n_cycles": 300}
     assert run_plant_to_exit(parameters, partner, tmp_path) == 0
     cycles = partner.cycles
     assert [c.cycle for c in cycles] == list(range(300))
@@ -93,10 +81,10 @@ def test_gru_lockstep_applies_each_actuation_in_its_cycle(plant_artifact, tmp_pa
     assert all(c.source == EngineCycle.SOURCE_GRU_PLANT for c in cycles)
 
 
-def test_gru_lockstep_holds_the_last_actuation_after_a_missed_deadline(plant_artifact, tmp_path):
+def test_gru_lockstep_holds_the_last_actuation_after_a_missed_deadline(plant_dir, tmp_path):
     silent_after = 20
     partner = LoopPartner(lambda k: sweep(k) if k <= silent_after else None)
-    parameters = {"plant": str(plant_artifact), "deadline_s": 0.1, "n_cycles": 30}
+    parameters = {"plant": str(plant_dir), "deadline_s": 0.1, "n_cycles": 30}
     assert run_plant_to_exit(parameters, partner, tmp_path) == 0
     late = [c for c in partner.cycles if c.cycle > silent_after]
     assert [c.cycle for c in partner.cycles] == list(range(30))
