@@ -20,7 +20,8 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, load_plant, plant_spec, provenance, weight_shapes
+from h2df_plant.artifact import provenance
+from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, load_plant, plant_spec, weight_shapes
 from h2df_plant.signals import ACTUATOR_LOWER, ACTUATOR_UPPER
 
 from h2df_training.engine_data import default_data_dir

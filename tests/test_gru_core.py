@@ -6,8 +6,9 @@ import json
 
 import numpy as np
 import pytest
-from h2df_plant.gru import (DEFAULT_ARCHITECTURE, SPEC_FILE, WEIGHTS_FILE, GruPlant, PlantArtifactError, load_plant,
-                            plant_spec, provenance, save_plant, weight_shapes)
+from h2df_plant.artifact import SPEC_FILE, WEIGHTS_FILE, provenance
+from h2df_plant.gru import (DEFAULT_ARCHITECTURE, GruPlant, PlantArtifactError, load_plant, plant_spec, save_plant,
+                            weight_shapes)
 
 HIDDEN = DEFAULT_ARCHITECTURE["hidden_size"]
 

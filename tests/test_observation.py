@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 from h2df_agent.observation import (DIFFERENCE_GAIN, GruObserver, ObservationBuilder, observation_names,
                                     observation_scaling)
-from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, plant_spec, provenance, weight_shapes
+from h2df_plant.artifact import provenance
+from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, plant_spec, weight_shapes
 from h2df_plant.signals import BASE_CALIBRATION, output
 
 PAPER_LAYOUT = ("imep", "nox", "mprr", "imep_change", "nox_change", "imep_ref", "imep_ref_prev", "imep_error_prev")

@@ -15,7 +15,7 @@ import pathlib
 
 from h2df_plant.bag import BagWriter, message_class
 from h2df_plant.graph import ENGINE_CYCLE_TOPIC
-from h2df_plant.gru import file_sha256
+from h2df_plant.artifact import file_sha256
 from h2df_plant.signals import ACTUATOR_FIELDS, CYCLE_TIME_S, OUTPUT_FIELDS
 
 from h2df_training.engine_data import ALIGNMENT, ROW_FILTER, read_test_file

@@ -51,7 +51,8 @@ import numpy as np
 import torch
 import yaml
 from h2df_plant.bag import bag_custom_data
-from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, plant_spec, provenance, save_plant
+from h2df_plant.artifact import provenance
+from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, plant_spec, save_plant
 from h2df_plant.signals import OUTPUTS
 from torch import nn
 from tqdm import tqdm

@@ -30,27 +30,19 @@ reuses preallocated work buffers, so a step is a few dozen small NumPy calls.
 
 from __future__ import annotations
 
-import datetime
-import hashlib
-import json
 import math
 import pathlib
-import shutil
-import subprocess
-import tempfile
-import zipfile
 from collections.abc import Mapping
 
 import numpy as np
 
+from h2df_plant.artifact import SPEC_FILE, WEIGHTS_FILE, read_artifact, write_artifact
 from h2df_plant.signals import ACTUATORS, OUTPUTS, output
 
 FORMAT = "h2df-gru-plant"
 """The ``format`` field of every plant spec."""
 FORMAT_VERSION = 1
 """The spec version this module writes and reads."""
-WEIGHTS_FILE = "weights.npz"
-SPEC_FILE = "spec.json"
 
 INPUT_SIGNALS: tuple[tuple[str, str], ...] = (*((a.name, a.unit) for a in ACTUATORS),
                                               ("imep_prev", output("imep").unit))
@@ -117,40 +109,6 @@ def plant_spec(input_offset, input_scale, output_offset, output_scale, provenanc
         "outputs": signals(OUTPUT_SIGNALS, output_offset, output_scale),
         "provenance": provenance,
         "metrics": metrics if metrics is not None else {},
-    }
-
-
-def file_sha256(path: str | pathlib.Path) -> str:
-    """SHA-256 of a file's bytes, as hex."""
-    digest = hashlib.sha256()
-    with open(path, "rb") as file:
-        for block in iter(lambda: file.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
-def git_revision() -> str:
-    """The commit of the h2df checkout this module lies in (``-dirty`` if it has changes), else ``"unknown"``."""
-    here = pathlib.Path(__file__).resolve().parent
-    try:
-        revision = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
-                                  check=True, timeout=10).stdout.strip()
-        changes = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
-                                 capture_output=True, text=True, check=True, timeout=10).stdout.strip()
-    except (OSError, subprocess.SubprocessError):
-        return "unknown"
-    return f"{revision}-dirty" if changes else revision
-
-
-def provenance(data_sha256: Mapping[str, str], config: Mapping, seed: int | None, **details) -> dict:
-    """The provenance block of a spec: data hashes, config, seed, git revision, creation time (UTC), ``details``."""
-    return {
-        "data_sha256": dict(data_sha256),
-        "config": dict(config),
-        "seed": seed,
-        "git_revision": git_revision(),
-        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
-        **details,
     }
 
 
@@ -404,43 +362,11 @@ def save_plant(path: str | pathlib.Path, weights: Mapping[str, np.ndarray], spec
     (:class:`PlantArtifactError`), never overwrites (``FileExistsError`` if
     ``path`` exists), and appears complete or not at all.
     """
-    path = pathlib.Path(path)
-    if path.exists():
-        raise FileExistsError(f"{path} exists; a plant artifact is never overwritten: choose another path "
-                              "or remove the old one")
     GruPlant(weights, spec)
-    text = json.dumps(spec, indent=2, allow_nan=False) + "\n"
-    path.parent.mkdir(parents=True, exist_ok=True)
-    staging = pathlib.Path(tempfile.mkdtemp(prefix=f".{path.name}.", dir=path.parent))
-    try:
-        np.savez(staging / WEIGHTS_FILE, **{key: np.asarray(value, dtype=np.float64) for key, value in weights.items()})
-        (staging / SPEC_FILE).write_text(text)
-        staging.chmod(0o755)
-        staging.rename(path)
-    except BaseException:
-        shutil.rmtree(staging, ignore_errors=True)
-        raise
-    return path
+    return write_artifact(path, weights, spec, "plant")
 
 
 def load_plant(path: str | pathlib.Path) -> GruPlant:
     """The plant of the artifact directory ``path``, checked; :class:`PlantArtifactError` says what is wrong."""
-    path = pathlib.Path(path)
-    if not path.is_dir():
-        raise PlantArtifactError(f"{path}: no plant artifact there (expected a directory with {WEIGHTS_FILE} "
-                                 f"and {SPEC_FILE}); check the path or {REMEDY}")
-    spec_file, weights_file = path / SPEC_FILE, path / WEIGHTS_FILE
-    for file in (spec_file, weights_file):
-        if not file.is_file():
-            raise PlantArtifactError(f"{file}: missing; {REMEDY}")
-    try:
-        spec = json.loads(spec_file.read_text())
-    except (ValueError, UnicodeDecodeError) as error:
-        raise PlantArtifactError(f"{spec_file}: not valid JSON ({error}); the file is damaged: {REMEDY}") from None
-    try:
-        with np.load(weights_file, allow_pickle=False) as npz:
-            weights = {key: npz[key] for key in npz.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as error:
-        raise PlantArtifactError(f"{weights_file}: not a readable .npz file ({error}); the file is damaged: "
-                                 f"{REMEDY}") from None
-    return GruPlant(weights, spec, source=path)
+    weights, spec = read_artifact(path, "plant", REMEDY, PlantArtifactError)
+    return GruPlant(weights, spec, source=pathlib.Path(path))
