@@ -75,6 +75,16 @@ def test_the_dataset_reader_takes_the_sysid_bag(sysid_bag):
     assert np.all(np.isfinite(dataset.train.outputs))
 
 
+def test_plant_fit_takes_the_sysid_bag(sysid_bag, tmp_path):
+    from h2df_plant.gru import load_plant
+    from h2df_training.plant_fit import FitConfig, fit_plant
+
+    config = FitConfig(max_epochs=2, validate_every=1, batch_windows=32, window=16, warmup=2, stride=8, seed=1)
+    metrics = fit_plant(sysid_bag[0], config, tmp_path / "fit", progress=False)
+    assert set(metrics["test"]) == set(signals.OUTPUT_NAMES)
+    assert load_plant(tmp_path / "fit" / "plant").spec["provenance"]["seed"] == 1
+
+
 def test_an_existing_bag_is_never_overwritten(sysid_bag):
     with pytest.raises(FileExistsError, match="never overwritten"):
         run_sysid(SysidConfig(cycles=10), sysid_bag[0])
