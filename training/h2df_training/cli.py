@@ -15,6 +15,7 @@ import sys
 GROUPS = {
     "data": ("h2df_training.data_commands", "import and inspect engine data"),
     "plant": ("h2df_training.plant_commands", "fit, evaluate and import plant models"),
+    "agent": ("h2df_training.agent_commands", "train, validate and export RL agents"),
     "engine": ("h2df_training.engine_commands", "fit and evaluate the virtual engine"),
     "rig": ("h2df_training.rig_commands", "drive the test bench or the virtual one through the MABX bridge"),
 }

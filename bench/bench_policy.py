@@ -1,0 +1,110 @@
+"""Time per action of the NumPy policy runtime (``h2df_agent.policy.Policy.act``), one observation and batched.
+
+Goal (issue 5): at most 20 microseconds per action for one observation.
+Prints the figures and, with ``--json OUT``, writes them.
+
+    python bench/bench_policy.py [--policy POLICY_DIR] [--json OUT.json]
+
+Without ``--policy`` it times random weights of the default network of
+``h2df agent train`` (PPO's, tanh; the ReLU network of TD3 costs the same).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pathlib
+import platform
+import time
+from dataclasses import asdict, dataclass
+
+import numpy as np
+from h2df_agent.policy import Policy, layer_keys, load_policy, policy_spec
+
+GOAL_US = 20.0
+"""Goal: microseconds per action for one observation."""
+
+
+@dataclass
+class BenchConfig:
+    """What to measure."""
+
+    single_actions: int = 20_000
+    """Single-observation actions per timed repeat."""
+    batch_size: int = 16
+    """Observations per call in the batched measurement."""
+    batch_calls: int = 5_000
+    """Batched calls per timed repeat."""
+    repeats: int = 5
+    """Timed repeats; the best counts (the least disturbed by other load on the machine)."""
+    hidden_sizes: tuple[int, ...] = (64, 64)
+    """Hidden layers of the random policy timed without ``--policy`` (the training default)."""
+
+
+def random_policy(hidden_sizes: tuple[int, ...]) -> Policy:
+    """A PPO-shaped policy with random weights: 16 observations, tanh hidden layers, 4 actions."""
+    rng = np.random.default_rng(0)
+    sizes = [16, *hidden_sizes, 4]
+    weights = {}
+    for i, (inputs, outputs) in enumerate(zip(sizes[:-1], sizes[1:])):
+        weight_key, bias_key = layer_keys(i)
+        weights[weight_key] = rng.normal(scale=1 / np.sqrt(inputs), size=(outputs, inputs))
+        weights[bias_key] = rng.normal(scale=0.1, size=outputs)
+    spec = policy_spec("ppo", sizes, ["tanh"] * len(hidden_sizes) + ["identity"],
+                       [f"observation_{i}" for i in range(16)], np.zeros(16), np.ones(16),
+                       {"path": "", "sha256": ""}, {})
+    return Policy(weights, spec)
+
+
+def best_seconds(run, repeats: int) -> float:
+    """The shortest wall time of ``repeats`` calls of ``run``."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        run()
+        times.append(time.perf_counter() - start)
+    return min(times)
+
+
+def measure(policy: Policy, config: BenchConfig) -> dict:
+    """Microseconds per action for one observation per call and for ``batch_size`` per call."""
+    rng = np.random.default_rng(0)
+    observations = rng.normal(size=(config.batch_size, policy.observation_size))
+    one = observations[0]
+
+    def single():
+        for _ in range(config.single_actions):
+            policy.act(one)
+
+    def batched():
+        for _ in range(config.batch_calls):
+            policy.act(observations)
+
+    single_us = 1e6 * best_seconds(single, config.repeats) / config.single_actions
+    batched_us = 1e6 * best_seconds(batched, config.repeats) / (config.batch_calls * config.batch_size)
+    return {"single_us_per_action": single_us, "batched_us_per_action": batched_us,
+            "goal_us_per_action": GOAL_US, "goal_met": bool(single_us <= GOAL_US)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", type=pathlib.Path, help="policy artifact directory (default: random weights)")
+    parser.add_argument("--json", type=pathlib.Path, help="write the figures here")
+    args = parser.parse_args()
+    config = BenchConfig()
+    policy = load_policy(args.policy) if args.policy else random_policy(config.hidden_sizes)
+    what = str(args.policy) if args.policy else f"random weights, hidden layers {list(config.hidden_sizes)}"
+    result = {"policy": what, "network": policy.spec["network"], "config": asdict(config),
+              **measure(policy, config),
+              "machine": {"python": platform.python_version(), "numpy": np.__version__,
+                          "processor": platform.processor() or platform.machine()}}
+    print(f"{what}: {result['single_us_per_action']:.1f} us per action (one observation), "
+          f"{result['batched_us_per_action']:.2f} us per action in batches of {config.batch_size}; "
+          f"goal {GOAL_US:.0f} us met: {result['goal_met']}")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=2) + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,107 @@
+"""``h2df agent train`` and ``h2df agent curves``: a short real PPO run learns (beats random actions and its own
+untrained start on fixed episodes), every run directory is complete, the stops work, and curves group runs."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+
+import numpy as np
+import pytest
+from h2df_agent.policy import load_policy
+from h2df_plant.bag import read_messages
+
+from h2df_training import cli
+from h2df_training.agent_train import LEARNING_CURVE_TOPIC, PpoConfig, TrainConfig, Td3Config, train_agent
+
+SMALL = {"n_envs": 16, "eval_episodes": 2}
+"""The smallest setting that learns reliably: 16 engines, 2 evaluation episodes."""
+
+
+@pytest.fixture(scope="module")
+def ppo_run(plant_dir, tmp_path_factory):
+    """8,192 steps of PPO (8 updates of 1,024 transitions), evaluated at 0, 4,096 and 8,192 steps."""
+    run_dir = tmp_path_factory.mktemp("runs") / "ppo"
+    config = TrainConfig(algo="ppo", seed=0, timesteps=8192, eval_every=4096, ppo=PpoConfig(n_steps=64), **SMALL)
+    return run_dir, train_agent(plant_dir, config, run_dir)
+
+
+def test_short_ppo_run_beats_random_actions_and_its_untrained_start(ppo_run):
+    run_dir, metrics = ppo_run
+    curve = json.loads((run_dir / "learning_curve.json").read_text())
+    returns = [p["mean_return"] for p in curve["points"]]
+    assert [p["env_steps"] for p in curve["points"]] == [0, 4096, 8192]
+    assert returns[-1] > curve["random_policy"]["mean_return"]
+    assert returns[-1] > returns[0]
+    assert metrics["final_evaluation"]["mean_return"] == returns[-1]
+    assert metrics["selected_evaluation"]["mean_return"] == max(returns)
+
+
+def test_run_directory_has_policy_curve_bag_and_config(ppo_run, plant_dir):
+    run_dir, metrics = ppo_run
+    for name in ("learning_curve.png", "sb3_model.zip", "best_model.zip", "metrics.json"):
+        assert (run_dir / name).is_file()
+    config = json.loads((run_dir / "config.json").read_text())
+    assert config["algo"] == "ppo" and config["learning_rate"] == 1e-4 and config["plant"] == str(plant_dir)
+
+    policy = load_policy(run_dir / "policy")
+    assert policy.algorithm == "ppo" and len(policy.observation_names) == 16
+    assert policy.spec["provenance"]["seed"] == 0 and policy.spec["provenance"]["config"]["timesteps"] == 8192
+    # The exported NumPy policy scores on the evaluation episodes what SB3's predict scored with that model.
+    assert metrics["numpy_policy_evaluation"]["mean_return"] == pytest.approx(
+        metrics["selected_evaluation"]["mean_return"], abs=1e-3)
+
+    curve_messages = [m for _, _, m in read_messages(run_dir / "bag", [LEARNING_CURVE_TOPIC])]
+    assert len(curve_messages) == 3
+    values = {kv.key: kv.value for kv in curve_messages[-1].status[0].values}
+    assert int(values["env_steps"]) == 8192
+    assert float(values["mean_return"]) == pytest.approx(metrics["final_evaluation"]["mean_return"])
+    cycles = [m.cycle for _, _, m in read_messages(run_dir / "bag", ["/h2df/engine_cycle"])]
+    assert cycles == list(range(2 * 626))   # two evaluation episodes of 625 cycles after their settled start
+
+
+def test_td3_run_stops_at_the_mean_return_threshold(plant_dir, tmp_path):
+    config = TrainConfig(algo="td3", timesteps=100_000, eval_every=1024, stop_mean_return=-1e9,
+                         td3=Td3Config(learning_starts=512, gradient_steps=1), **SMALL)
+    metrics = train_agent(plant_dir, config, tmp_path / "td3")
+    assert metrics["env_steps"] < 2048 and metrics["stopped_because"].startswith("mean return")
+    assert load_policy(tmp_path / "td3" / "policy").spec["network"]["activations"] == ["relu", "relu", "tanh"]
+
+
+def test_curves_groups_runs_by_algorithm_and_augmentation(ppo_run, tmp_path):
+    run_dir, _ = ppo_run
+    figure = tmp_path / "curves.png"
+    assert cli.main(["agent", "curves", str(run_dir), str(run_dir), "--out", str(figure)]) == 0
+    summary = json.loads(figure.with_suffix(".json").read_text())
+    assert list(summary) == ["PPO with augmentation"]
+    group = summary["PPO with augmentation"]
+    assert group["seeds"] == [0, 0] and group["env_steps"] == [0, 4096, 8192]
+    np.testing.assert_allclose(group["mean_return"], group["min_return"])
+    assert figure.stat().st_size > 0
+
+
+@pytest.mark.parametrize(("arguments", "message"), [
+    (["--config", "nowhere.yaml"], "config file nowhere.yaml does not exist"),
+    (["--timesteps", "0"], "timesteps must be at least 1"),
+])
+def test_bad_settings_are_refused_before_training(plant_dir, tmp_path, capsys, arguments, message):
+    status = cli.main(["agent", "train", "--algo", "ppo", "--plant", str(plant_dir), "--out",
+                       str(tmp_path / "run"), *arguments])
+    assert status == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+def test_unknown_config_key_is_named(plant_dir, tmp_path, capsys):
+    config = tmp_path / "config.yaml"
+    config.write_text("ppo:\n  n_epoch: 3\n")
+    status = cli.main(["agent", "train", "--algo", "ppo", "--plant", str(plant_dir), "--config", str(config),
+                       "--out", str(tmp_path / "run")])
+    assert status == 2 and "unknown setting(s) n_epoch" in capsys.readouterr().err
+
+
+@pytest.mark.skipif(importlib.util.find_spec("tensorboard") is not None, reason="tensorboard is installed")
+def test_tensorboard_without_the_package_says_what_to_do(plant_dir, tmp_path, capsys):
+    status = cli.main(["agent", "train", "--algo", "ppo", "--plant", str(plant_dir), "--tensorboard",
+                       "--out", str(tmp_path / "run")])
+    assert status == 2 and "pip install tensorboard" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()

@@ -1,0 +1,125 @@
+"""``h2df agent validate``: a closed-loop run over a user's load cycle writes its bag, metrics, config and plot,
+the bag holds the run cycle by cycle as the node graph publishes it, and a wrong observer is refused."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from h2df_agent.observation import observation_scaling
+from h2df_agent.policy import PolicyArtifactError, plant_sha256
+from h2df_plant import signals
+from h2df_plant.bag import read_messages
+from h2df_plant.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
+
+from h2df_training import cli
+from h2df_training.agent_train import TrainConfig, make_model
+from h2df_training.env import H2dfVecEnv
+from h2df_training.policy_export import export_policy
+from h2df_training.validation import ValidationConfig, validate
+
+CYCLES = 150
+
+
+@pytest.fixture(scope="module")
+def policy_dir(plant_dir, tmp_path_factory):
+    """An (untrained) PPO policy with state augmentation, exported for the published plant."""
+    env = H2dfVecEnv(2, plant_dir)
+    model = make_model(TrainConfig(algo="ppo", n_envs=2), env, None)
+    trained_on = {"path": str(plant_dir), "sha256": plant_sha256(plant_dir)}
+    return export_policy(model, tmp_path_factory.mktemp("policy") / "policy", env.observation_names,
+                         *observation_scaling(True), trained_on, {})
+
+
+@pytest.fixture
+def load_cycle(tmp_path):
+    """A CSV load cycle: a step up and a ramp down."""
+    reference = np.concatenate([np.full(50, 6.0), np.full(50, 7.5), np.linspace(7.5, 5.0, CYCLES - 100)])
+    path = tmp_path / "load_cycle.csv"
+    path.write_text("imep_ref_bar\n" + "\n".join(f"{v:.4f}" for v in reference) + "\n")
+    return path, np.round(reference, 4)
+
+
+def test_validation_run_writes_bag_metrics_config_and_plot(plant_dir, policy_dir, load_cycle, tmp_path):
+    csv, reference = load_cycle
+    run_dir = tmp_path / "run"
+    status = cli.main(["agent", "validate", "--policy", str(policy_dir), "--plant", str(plant_dir),
+                       "--reference", str(csv), "--json", str(tmp_path / "out.json"), "--out", str(run_dir)])
+    assert status == 0
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert json.loads((tmp_path / "out.json").read_text()) == metrics
+    assert (run_dir / "validation.png").stat().st_size > 0
+    assert json.loads((run_dir / "config.json").read_text())["reference"] == str(csv)
+    assert metrics["cycles"] == CYCLES and metrics["algorithm"] == "ppo" and metrics["augment"] is True
+    assert set(metrics["limits"]) == set(signals.OUTPUT_NAMES)
+
+    by_topic = {}
+    for topic, _, message in read_messages(run_dir / "bag"):
+        by_topic.setdefault(topic, []).append(message)
+    cycles, actuations, references = by_topic[ENGINE_CYCLE_TOPIC], by_topic[ACTUATION_TOPIC], by_topic[REFERENCE_TOPIC]
+    assert [c.cycle for c in cycles] == list(range(CYCLES + 1))   # cycle 0 is the settled start
+    assert [a.cycle for a in actuations] == list(range(1, CYCLES + 1))
+    assert all(a.answers_cycle == a.cycle - 1 and a.agent == "ppo" for a in actuations)
+    np.testing.assert_allclose([r.imep_ref_bar for r in references[1:]], reference)
+    for a, c in zip(actuations, cycles[1:]):   # each actuation is applied in its cycle
+        assert [getattr(a, f) for f in signals.ACTUATOR_FIELDS] == [getattr(c, f) for f in signals.ACTUATOR_FIELDS]
+
+    # The metrics are those of the bag (no noise is added in validation by default).
+    imep = np.array([c.imep_bar for c in cycles[1:]])
+    assert metrics["imep_rmse_bar"] == pytest.approx(np.sqrt(np.mean((imep - reference) ** 2)))
+    assert metrics["imep_max_abs_error_bar"] == pytest.approx(np.max(np.abs(imep - reference)))
+    mprr = np.array([c.mprr_bar_per_deg for c in cycles[1:]])
+    assert metrics["limits"]["mprr"]["cycles_above_soft"] == np.count_nonzero(mprr > signals.output("mprr").soft_limit)
+
+
+def test_virtual_engine_run_reports_hydrogen_share_and_fuel_masses(policy_dir, load_cycle, tmp_path):
+    csv, _ = load_cycle
+    metrics = validate(policy_dir, "virtual", csv, ValidationConfig(), tmp_path / "run", progress=False)
+    assert 0.0 < metrics["h2_energy_share_pct_mean"] < 100.0
+    assert metrics["fuel"]["diesel_mg_per_cycle"] > 0.0 and metrics["fuel"]["h2_mg_per_cycle"] > 0.0
+    cycles = [m for _, _, m in read_messages(tmp_path / "run" / "bag", [ENGINE_CYCLE_TOPIC])]
+    assert {c.header.frame_id for c in cycles} == {"virtual_engine"}
+    assert np.isfinite([c.h2_energy_share_pct for c in cycles[1:]]).all()
+
+
+def test_generated_reference_is_the_same_for_every_run(plant_dir, policy_dir, tmp_path):
+    config = ValidationConfig(n_cycles=CYCLES)
+    first = validate(policy_dir, plant_dir, "generated", config, tmp_path / "a", progress=False)
+    second = validate(policy_dir, plant_dir, "generated", config, tmp_path / "b", progress=False)
+    assert first["imep_rmse_bar"] == second["imep_rmse_bar"] and first["cycles"] == CYCLES
+
+
+def test_observer_other_than_the_trained_on_plant_is_refused(plant_dir, policy_dir, tmp_path):
+    from h2df_plant.gru import load_plant, save_plant
+
+    other = load_plant(plant_dir)
+    weights = {key: value * 1.01 for key, value in other.weights.items()}
+    other_dir = save_plant(tmp_path / "other", weights, other.spec)
+    with pytest.raises(PolicyArtifactError, match="not the plant the policy was trained on"):
+        validate(policy_dir, plant_dir, "generated", ValidationConfig(n_cycles=CYCLES), tmp_path / "run",
+                 observer=other_dir)
+    assert not (tmp_path / "run").exists()
+
+
+def test_moved_policy_finds_its_observer_in_the_default_plant_by_hash(plant_dir, policy_dir, tmp_path):
+    moved = tmp_path / "moved"
+    shutil.copytree(policy_dir, moved)
+    spec = json.loads((moved / "spec.json").read_text())
+    spec["plant"]["path"] = "/elsewhere/plant_test502"
+    (moved / "spec.json").write_text(json.dumps(spec))
+    config = ValidationConfig(n_cycles=CYCLES)
+    assert validate(moved, plant_dir, "generated", config, tmp_path / "run", progress=False)["cycles"] == CYCLES
+
+    spec["plant"]["sha256"] = "f" * 64
+    (moved / "spec.json").write_text(json.dumps(spec))
+    with pytest.raises(PolicyArtifactError, match="neither there nor the default plant: pass .* --observer"):
+        validate(moved, plant_dir, "generated", config, tmp_path / "run2", progress=False)
+
+
+def test_existing_run_directory_is_not_overwritten(plant_dir, policy_dir, tmp_path):
+    (tmp_path / "run").mkdir()
+    status = cli.main(["agent", "validate", "--policy", str(policy_dir), "--plant", str(plant_dir),
+                       "--out", str(tmp_path / "run")])
+    assert status == 2

@@ -1,0 +1,173 @@
+"""``h2df agent ...``: train, validate and export RL agents, and plot their learning curves."""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import pathlib
+
+import yaml
+
+from h2df_training.cli import UserError
+
+
+def add_commands(commands: argparse._SubParsersAction) -> None:
+    """Add the ``agent`` subcommands."""
+    add_train(commands)
+    add_validate(commands)
+    add_curves(commands)
+
+
+def overridden(config, overrides: dict, where: str):
+    """``config`` (a dataclass) with the keys of ``overrides`` replaced; nested dataclasses take nested mappings.
+
+    Raises ``ValueError`` naming ``where`` and the key for an unknown key or a bad value.
+    """
+    if not isinstance(overrides, dict):
+        raise ValueError(f"{where}: expected a mapping of setting: value, found {type(overrides).__name__}")
+    known = {f.name for f in dataclasses.fields(config)}
+    unknown = sorted(set(overrides) - known)
+    if unknown:
+        raise ValueError(f"{where}: unknown setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
+    changes = {}
+    for key, value in overrides.items():
+        current = getattr(config, key)
+        changes[key] = (overridden(current, value, f"{where}: {key}") if dataclasses.is_dataclass(current)
+                        else value)
+    try:
+        return dataclasses.replace(config, **changes)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{where}: {error}") from None
+
+
+def load_config(default, path: pathlib.Path | None):
+    """``default`` overridden by the YAML or JSON file ``path`` (if given); ``UserError`` says what is wrong."""
+    if path is None:
+        return default
+    if not path.is_file():
+        raise UserError(f"config file {path} does not exist")
+    try:
+        return overridden(default, yaml.safe_load(path.read_text()) or {}, str(path))   # JSON is YAML too
+    except (ValueError, yaml.YAMLError) as error:
+        raise UserError(str(error)) from None
+
+
+def add_train(commands: argparse._SubParsersAction) -> None:
+    """``h2df agent train --algo ppo|td3 [--no-augment] --plant PLANT --seed S --out RUN_DIR ...``."""
+    parser = commands.add_parser(
+        "train", help="train a PPO or TD3 agent on the GRU plant (H2DF-v0) and export its policy",
+        description="Train a Stable-Baselines3 PPO or TD3 agent on H2DF-v0 over the GRU plant artifact, with the "
+                    "paper's Table 2 defaults, evaluating it on fixed episodes for the learning curve, and write "
+                    "the run directory: policy/ (the NumPy policy artifact), learning_curve.json/.png, "
+                    "metrics.json, config.json, bag/ (MCAP), checkpoints/, best_model.zip (the exported model: "
+                    "the best evaluation) and sb3_model.zip (the last).")
+    parser.add_argument("--algo", choices=("ppo", "td3"), required=True, help="the algorithm")
+    parser.add_argument("--no-augment", action="store_true",
+                        help="observe without the GRU's hidden states (8 values instead of 16)")
+    parser.add_argument("--plant", type=pathlib.Path, default=None, metavar="PLANT",
+                        help="GRU plant artifact directory (default: the one shipped with h2df_plant)")
+    parser.add_argument("--seed", type=int, default=None, help="seed (default 0, or the config file's)")
+    parser.add_argument("--out", type=pathlib.Path, required=True, metavar="RUN_DIR",
+                        help="run directory to create (must not exist)")
+    parser.add_argument("--config", type=pathlib.Path, default=None, metavar="FILE",
+                        help="YAML or JSON file overriding settings of TrainConfig (h2df_training.agent_train); "
+                             "nested as in config.json, e.g. {ppo: {n_epochs: 10}, env: {noise_std: [0, 0, 0, 0]}}")
+    parser.add_argument("--timesteps", type=int, default=None, metavar="N", help="environment steps to train for")
+    parser.add_argument("--time-limit", type=float, default=None, metavar="SECONDS",
+                        help="stop training after this much wall time")
+    parser.add_argument("--tensorboard", action="store_true",
+                        help="also log to RUN_DIR/tensorboard (needs the tensorboard package)")
+    parser.set_defaults(func=train_command)
+
+
+def train_command(args: argparse.Namespace) -> int:
+    """Train, export, print the outcome."""
+    from h2df_training.agent_train import TrainConfig, train_agent   # torch loads only here
+    from h2df_training.env import DEFAULT_PLANT
+
+    config = load_config(TrainConfig(algo=args.algo), args.config)
+    cli = {"algo": args.algo, "seed": args.seed, "timesteps": args.timesteps, "time_limit_s": args.time_limit}
+    try:
+        config = overridden(config, {k: v for k, v in cli.items() if v is not None}, "command line")
+        if args.no_augment:
+            config = dataclasses.replace(config, env=config.env.replace(augment=False))
+        metrics = train_agent(args.plant or DEFAULT_PLANT, config, args.out, tensorboard=args.tensorboard)
+    except (ValueError, FileExistsError, ModuleNotFoundError) as error:
+        raise UserError(str(error)) from None
+    selected, baseline = metrics["selected_evaluation"], metrics["random_policy"]
+    print(f"wrote {args.out}: {metrics['env_steps']:,} environment steps in {metrics['training_s']:.0f} s "
+          f"(stopped: {metrics['stopped_because']})")
+    print(f"exported the model of {selected['env_steps']:,} steps: on the evaluation episodes mean return "
+          f"{selected['mean_return']:.2f} (random actions {baseline['mean_return']:.2f}), IMEP RMSE "
+          f"{selected['imep_rmse_bar_mean']:.3f} bar, {selected['cycles_above_any_hard_limit']} cycles above a hard "
+          f"limit; policy in {args.out / 'policy'}")
+    return 0
+
+
+def add_validate(commands: argparse._SubParsersAction) -> None:
+    """``h2df agent validate --policy POLICY --plant PLANT|virtual --reference REF.csv|generated ...``."""
+    parser = commands.add_parser(
+        "validate", help="run a policy closed loop over a long load cycle on the GRU plant or the virtual engine",
+        description="Run the NumPy policy closed loop (observation builder, GRU observer, shield as in training) "
+                    "over a load cycle: the generated 5,000-cycle validation cycle or a CSV (one column "
+                    "imep_ref_bar, one row per cycle). Writes the run directory: bag/ (MCAP, cycle by cycle), "
+                    "metrics.json, config.json and validation.png.")
+    parser.add_argument("--policy", type=pathlib.Path, required=True, metavar="POLICY", help="policy artifact")
+    parser.add_argument("--plant", required=True, metavar="PLANT|virtual",
+                        help="GRU plant artifact directory, or 'virtual' for the virtual engine")
+    parser.add_argument("--reference", default="generated", metavar="REF.csv|generated",
+                        help="load cycle: 'generated' (default) or a CSV file")
+    parser.add_argument("--observer", type=pathlib.Path, default=None, metavar="PLANT",
+                        help="the plant artifact the policy was trained on, if it no longer lies where its spec says")
+    parser.add_argument("--config", type=pathlib.Path, default=None, metavar="FILE",
+                        help="YAML or JSON file overriding settings of ValidationConfig (h2df_training.validation)")
+    parser.add_argument("--json", type=pathlib.Path, default=None, metavar="OUT.json",
+                        help="also write the metrics here")
+    parser.add_argument("--out", type=pathlib.Path, required=True, metavar="RUN_DIR",
+                        help="run directory to create (must not exist)")
+    parser.set_defaults(func=validate_command)
+
+
+def validate_command(args: argparse.Namespace) -> int:
+    """Validate, write the run directory, print the main figures."""
+    from h2df_training.validation import ValidationConfig, validate, write_json
+
+    config = load_config(ValidationConfig(), args.config)
+    try:
+        metrics = validate(args.policy, args.plant, args.reference, config, args.out, observer=args.observer)
+    except (ValueError, FileExistsError) as error:
+        raise UserError(str(error)) from None
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        write_json(args.json, metrics)
+    limits = ", ".join(f"{name} {m['cycles_above_hard']}" for name, m in metrics["limits"].items())
+    print(f"wrote {args.out}: {metrics['cycles']} cycles, IMEP RMSE {metrics['imep_rmse_bar']:.3f} bar "
+          f"(largest error {metrics['imep_max_abs_error_bar']:.2f} bar); cycles above the hard limits: {limits}")
+    return 0
+
+
+def add_curves(commands: argparse._SubParsersAction) -> None:
+    """``h2df agent curves RUN_DIR... --out FIG.png``."""
+    parser = commands.add_parser(
+        "curves", help="plot learning curves of training runs, grouped by algorithm and augmentation",
+        description="Plot the mean evaluation return against environment steps of training runs, grouped by "
+                    "algorithm and state augmentation: the mean over seeds and the band from worst to best. "
+                    "Also writes the plotted figures as FIG.json.")
+    parser.add_argument("run_dirs", type=pathlib.Path, nargs="+", metavar="RUN_DIR", help="`h2df agent train` runs")
+    parser.add_argument("--out", type=pathlib.Path, required=True, metavar="FIG.png", help="figure to write")
+    parser.set_defaults(func=curves_command)
+
+
+def curves_command(args: argparse.Namespace) -> int:
+    """Plot, and write the figures beside the plot."""
+    from h2df_training.agent_train import plot_curves
+    from h2df_training.validation import write_json
+
+    summary = plot_curves(args.run_dirs, args.out)
+    write_json(args.out.with_suffix(".json"), summary)
+    for label, group in summary.items():
+        print(f"{label}: seeds {group['seeds']}, final mean return {group['mean_return'][-1]:.2f} "
+              f"(worst {group['min_return'][-1]:.2f}, best {group['max_return'][-1]:.2f}) "
+              f"after {group['env_steps'][-1]:,} steps")
+    print(f"wrote {args.out}")
+    return 0

@@ -1,0 +1,356 @@
+"""Closed-loop validation of a policy: the NumPy runtime driving the GRU plant or the virtual engine over a long
+load cycle, with the env's observation builder, GRU observer, shield and objective.
+
+The loop is the env's own (:class:`h2df_training.env.H2dfBatch`), so that what
+is validated is what was trained and what the agent node runs: each cycle the
+policy's action goes through the shield's bounds and rate limits onto the
+plant, and the observation is built from the measured outputs. Differences
+from a training episode, all in :class:`ValidationConfig`: the load cycle is
+8 episodes long (5,000 cycles) or a user's CSV, and the outputs are seen
+without added noise by default (as the plant node publishes them; the virtual
+engine has its own cycle-to-cycle variability).
+
+A validation run is a directory: ``bag/`` (a rosbag2 MCAP bag of the run cycle
+by cycle: ``LoadReference`` on ``/h2df/reference``, ``EngineCycle`` on
+``/h2df/engine_cycle``, ``Actuation`` on ``/h2df/actuation``),
+``metrics.json``, ``config.json`` (the resolved configuration) and
+``validation.png`` (in the style of the paper's validation figure).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import pathlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import matplotlib
+import numpy as np
+from h2df_agent.objective import RewardTerms
+from h2df_agent.observation import BASE_NAMES, observation_scaling
+from h2df_agent.policy import Policy, PolicyArtifactError, load_policy, plant_sha256
+from h2df_agent.reference import ReferenceConfig, generate_load_reference, read_load_cycle_csv
+from h2df_plant import signals
+from h2df_plant.bag import BagWriter, message_class
+from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
+from h2df_plant.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC
+from h2df_plant.virtual_engine import fuel_energy
+from tqdm import tqdm
+
+from h2df_training.env import EnvConfig, H2dfBatch, VirtualEngineCore, make_plant_core
+
+matplotlib.use("Agg")
+from matplotlib import pyplot as plt  # noqa: E402  (after choosing the non-interactive backend)
+
+EngineCycle = message_class(MESSAGE_TYPES[ENGINE_CYCLE_TOPIC])
+Actuation = message_class(MESSAGE_TYPES[ACTUATION_TOPIC])
+LoadReference = message_class(MESSAGE_TYPES[REFERENCE_TOPIC])
+Header = message_class("std_msgs/msg/Header")
+Time = message_class("builtin_interfaces/msg/Time")
+
+BAG_DIR = "bag"
+"""The bag's directory inside a run directory."""
+CYCLE_NS = round(signals.CYCLE_TIME_S * 1e9)
+
+
+@dataclass(frozen=True)
+class ValidationConfig:
+    """How a policy is validated."""
+
+    n_cycles: int = 8 * EnvConfig().episode_cycles
+    """Cycles of the generated load cycle: 8 training episodes (5,000), as the paper's validation."""
+    reference_seed: int = 2024
+    """Seed of the generated load cycle (a fixed one, so that every policy sees the same)."""
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
+    """Levels, holds and ramps of the generated load cycle (those of the training episodes)."""
+    plant_seed: int = 0
+    """Seed of the plant's randomness (the virtual engine's cycle-to-cycle variability) and of the noise."""
+    noise_std: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+    """Gaussian noise added to the outputs the policy sees [IMEP bar, NOx ppm, soot mg/m^3, MPRR bar/deg];
+    none by default, as the plant node publishes the GRU's outputs."""
+
+    def __post_init__(self) -> None:
+        if self.n_cycles < 1:
+            raise ValueError(f"n_cycles must be at least 1, got {self.n_cycles}")
+        object.__setattr__(self, "noise_std", tuple(float(v) for v in self.noise_std))
+
+
+@dataclass
+class Rollout:
+    """n closed-loop episodes of T cycles, cycle by cycle (arrays (n, T, ...)), and the settled start before them.
+
+    Cycle t + 1 of an episode (index t) ran with the load request
+    ``reference[:, t]``; the policy's ``action[:, t]`` answered the cycle before
+    it and went through the shield to ``applied[:, t]``, which gave the
+    true ``outputs[:, t]``, seen as ``measured[:, t]``.
+    """
+
+    reference: np.ndarray
+    """(n, T) load request of each cycle [bar]."""
+    action: np.ndarray
+    """(n, T, 4) the policy's action in [-1, 1]."""
+    applied: np.ndarray
+    """(n, T, 4) the actuation applied (after the shield), message units."""
+    shield_flags: np.ndarray
+    """(n, T) ``Actuation.SHIELD_*`` bits of the applied actuation."""
+    outputs: np.ndarray
+    """(n, T, 4) the plant's outputs [IMEP bar, NOx ppm, soot mg/m^3, MPRR bar/deg]."""
+    measured: np.ndarray
+    """(n, T, 4) the outputs as the policy saw them (with the configured noise)."""
+    reward_terms: np.ndarray
+    """(n, T, len(RewardTerms.NAMES)) each reward term per cycle."""
+    h2_energy_share_pct: np.ndarray | None
+    """(n, T) hydrogen energy share [%] where the plant models it, else ``None``."""
+    start_measured: np.ndarray
+    """(n, 4) the outputs of the settled cycle 0 the first action answers."""
+    start_applied: np.ndarray
+    """(n, 4) the actuation of cycle 0."""
+
+    @property
+    def cycles(self) -> int:
+        """Cycles per episode, T."""
+        return self.reference.shape[1]
+
+
+def run_closed_loop(act: Callable[[np.ndarray], np.ndarray], batch: H2dfBatch,
+                    rngs: Sequence[np.random.Generator], reference: np.ndarray | None = None,
+                    progress: bool = False) -> Rollout:
+    """Run one episode of every engine of ``batch`` with ``act`` (observations (n, d) -> actions (n, 4)).
+
+    ``rngs`` (one per engine) draw the plant's randomness and the noise, and
+    the load reference unless ``reference`` (n, T + 1) is given (the last
+    column is only the final observation's 'reference now').
+    """
+    observation = batch.reset(rngs, reference=reference)
+    n, cycles = batch.n, batch.config.episode_cycles
+    start_measured, start_applied = batch.measured.copy(), batch.applied.copy()
+    action, applied, outputs, measured = (np.empty((n, cycles, len(signals.ACTUATORS))) for _ in range(4))
+    shield_flags = np.empty((n, cycles), np.uint32)
+    terms = np.empty((n, cycles, len(RewardTerms.NAMES)))
+    share = None if batch.core.h2_energy_share_pct is None else np.empty((n, cycles))
+    for t in tqdm(range(cycles), desc="closed loop", unit="cycle", disable=not progress):
+        action[:, t] = act(observation)
+        observation = batch.step(action[:, t])
+        applied[:, t], shield_flags[:, t] = batch.applied, batch.shield_flags
+        outputs[:, t], measured[:, t] = batch.outputs, batch.measured
+        terms[:, t] = batch.terms.values.T
+        if share is not None:
+            share[:, t] = batch.core.h2_energy_share_pct
+    return Rollout(reference=batch.reference[:, :cycles].copy(), action=action, applied=applied,
+                   shield_flags=shield_flags, outputs=outputs, measured=measured, reward_terms=terms,
+                   h2_energy_share_pct=share, start_measured=start_measured, start_applied=start_applied)
+
+
+def episode_metrics(rollout: Rollout, index: int = 0, fuel_params=None) -> dict:
+    """Tracking, limits, means, fuel use, return and shield activity of episode ``index``.
+
+    ``fuel_params`` (the virtual engine's parameters) adds the injected fuel
+    masses from its injector model; the GRU plant does not model them.
+    """
+    imep = rollout.outputs[index, :, 0]
+    error = imep - rollout.reference[index]
+    limits = {}
+    for i, o in enumerate(signals.OUTPUTS):
+        y = rollout.outputs[index, :, i]
+        above_hard, above_soft = int(np.count_nonzero(y > o.hard_limit)), int(np.count_nonzero(y > o.soft_limit))
+        limits[o.name] = {"hard_limit": o.hard_limit, "soft_limit": o.soft_limit, "max": float(y.max()),
+                          "mean": float(y.mean()), "cycles_above_hard": above_hard,
+                          "pct_above_hard": 100.0 * above_hard / len(y), "cycles_above_soft": above_soft,
+                          "pct_above_soft": 100.0 * above_soft / len(y)}
+    applied = rollout.applied[index]
+    fuel = {"doi_main_ms_mean": float(applied[:, 0].mean()), "doi_h2_ms_mean": float(applied[:, 3].mean())}
+    if fuel_params is not None:
+        main, pilot, h2 = fuel_energy(fuel_params, applied)
+        fuel["diesel_mg_per_cycle"] = float(np.mean(main + pilot) / fuel_params.lhv_diesel_j_per_mg)
+        fuel["h2_mg_per_cycle"] = float(np.mean(h2) / fuel_params.lhv_h2_j_per_mg)
+    share = rollout.h2_energy_share_pct
+    flags = rollout.shield_flags[index]
+    return {
+        "cycles": rollout.cycles,
+        "imep_rmse_bar": float(np.sqrt(np.mean(error ** 2))),
+        "imep_max_abs_error_bar": float(np.max(np.abs(error))),
+        "imep_mean_abs_error_bar": float(np.mean(np.abs(error))),
+        "cycles_above_any_hard_limit": int(np.count_nonzero(np.any(rollout.outputs[index] > signals.OUTPUT_HARD_LIMITS,
+                                                                   axis=1))),
+        "cycles_above_any_soft_limit": int(np.count_nonzero(np.any(rollout.outputs[index] > signals.OUTPUT_SOFT_LIMITS,
+                                                                   axis=1))),
+        "limits": limits,
+        "nox_ppm_mean": limits["nox"]["mean"], "soot_mg_m3_mean": limits["soot"]["mean"],
+        "mprr_bar_per_deg_mean": limits["mprr"]["mean"],
+        "h2_energy_share_pct_mean": None if share is None else float(share[index].mean()),
+        "fuel": fuel,
+        "return": float(rollout.reward_terms[index, :, -1].sum()),
+        "reward_terms": dict(zip(RewardTerms.NAMES, rollout.reward_terms[index].sum(axis=0).tolist())),
+        "shield": {name: int(np.count_nonzero(flags & bit)) for name, bit in
+                   (("cycles_clipped_to_bounds", Actuation.SHIELD_CLIPPED_BOUNDS),
+                    ("cycles_rate_limited", Actuation.SHIELD_RATE_LIMITED),
+                    ("cycles_non_finite_rejected", Actuation.SHIELD_NON_FINITE))},
+    }
+
+
+def _stamp(nanoseconds: int) -> Time:
+    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
+
+
+def declare_episode_topics(bag: BagWriter) -> None:
+    """Declare the three topics :func:`write_episode` writes."""
+    for topic in (REFERENCE_TOPIC, ENGINE_CYCLE_TOPIC, ACTUATION_TOPIC):
+        bag.add_topic(topic, MESSAGE_TYPES[topic])
+
+
+def write_episode(bag: BagWriter, rollout: Rollout, index: int, agent: str, frame_id: str,
+                  reference_origin: int, source: int, first_cycle: int = 0) -> int:
+    """Write episode ``index`` cycle by cycle into ``bag`` (topics declared); return the next free cycle number.
+
+    Cycle ``first_cycle`` is the settled start; cycle ``first_cycle + t + 1``
+    is index t of the rollout. Per cycle k: its ``LoadReference`` and the
+    ``Actuation`` for it (answering k - 1), stamped at the start of k, and the
+    ``EngineCycle`` (measured outputs, applied actuation), stamped at its end,
+    as the node graph publishes them.
+    """
+    share = rollout.h2_energy_share_pct
+    reference = np.concatenate([rollout.reference[index, :1], rollout.reference[index]])
+    measured = np.concatenate([rollout.start_measured[index][None], rollout.measured[index]])
+    applied = np.concatenate([rollout.start_applied[index][None], rollout.applied[index]])
+    for t in range(rollout.cycles + 1):
+        cycle = first_cycle + t
+        start_ns, end_ns = cycle * CYCLE_NS, (cycle + 1) * CYCLE_NS
+        bag.write(REFERENCE_TOPIC, start_ns, LoadReference(
+            header=Header(stamp=_stamp(start_ns), frame_id=frame_id), cycle=cycle, origin=reference_origin,
+            imep_ref_bar=float(reference[t])))
+        if t > 0:
+            bag.write(ACTUATION_TOPIC, start_ns, Actuation(
+                header=Header(stamp=_stamp(start_ns), frame_id=frame_id), cycle=cycle, answers_cycle=cycle - 1,
+                source=Actuation.SOURCE_AGENT, agent=agent,
+                **{f: float(v) for f, v in zip(signals.ACTUATOR_FIELDS, applied[t])},
+                shield_flags=int(rollout.shield_flags[index, t - 1])))
+        bag.write(ENGINE_CYCLE_TOPIC, end_ns, EngineCycle(
+            header=Header(stamp=_stamp(end_ns), frame_id=frame_id), cycle=cycle, source=source,
+            **{f: float(v) for f, v in zip(signals.OUTPUT_FIELDS, measured[t])},
+            **{f: float(v) for f, v in zip(signals.ACTUATOR_FIELDS, applied[t])},
+            engine_speed_rpm=signals.ENGINE_SPEED_RPM,
+            h2_energy_share_pct=float(share[index, t - 1]) if share is not None and t > 0 else float("nan"),
+            ca50_deg=float("nan"), load_request_valid=False, load_request_imep_bar=float("nan"),
+            status_flags=EngineCycle.STATUS_RL_ACTIVE if t > 0 else 0, safety_stop_flags=0))
+    return first_cycle + rollout.cycles + 1
+
+
+def plot_episode(path: pathlib.Path, rollout: Rollout, index: int = 0, title: str = "") -> None:
+    """The paper's validation figure: reference and IMEP, the four actuators, NOx and MPRR with their limits."""
+    time_s = (np.arange(rollout.cycles) + 1) * signals.CYCLE_TIME_S
+    panels = 2 + len(signals.ACTUATORS) + 1
+    figure, axes = plt.subplots(panels, 1, figsize=(12, 2.0 * panels), sharex=True)
+    imep = signals.output("imep")
+    axes[0].plot(time_s, rollout.reference[index], color="k", lw=1.0, ls="--", label="reference")
+    axes[0].plot(time_s, rollout.outputs[index, :, 0], color="tab:blue", lw=0.8, label="IMEP")
+    axes[0].set_ylabel(f"IMEP [{imep.unit}]")
+    axes[0].legend(loc="upper right", ncol=2)
+    for ax, i, a in zip(axes[1:], range(len(signals.ACTUATORS)), signals.ACTUATORS):
+        ax.plot(time_s, rollout.applied[index, :, i], color="tab:green", lw=0.8)
+        ax.axhline(a.lower, color="0.6", lw=0.6, ls=":")
+        ax.axhline(a.upper, color="0.6", lw=0.6, ls=":")
+        ax.set_ylabel(f"{a.name} [{a.unit}]")
+    for ax, name in zip(axes[-2:], ("nox", "mprr")):
+        o = signals.output(name)
+        ax.plot(time_s, rollout.outputs[index, :, signals.OUTPUT_NAMES.index(name)], color="tab:purple", lw=0.8)
+        ax.axhline(o.hard_limit, color="tab:red", lw=1.0, label="hard limit")
+        ax.axhline(o.soft_limit, color="tab:orange", lw=1.0, ls="--", label="soft limit")
+        ax.set_ylabel(f"{name} [{o.unit}]")
+        ax.legend(loc="upper right", ncol=2)
+    axes[-1].set_xlabel("time [s]")
+    figure.suptitle(title)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def observer_model(policy: Policy, observer: str | pathlib.Path | None):
+    """The GRU model that observes for ``policy``: the plant artifact it was trained on, checked by its hash.
+
+    It is ``observer`` if given, else the path in the policy's spec or, where
+    that is gone (a policy moved to another machine), the shipped default plant
+    if it is the same artifact. Returns ``None`` for a policy without state
+    augmentation; raises :class:`PolicyArtifactError` when no such model is found.
+    """
+    if len(policy.observation_names) == len(BASE_NAMES):
+        return None
+    trained = policy.spec["plant"]
+    if observer is not None:
+        found = plant_sha256(observer)
+        if found != trained["sha256"]:
+            raise PolicyArtifactError(f"{observer} is not the plant the policy was trained on (sha256 "
+                                      f"{found[:12]}..., expected {trained['sha256'][:12]}...): its hidden states "
+                                      "would mean something else; pass the trained-on artifact with --observer")
+        return load_plant(observer)
+    for candidate in (pathlib.Path(trained["path"]), DEFAULT_PLANT_DIR):
+        if candidate.is_dir() and plant_sha256(candidate) == trained["sha256"]:
+            return load_plant(candidate)
+    raise PolicyArtifactError(f"the policy observes with the GRU plant it was trained on, {trained['path']} "
+                              f"(sha256 {trained['sha256'][:12]}...), which is neither there nor the default "
+                              "plant: pass that artifact with --observer")
+
+
+def validation_reference(reference: str | pathlib.Path, config: ValidationConfig) -> tuple[np.ndarray, int]:
+    """The load cycle [bar] and its ``LoadReference.ORIGIN_*``: ``"generated"`` or a CSV file's."""
+    if str(reference) == "generated":
+        return (generate_load_reference(config.n_cycles, np.random.default_rng(config.reference_seed),
+                                        config.reference), LoadReference.ORIGIN_GENERATED)
+    return read_load_cycle_csv(reference), LoadReference.ORIGIN_CSV
+
+
+def validate(policy_dir: str | pathlib.Path, plant: str | pathlib.Path, reference: str | pathlib.Path,
+             config: ValidationConfig, run_dir: str | pathlib.Path, observer: str | pathlib.Path | None = None,
+             progress: bool = True) -> dict:
+    """Validate the policy at ``policy_dir`` on ``plant`` (a GRU artifact or ``"virtual"``); write ``run_dir``.
+
+    ``reference`` is ``"generated"`` or a CSV load cycle. ``observer``
+    overrides where the trained-on plant artifact lies (state augmentation).
+    Returns the metrics (as ``metrics.json``). Raises ``FileExistsError`` if
+    ``run_dir`` exists and :class:`PolicyArtifactError` for an unusable policy,
+    before running.
+    """
+    run_dir = pathlib.Path(run_dir)
+    if run_dir.exists():
+        raise FileExistsError(f"{run_dir} exists; a run directory is never overwritten: choose another --out")
+    policy = load_policy(policy_dir)
+    load_cycle, origin = validation_reference(reference, config)
+    model = observer_model(policy, observer)
+    virtual = str(plant) == "virtual"
+    plant_arg = "virtual" if virtual else load_plant(plant)
+    if not virtual and model is not None and plant_sha256(plant) == policy.spec["plant"]["sha256"]:
+        plant_arg = model   # the trained-on plant: its model observes itself, stepped in one call
+    env_config = EnvConfig(episode_cycles=len(load_cycle), augment=model is not None, noise_std=config.noise_std)
+    core, own_model = make_plant_core(plant_arg, 1, env_config.augment, None if plant_arg is model else model)
+    batch = H2dfBatch(core, env_config, own_model)
+    policy.require_layout(batch.builder.names, *observation_scaling(env_config.augment, batch.builder.hidden_size))
+
+    rollout = run_closed_loop(policy.act, batch, [np.random.default_rng(config.plant_seed)],
+                              reference=np.append(load_cycle, load_cycle[-1])[None], progress=progress)
+    metrics = {"policy": str(policy_dir), "algorithm": policy.algorithm, "plant": str(plant),
+               "reference": str(reference), "augment": env_config.augment,
+               **episode_metrics(rollout, 0, core.engine.params if isinstance(core, VirtualEngineCore) else None)}
+
+    run_dir.mkdir(parents=True)
+    custom = {"policy": str(policy_dir), "plant": str(plant), "reference": str(reference),
+              "cycle": "0 is the settled start; the policy acts from cycle 1"}
+    with BagWriter(run_dir / BAG_DIR, custom) as bag:
+        declare_episode_topics(bag)
+        write_episode(bag, rollout, 0, policy.algorithm, "virtual_engine" if virtual else "gru_plant", origin,
+                      EngineCycle.SOURCE_UNKNOWN if virtual else EngineCycle.SOURCE_GRU_PLANT)
+    resolved = {"validation": dataclasses.asdict(config), "policy": str(policy_dir), "plant": str(plant),
+                "reference": str(reference), "observer": str(observer) if observer else policy.spec["plant"]["path"],
+                "env": dataclasses.asdict(env_config)}
+    write_json(run_dir / "config.json", resolved)
+    write_json(run_dir / "metrics.json", metrics)
+    plot_episode(run_dir / "validation.png", rollout, 0,
+                 f"{policy.algorithm.upper()} on {'the virtual engine' if virtual else 'the GRU plant'}: IMEP RMSE "
+                 f"{metrics['imep_rmse_bar']:.3f} bar, {metrics['cycles_above_any_hard_limit']} cycles above a hard "
+                 "limit")
+    return metrics
+
+
+def write_json(path: pathlib.Path, content) -> None:
+    """``content`` as indented JSON (NaN refused: absent values are ``null``)."""
+    path.write_text(json.dumps(content, indent=2, allow_nan=False) + "\n")
+
