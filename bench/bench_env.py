@@ -33,7 +33,7 @@ import numpy as np  # noqa: E402
 from bench_gru_core import default_plant  # noqa: E402
 from h2df_plant.gru import GruPlant, load_plant  # noqa: E402
 
-from h2df_training.env import DEFAULT_PLANT, ENV_ID, H2dfEnv, H2dfVecEnv  # noqa: E402
+from h2df_plant.gru import DEFAULT_PLANT_DIR, ENV_ID, H2dfEnv, H2dfVecEnv  # noqa: E402
 
 GOALS = {"single_steps_per_s": 20_000, "batched_env_steps_per_s": 100_000}
 
@@ -139,8 +139,8 @@ def main() -> None:
     parser.add_argument("--json", type=pathlib.Path, help="write the figures here")
     args = parser.parse_args()
     os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
-    if args.plant or DEFAULT_PLANT.is_dir():
-        path = args.plant or DEFAULT_PLANT
+    if args.plant or DEFAULT_PLANT_DIR.is_dir():
+        path = args.plant or DEFAULT_PLANT_DIR
         plant, what = load_plant(path), str(path)
     else:
         plant, what = default_plant()

@@ -83,7 +83,7 @@ def add_train(commands: argparse._SubParsersAction) -> None:
 def train_command(args: argparse.Namespace) -> int:
     """Train, export, print the outcome."""
     from h2df_training.agent_train import TrainConfig, train_agent   # torch loads only here
-    from h2df_training.env import DEFAULT_PLANT
+    from h2df_plant.gru import DEFAULT_PLANT_DIR
 
     config = load_config(TrainConfig(algo=args.algo), args.config)
     cli = {"algo": args.algo, "seed": args.seed, "timesteps": args.timesteps, "time_limit_s": args.time_limit}
@@ -91,7 +91,7 @@ def train_command(args: argparse.Namespace) -> int:
         config = overridden(config, {k: v for k, v in cli.items() if v is not None}, "command line")
         if args.no_augment:
             config = dataclasses.replace(config, env=config.env.replace(augment=False))
-        metrics = train_agent(args.plant or DEFAULT_PLANT, config, args.out, tensorboard=args.tensorboard)
+        metrics = train_agent(args.plant or DEFAULT_PLANT_DIR, config, args.out, tensorboard=args.tensorboard)
     except (ValueError, FileExistsError, ModuleNotFoundError) as error:
         raise UserError(str(error)) from None
     selected, baseline = metrics["selected_evaluation"], metrics["random_policy"]

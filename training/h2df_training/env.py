@@ -16,7 +16,7 @@ plant artifact (:class:`GruPlantCore`, the default) or the virtual engine
 (:class:`VirtualEngineCore`). ``plant`` is an artifact path, a ``GruPlant``,
 ``"virtual"``, ``VirtualEngineParams`` or a :class:`PlantCore`. With state
 augmentation the observer is a GRU plant model: the plant's own model on the
-GRU, ``observer`` (default :data:`DEFAULT_PLANT`) otherwise.
+GRU, ``observer`` (default :data:`DEFAULT_PLANT_DIR`) otherwise.
 
 Use::
 
@@ -49,16 +49,11 @@ from h2df_agent.reference import ReferenceConfig, generate_load_reference
 from h2df_agent.shield import action_to_actuation, bound_and_rate_limit
 from h2df_plant import signals
 from h2df_plant.gru import DEFAULT_PLANT_DIR, GruPlant, load_plant
+from h2df_plant.plant_core import WARMUP_START_IMEP_BAR
 from h2df_plant.virtual_engine import VirtualEngine, VirtualEngineParams
 from stable_baselines3.common.vec_env import VecEnv
 
 ENV_ID = "H2DF-v0"
-
-DEFAULT_PLANT = DEFAULT_PLANT_DIR
-"""The plant artifact the env runs when none is given: the default shipped with ``h2df_plant``."""
-
-WARMUP_START_IMEP_BAR = signals.output("imep").scale_mean + signals.output("imep").scale_std / 2
-"""The previous-IMEP input the GRU's warm-up starts from: the middle of its scaled range, as the plant node's."""
 
 
 @runtime_checkable
@@ -154,24 +149,24 @@ class VirtualEngineCore:
 
 
 def _gru(model: GruPlant | str | os.PathLike | None) -> GruPlant:
-    """A GRU plant model from a model or an artifact path (``None``: :data:`DEFAULT_PLANT`)."""
+    """A GRU plant model from a model or an artifact path (``None``: :data:`DEFAULT_PLANT_DIR`)."""
     if isinstance(model, GruPlant):
         return model
-    if model is None and not DEFAULT_PLANT.is_dir():
-        raise FileNotFoundError(f"the default plant artifact {DEFAULT_PLANT} is not there: pass plant=PATH (or "
+    if model is None and not DEFAULT_PLANT_DIR.is_dir():
+        raise FileNotFoundError(f"the default plant artifact {DEFAULT_PLANT_DIR} is not there: pass plant=PATH (or "
                                 "observer=PATH) with an artifact of `h2df plant fit` or `h2df plant import-matlab`")
-    return load_plant(DEFAULT_PLANT if model is None else model)
+    return load_plant(DEFAULT_PLANT_DIR if model is None else model)
 
 
 def make_plant_core(plant: Any, n: int, augment: bool, observer: Any = None,
                     warmup_cycles: int = 50) -> tuple[PlantCore, GruPlant | None]:
     """The plant core of n engines for ``plant`` and, with ``augment``, the observer's GRU model.
 
-    ``plant``: ``None`` (:data:`DEFAULT_PLANT`), an artifact path or a
+    ``plant``: ``None`` (:data:`DEFAULT_PLANT_DIR`), an artifact path or a
     ``GruPlant`` (the GRU; its model observes unless ``observer`` is given),
     ``"virtual"`` or ``VirtualEngineParams`` (the virtual engine), or a
     :class:`PlantCore` of n engines. ``observer``: a ``GruPlant`` or artifact
-    path; default the GRU plant's own model, else :data:`DEFAULT_PLANT`.
+    path; default the GRU plant's own model, else :data:`DEFAULT_PLANT_DIR`.
     """
     if isinstance(plant, PlantCore):
         if plant.n != n:

@@ -22,6 +22,10 @@ EngineCycle = bag.message_class(ENGINE_CYCLE_TYPE)
 """The rosbags EngineCycle class, for its STATUS_* constants (defined once, in the .msg file)."""
 
 
+WARMUP_START_IMEP_BAR = signals.output("imep").scale_mean + signals.output("imep").scale_std / 2
+"""The previous-IMEP input of the GRU's first warm-up step (the middle of the published scaling's range)."""
+
+
 @dataclass
 class CycleRecord:
     """One engine cycle k in message units, as the plant node publishes it."""
@@ -67,7 +71,7 @@ class GruPlantSimulation:
         self._rng = np.random.default_rng(self.seed)
         self._h = self.plant.initial_state()
         self._applied = signals.clip_to_bounds(np.asarray(self.initial_actuation, float))
-        self._imep = signals.output("imep").scale_mean + signals.output("imep").scale_std / 2
+        self._imep = WARMUP_START_IMEP_BAR
         for _ in range(self.warmup_cycles):
             y, self._h = self.plant.step(self._applied, self._imep, self._h)
             self._imep = float(y[0])
