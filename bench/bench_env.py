@@ -31,9 +31,8 @@ from dataclasses import asdict, dataclass  # noqa: E402
 import gymnasium  # noqa: E402
 import numpy as np  # noqa: E402
 from bench_gru_core import default_plant  # noqa: E402
-from h2df_plant.gru import GruPlant, load_plant  # noqa: E402
+from h2df_plant.gru import DEFAULT_PLANT_DIR, GruPlant, load_plant  # noqa: E402
 
-from h2df_plant.gru import DEFAULT_PLANT_DIR  # noqa: E402
 from h2df_training.env import ENV_ID, H2dfEnv, H2dfVecEnv  # noqa: E402
 
 GOALS = {"single_steps_per_s": 20_000, "batched_env_steps_per_s": 100_000}
