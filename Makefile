@@ -15,13 +15,14 @@ BUILD_STAMP := ros_ws/install/.h2df-built
 # (the symlink install links them), so editing a module costs no rebuild.
 WORKSPACE_SOURCES := $(shell find ros_ws/src -type f -not -path 'ros_ws/src/*/h2df_*/*' -not -name '*.pyc' 2>/dev/null)
 
-.PHONY: setup demo test plant-model clean help
+.PHONY: setup demo test plant-model policies clean help
 
 help:
 	@echo "make setup  - create .venv, install pinned dependencies, build ros_ws (idempotent)"
 	@echo "make demo   - set up if needed, then run the main end-to-end job"
 	@echo "make test   - set up if needed, then run the whole test suite"
 	@echo "make plant-model - re-fit the shipped GRU plant on Test_502 (about 10 minutes) and ship it"
+	@echo "make policies - re-train the shipped PPO and TD3 policies on the shipped plant (about 15 minutes) and ship them"
 	@echo "make clean  - remove .venv and the workspace build"
 
 setup: $(BUILD_STAMP)
@@ -64,6 +65,16 @@ plant-model: setup
 	rm -rf $(SHIPPED_PLANT) && cp -r $$run/fit/plant $(SHIPPED_PLANT) && \
 	cp $$run/fit/metrics.json $$run/fit/*.png docs/plant_test502/ && \
 	echo "shipped $$run/fit/plant as $(SHIPPED_PLANT)"
+
+SHIPPED_POLICIES := ros_ws/src/h2df_agent/h2df_agent/data/policies
+policies: setup
+	source env.sh && run=runs/policies-$$(date +%Y%m%d-%H%M%S) && \
+	h2df agent train --algo ppo --seed 0 --time-limit 840 --out $$run/ppo && \
+	h2df agent train --algo td3 --seed 0 --time-limit 840 --out $$run/td3 && \
+	for algo in ppo td3; do \
+	    rm -rf $(SHIPPED_POLICIES)/$$algo && cp -r $$run/$$algo/policy $(SHIPPED_POLICIES)/$$algo && \
+	    cp $$run/$$algo/learning_curve.* $$run/$$algo/metrics.json $$run/$$algo/config.json docs/policies/$$algo/; \
+	done && echo "shipped the policies of $$run"
 
 clean:
 	rm -rf $(VENV) ros_ws/build ros_ws/install ros_ws/log

@@ -91,7 +91,7 @@ class PpoConfig:
     """PPO settings beyond the shared ones (SB3 ``PPO`` arguments)."""
 
     timesteps: int = 3_000_000
-    """Environment steps to train for (about 10 minutes on this machine)."""
+    """Environment steps to train for (5 to 10 minutes on this machine, depending on other load)."""
     n_steps: int = 128
     """Cycles each engine runs per rollout: 2,048 transitions with 16 engines."""
     batch_size: int = 256
@@ -114,7 +114,7 @@ class Td3Config:
     """TD3 settings beyond the shared ones (SB3 ``TD3`` arguments)."""
 
     timesteps: int = 400_000
-    """Environment steps to train for (about 13 minutes on this machine, beside other work)."""
+    """Environment steps to train for (6 to 13 minutes on this machine, depending on other load)."""
     batch_size: int = 256
     """Transitions per gradient step."""
     learning_starts: int = 10_000
@@ -446,6 +446,7 @@ def plot_curves(run_dirs: list[pathlib.Path], path: pathlib.Path) -> dict:
                           "max_return": returns.max(axis=0).tolist()}
     random_returns = [c["random_policy"]["mean_return"] for cs in groups.values() for c in cs]
     ax.axhline(float(np.mean(random_returns)), color="0.5", ls=":", label="random actions")
+    ax.set_yscale("symlog", linthresh=100.0)
     ax.set_xlabel("environment steps")
     ax.set_ylabel("mean return of the evaluation episodes")
     ax.set_title("sample efficiency: mean over seeds, band from the worst to the best seed")
