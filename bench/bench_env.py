@@ -24,8 +24,6 @@ for _variable in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
 import argparse  # noqa: E402
 import json  # noqa: E402
 import pathlib  # noqa: E402
-import platform  # noqa: E402
-import time  # noqa: E402
 from dataclasses import asdict, dataclass  # noqa: E402
 
 import gymnasium  # noqa: E402
@@ -34,6 +32,7 @@ from bench_gru_core import default_plant  # noqa: E402
 from h2df_plant.gru import DEFAULT_PLANT_DIR, GruPlant, load_plant  # noqa: E402
 
 from h2df_training.env import ENV_ID, H2dfEnv, H2dfVecEnv  # noqa: E402
+from timing import best_seconds, machine  # noqa: E402
 
 GOALS = {"single_steps_per_s": 20_000, "batched_env_steps_per_s": 100_000}
 
@@ -50,16 +49,6 @@ class BenchConfig:
     """Episodes per timed repeat of a batch."""
     repeats: int = 15
     """Timed repeats, short ones; the best counts (the least disturbed by other load on the machine)."""
-
-
-def best_seconds(run, repeats: int) -> float:
-    """The shortest wall time of ``repeats`` calls of ``run``."""
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def single_rate(env: gymnasium.Env, episodes: int, repeats: int) -> float:
@@ -146,8 +135,7 @@ def main() -> None:
         plant, what = default_plant()
     config = BenchConfig()
     result = {"plant": what, "config": asdict(config), **measure(plant, config),
-              "machine": {"python": platform.python_version(), "numpy": np.__version__,
-                          "processor": platform.processor() or platform.machine(), "cpus_used": 1}}
+              "machine": machine(), "cpus_used": 1}
     print(f"{what}: bare GRU core {result['gru_core_steps_per_s']:,.0f} steps/s")
     for key in ("augmented", "not_augmented"):
         figures = ", ".join(f"{name} {value:,.0f}" for name, value in result[key].items())

@@ -15,8 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import platform
-import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
@@ -25,6 +23,7 @@ from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, load_plant, plant_spe
 from h2df_plant.signals import ACTUATOR_LOWER, ACTUATOR_UPPER
 
 from h2df_training.engine_data import default_data_dir
+from timing import best_seconds, machine
 
 
 @dataclass
@@ -54,16 +53,6 @@ def default_plant() -> tuple[GruPlant, str]:
     weights = {k: rng.normal(scale=0.3, size=s) for k, s in weight_shapes(DEFAULT_ARCHITECTURE).items()}
     spec = plant_spec(np.zeros(5), np.ones(5), np.zeros(4), np.ones(4), provenance({}, {}, 0))
     return GruPlant(weights, spec), "random weights"
-
-
-def best_seconds(run, repeats: int) -> float:
-    """The shortest wall time of ``repeats`` calls of ``run``."""
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def measure(plant: GruPlant, config: BenchConfig) -> dict:
@@ -103,8 +92,7 @@ def main() -> None:
     plant, what = (load_plant(args.plant), str(args.plant)) if args.plant else default_plant()
     config = BenchConfig()
     result = {"plant": what, "config": asdict(config), **measure(plant, config),
-              "machine": {"python": platform.python_version(), "numpy": np.__version__,
-                          "processor": platform.processor() or platform.machine()}}
+              "machine": machine()}
     print(f"{what}: {result['single_steps_per_s']:,.0f} single steps/s; {config.batch_size} plants batched: "
           f"{result['batched_steps_per_s']:,.0f} steps/s = {result['batched_plant_steps_per_s']:,.0f} plant-steps/s "
           f"({result['batched_over_single']:.1f}x single); goals met: {result['goals_met']}")

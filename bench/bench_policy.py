@@ -14,12 +14,11 @@ from __future__ import annotations
 import argparse
 import json
 import pathlib
-import platform
-import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
 from h2df_agent.policy import Policy, layer_keys, load_policy, policy_spec
+from timing import best_seconds, machine
 
 GOAL_US = 20.0
 """Goal: microseconds per action for one observation."""
@@ -56,16 +55,6 @@ def random_policy(hidden_sizes: tuple[int, ...]) -> Policy:
     return Policy(weights, spec)
 
 
-def best_seconds(run, repeats: int) -> float:
-    """The shortest wall time of ``repeats`` calls of ``run``."""
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return min(times)
-
-
 def measure(policy: Policy, config: BenchConfig) -> dict:
     """Microseconds per action for one observation per call and for ``batch_size`` per call."""
     rng = np.random.default_rng(0)
@@ -96,8 +85,7 @@ def main() -> None:
     what = str(args.policy) if args.policy else f"random weights, hidden layers {list(config.hidden_sizes)}"
     result = {"policy": what, "network": policy.spec["network"], "config": asdict(config),
               **measure(policy, config),
-              "machine": {"python": platform.python_version(), "numpy": np.__version__,
-                          "processor": platform.processor() or platform.machine()}}
+              "machine": machine()}
     print(f"{what}: {result['single_us_per_action']:.1f} us per action (one observation), "
           f"{result['batched_us_per_action']:.2f} us per action in batches of {config.batch_size}; "
           f"goal {GOAL_US:.0f} us met: {result['goal_met']}")

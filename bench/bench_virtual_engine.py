@@ -23,8 +23,6 @@ for _variable in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
 import argparse  # noqa: E402
 import json  # noqa: E402
 import pathlib  # noqa: E402
-import platform  # noqa: E402
-import time  # noqa: E402
 from dataclasses import asdict, dataclass  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -47,6 +45,7 @@ from h2df_training.engine_fit import (  # noqa: E402
     run_open_loop,
 )
 from h2df_training.metrics import fit_metrics, format_metrics  # noqa: E402
+from timing import best_seconds, machine  # noqa: E402
 
 
 @dataclass
@@ -61,16 +60,6 @@ class BenchConfig:
     """Batched steps per timed repeat."""
     repeats: int = 5
     """Timed repeats; the best counts (the least disturbed by other load on the machine)."""
-
-
-def best_seconds(run, repeats: int) -> float:
-    """The shortest wall time of ``repeats`` calls of ``run``."""
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        run()
-        times.append(time.perf_counter() - start)
-    return min(times)
 
 
 def throughput(params: VirtualEngineParams, config: BenchConfig) -> dict[str, float]:
@@ -101,7 +90,7 @@ def main() -> None:
     config = BenchConfig()
 
     result = {"params": args.params.name, "config": asdict(config),
-              "machine": platform.processor() or platform.machine(), "python": platform.python_version(),
+              "machine": machine(),
               "throughput": throughput(params, config)}
     print(json.dumps(result["throughput"], indent=2))
 
