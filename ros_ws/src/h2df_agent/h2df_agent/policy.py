@@ -43,7 +43,7 @@ import pathlib
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-from h2df_plant.artifact import SPEC_FILE, WEIGHTS_FILE, read_artifact, write_artifact
+from h2df_plant.artifact import SPEC_FILE, WEIGHTS_FILE, check_weights, read_artifact, write_artifact
 from h2df_plant.signals import ACTUATORS
 
 FORMAT = "h2df-policy"
@@ -174,26 +174,8 @@ def _check_weights(weights: Mapping, sizes: Sequence[int], where: str) -> list[t
     for i, (inputs, outputs) in enumerate(zip(sizes[:-1], sizes[1:])):
         weight_key, bias_key = layer_keys(i)
         expected[weight_key], expected[bias_key] = (outputs, inputs), (outputs,)
-    missing = [key for key in expected if key not in weights]
-    if missing:
-        raise PolicyArtifactError(f"{where}: key(s) {', '.join(missing)} missing; {REMEDY}")
-    unexpected = [key for key in weights if key not in expected]
-    if unexpected:
-        raise PolicyArtifactError(f"{where}: unexpected key(s) {', '.join(unexpected)} for the layer sizes "
-                                  f"{list(sizes)} of the spec; expected exactly {', '.join(expected)}; {REMEDY}")
-    checked = {}
-    for key, shape in expected.items():
-        value = np.asarray(weights[key])
-        if value.dtype.kind not in "fiu":
-            raise PolicyArtifactError(f"{where}: key {key!r} has dtype {value.dtype}, expected numbers; {REMEDY}")
-        if value.shape != shape:
-            raise PolicyArtifactError(f"{where}: key {key!r} has shape {value.shape}, expected {shape} "
-                                      f"for the layer sizes {list(sizes)} of the spec; {REMEDY}")
-        bad = np.count_nonzero(~np.isfinite(value))
-        if bad:
-            raise PolicyArtifactError(f"{where}: key {key!r} has {bad} non-finite values (NaN or inf); "
-                                      f"the training diverged: {REMEDY}")
-        checked[key] = value.astype(np.float64)
+    checked = check_weights(weights, expected, where, f"the layer sizes {list(sizes)} of the spec",
+                            PolicyArtifactError, REMEDY)
     return [(checked[w], checked[b]) for w, b in (layer_keys(i) for i in range(len(sizes) - 1))]
 
 

@@ -106,3 +106,32 @@ def read_artifact(path: str | pathlib.Path, kind: str, remedy: str,
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as problem:
         raise error(f"{weights_file}: not a readable .npz file ({problem}); the file is damaged: {remedy}") from None
     return weights, spec
+
+
+def check_weights(weights: Mapping, expected: Mapping[str, tuple[int, ...]], where: str, layout: str,
+                  error: type[Exception], remedy: str) -> dict[str, np.ndarray]:
+    """float64 copies of ``weights`` if they have exactly the keys and shapes of ``expected``, all finite numbers.
+
+    Else ``error`` naming ``where`` (the file), the key and the problem; ``layout``
+    says in words what fixed the expected shapes (e.g. "the layer sizes in the spec").
+    """
+    missing = [key for key in expected if key not in weights]
+    if missing:
+        raise error(f"{where}: key(s) {', '.join(missing)} missing; {remedy}")
+    unexpected = [key for key in weights if key not in expected]
+    if unexpected:
+        raise error(f"{where}: unexpected key(s) {', '.join(unexpected)} for {layout}; "
+                    f"expected exactly {', '.join(expected)}; {remedy}")
+    checked = {}
+    for key, shape in expected.items():
+        value = np.asarray(weights[key])
+        if value.dtype.kind not in "fiu":
+            raise error(f"{where}: key {key!r} has dtype {value.dtype}, expected numbers; {remedy}")
+        if value.shape != tuple(shape):
+            raise error(f"{where}: key {key!r} has shape {value.shape}, expected {tuple(shape)} for {layout}; {remedy}")
+        bad = np.count_nonzero(~np.isfinite(value))
+        if bad:
+            raise error(f"{where}: key {key!r} has {bad} non-finite values (NaN or inf); "
+                        f"the training diverged: {remedy}")
+        checked[key] = value.astype(np.float64)
+    return checked

@@ -36,7 +36,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from h2df_plant.artifact import SPEC_FILE, WEIGHTS_FILE, read_artifact, write_artifact
+from h2df_plant.artifact import SPEC_FILE, WEIGHTS_FILE, check_weights, read_artifact, write_artifact
 from h2df_plant.signals import ACTUATORS, OUTPUTS, output
 
 FORMAT = "h2df-gru-plant"
@@ -161,28 +161,8 @@ def _check_spec(spec, where: str) -> dict:
 
 def _check_weights(weights: Mapping, architecture: Mapping, where: str) -> dict[str, np.ndarray]:
     """float64 copies of valid ``weights``; else :class:`PlantArtifactError` naming the key in ``where``."""
-    expected = weight_shapes(architecture)
-    missing = [key for key in expected if key not in weights]
-    if missing:
-        raise PlantArtifactError(f"{where}: key(s) {', '.join(missing)} missing; {REMEDY}")
-    unexpected = [key for key in weights if key not in expected]
-    if unexpected:
-        raise PlantArtifactError(f"{where}: unexpected key(s) {', '.join(unexpected)} (a model of another "
-                                 f"architecture?); expected exactly {', '.join(expected)}; {REMEDY}")
-    checked = {}
-    for key, shape in expected.items():
-        value = np.asarray(weights[key])
-        if value.dtype.kind not in "fiu":
-            raise PlantArtifactError(f"{where}: key {key!r} has dtype {value.dtype}, expected numbers; {REMEDY}")
-        if value.shape != shape:
-            raise PlantArtifactError(f"{where}: key {key!r} has shape {value.shape}, expected {shape} "
-                                     f"for the layer sizes in the spec; {REMEDY}")
-        bad = np.count_nonzero(~np.isfinite(value))
-        if bad:
-            raise PlantArtifactError(f"{where}: key {key!r} has {bad} non-finite values (NaN or inf); "
-                                     f"the fit diverged: {REMEDY}")
-        checked[key] = value.astype(np.float64)
-    return checked
+    return check_weights(weights, weight_shapes(architecture), where,
+                         "the layer sizes in the spec (a model of another architecture?)", PlantArtifactError, REMEDY)
 
 
 def _augmented(weight: np.ndarray, bias: np.ndarray) -> np.ndarray:
