@@ -6,9 +6,9 @@ import argparse
 import dataclasses
 import pathlib
 
-import yaml
-
 from h2df_training.cli import UserError
+from h2df_training.config import load_config as read_config
+from h2df_training.config import overridden
 
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
@@ -18,37 +18,11 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     add_curves(commands)
 
 
-def overridden(config, overrides: dict, where: str):
-    """``config`` (a dataclass) with the keys of ``overrides`` replaced; nested dataclasses take nested mappings.
-
-    Raises ``ValueError`` naming ``where`` and the key for an unknown key or a bad value.
-    """
-    if not isinstance(overrides, dict):
-        raise ValueError(f"{where}: expected a mapping of setting: value, found {type(overrides).__name__}")
-    known = {f.name for f in dataclasses.fields(config)}
-    unknown = sorted(set(overrides) - known)
-    if unknown:
-        raise ValueError(f"{where}: unknown setting(s) {', '.join(unknown)}; known: {', '.join(sorted(known))}")
-    changes = {}
-    for key, value in overrides.items():
-        current = getattr(config, key)
-        changes[key] = (overridden(current, value, f"{where}: {key}") if dataclasses.is_dataclass(current)
-                        else value)
-    try:
-        return dataclasses.replace(config, **changes)
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"{where}: {error}") from None
-
-
 def load_config(default, path: pathlib.Path | None):
     """``default`` overridden by the YAML or JSON file ``path`` (if given); ``UserError`` says what is wrong."""
-    if path is None:
-        return default
-    if not path.is_file():
-        raise UserError(f"config file {path} does not exist")
     try:
-        return overridden(default, yaml.safe_load(path.read_text()) or {}, str(path))   # JSON is YAML too
-    except (ValueError, yaml.YAMLError) as error:
+        return read_config(default, path)
+    except ValueError as error:
         raise UserError(str(error)) from None
 
 

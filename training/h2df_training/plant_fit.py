@@ -49,7 +49,6 @@ from dataclasses import dataclass
 import matplotlib
 import numpy as np
 import torch
-import yaml
 from h2df_plant.bag import bag_custom_data
 from h2df_plant.artifact import provenance
 from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, plant_spec, save_plant
@@ -57,6 +56,7 @@ from h2df_plant.signals import OUTPUTS
 from torch import nn
 from tqdm import tqdm
 
+from h2df_training.config import load_config as read_config
 from h2df_training.dataset import Cycles, Dataset, load_dataset
 from h2df_training.metrics import fit_metrics
 
@@ -132,22 +132,7 @@ class FitConfig:
 
 def load_config(path: str | pathlib.Path | None) -> FitConfig:
     """The defaults, overridden by the keys of the YAML or JSON file ``path`` (if given)."""
-    if path is None:
-        return FitConfig()
-    path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"config file {path} does not exist")
-    overrides = yaml.safe_load(path.read_text()) or {}   # JSON is YAML too
-    if not isinstance(overrides, dict):
-        raise ValueError(f"{path}: expected a mapping of setting: value, found {type(overrides).__name__}")
-    known = [field.name for field in dataclasses.fields(FitConfig)]
-    unknown = sorted(set(overrides) - set(known))
-    if unknown:
-        raise ValueError(f"{path}: unknown setting(s) {', '.join(unknown)}; known: {', '.join(known)}")
-    try:
-        return FitConfig(**overrides)
-    except ValueError as error:
-        raise ValueError(f"{path}: {error}") from None
+    return read_config(FitConfig(), path)
 
 
 class PlantNetwork(nn.Module):
