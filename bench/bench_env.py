@@ -22,7 +22,6 @@ for _variable in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     os.environ[_variable] = "1"
 
 import argparse  # noqa: E402
-import json  # noqa: E402
 import pathlib  # noqa: E402
 from dataclasses import asdict, dataclass  # noqa: E402
 
@@ -32,7 +31,7 @@ from bench_gru_core import default_plant  # noqa: E402
 from h2df_plant.gru import DEFAULT_PLANT_DIR, GruPlant, load_plant  # noqa: E402
 
 from h2df_training.env import ENV_ID, H2dfEnv, H2dfVecEnv  # noqa: E402
-from timing import best_seconds, machine  # noqa: E402
+from timing import best_seconds, machine, write_result  # noqa: E402
 
 GOALS = {"single_steps_per_s": 20_000, "batched_env_steps_per_s": 100_000}
 
@@ -141,9 +140,7 @@ def main() -> None:
         figures = ", ".join(f"{name} {value:,.0f}" for name, value in result[key].items())
         print(f"{key}: {figures}")
     print(f"goals met: {result['goals_met']}")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    write_result(result, args.json)
 
 
 if __name__ == "__main__":

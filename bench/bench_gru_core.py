@@ -13,7 +13,6 @@ or random weights of the same architecture when the engine data is absent.
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 from dataclasses import asdict, dataclass
 
@@ -23,7 +22,7 @@ from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, load_plant, plant_spe
 from h2df_plant.signals import ACTUATOR_LOWER, ACTUATOR_UPPER
 
 from h2df_training.engine_data import default_data_dir
-from timing import best_seconds, machine
+from timing import best_seconds, machine, write_result
 
 
 @dataclass
@@ -96,9 +95,7 @@ def main() -> None:
     print(f"{what}: {result['single_steps_per_s']:,.0f} single steps/s; {config.batch_size} plants batched: "
           f"{result['batched_steps_per_s']:,.0f} steps/s = {result['batched_plant_steps_per_s']:,.0f} plant-steps/s "
           f"({result['batched_over_single']:.1f}x single); goals met: {result['goals_met']}")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    write_result(result, args.json)
 
 
 if __name__ == "__main__":

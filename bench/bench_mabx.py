@@ -51,6 +51,7 @@ from h2df_mabx_bridge import bridge_node, codec
 from h2df_mabx_bridge.codec import ActuationCommand, CycleReport, Heartbeat, Mode, Role, encode
 from h2df_mabx_bridge.diagnostics import values_of
 from h2df_mabx_bridge.link import LinkConfig, ReceiveLink
+from timing import write_result
 
 GOALS = {"lockstep_cycles_per_s": 1000, "fuzz_crashes": 0}
 
@@ -289,10 +290,7 @@ def main() -> None:
         "fuzz_crashes": fuzz["crashes"] == 0 and fuzz["every_invalid_rejected"]}
     print(json.dumps({k: result[k] for k in ("lockstep_through_bridge", "lockstep_udp_only", "fuzz", "goals_met")},
                      indent=2))
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
-        print(f"\nwrote {args.json}")
+    write_result(result, args.json)
 
 
 if __name__ == "__main__":

@@ -12,13 +12,12 @@ Without ``--policy`` it times random weights of the default network of
 from __future__ import annotations
 
 import argparse
-import json
 import pathlib
 from dataclasses import asdict, dataclass
 
 import numpy as np
 from h2df_agent.policy import Policy, layer_keys, load_policy, policy_spec
-from timing import best_seconds, machine
+from timing import best_seconds, machine, write_result
 
 GOAL_US = 20.0
 """Goal: microseconds per action for one observation."""
@@ -89,9 +88,7 @@ def main() -> None:
     print(f"{what}: {result['single_us_per_action']:.1f} us per action (one observation), "
           f"{result['batched_us_per_action']:.2f} us per action in batches of {config.batch_size}; "
           f"goal {GOAL_US:.0f} us met: {result['goal_met']}")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
+    write_result(result, args.json)
 
 
 if __name__ == "__main__":

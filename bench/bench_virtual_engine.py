@@ -45,7 +45,7 @@ from h2df_training.engine_fit import (  # noqa: E402
     run_open_loop,
 )
 from h2df_training.metrics import fit_metrics, format_metrics  # noqa: E402
-from timing import best_seconds, machine  # noqa: E402
+from timing import best_seconds, machine, write_result  # noqa: E402
 
 
 @dataclass
@@ -129,10 +129,7 @@ def main() -> None:
     else:
         print(f"{data_file} not found: fidelity and sensitivities skipped (set H2DF_DATA_DIR)")
 
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2) + "\n")
-        print(f"\nwrote {args.json}")
+    write_result(result, args.json)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import os
+import pathlib
 import platform
 import time
 from collections.abc import Callable
@@ -25,3 +27,12 @@ def machine() -> dict:
     return {"python": platform.python_version(), "numpy": np.__version__,
             "processor": platform.processor() or platform.machine(), "cpus": os.cpu_count(),
             "load_average_1min": os.getloadavg()[0]}
+
+
+def write_result(result: dict, path: pathlib.Path | None) -> None:
+    """Write a benchmark's ``result`` as JSON to ``path`` (its folder made if needed) and say so; no path, nothing."""
+    if path is None:
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(result, indent=2) + "\n")
+    print(f"\nwrote {path}")
