@@ -28,12 +28,12 @@ from dataclasses import dataclass, field
 import matplotlib
 import numpy as np
 from h2df_agent.objective import RewardTerms
-from h2df_agent.observation import BASE_NAMES, observation_scaling
-from h2df_agent.policy import Policy, PolicyArtifactError, load_policy, plant_sha256
+from h2df_agent.observation import observation_scaling
+from h2df_agent.policy import load_policy, observer_model, plant_sha256
 from h2df_agent.reference import ReferenceConfig, generate_load_reference, read_load_cycle_csv
 from h2df_plant import signals
 from h2df_plant.bag import BagWriter, message_class
-from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
+from h2df_plant.gru import load_plant
 from h2df_plant.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC
 from h2df_plant.virtual_engine import fuel_energy
 from tqdm import tqdm
@@ -263,32 +263,6 @@ def plot_episode(path: pathlib.Path, rollout: Rollout, index: int = 0, title: st
     figure.tight_layout()
     figure.savefig(path, dpi=110)
     plt.close(figure)
-
-
-def observer_model(policy: Policy, observer: str | pathlib.Path | None):
-    """The GRU model that observes for ``policy``: the plant artifact it was trained on, checked by its hash.
-
-    It is ``observer`` if given, else the path in the policy's spec or, where
-    that is gone (a policy moved to another machine), the shipped default plant
-    if it is the same artifact. Returns ``None`` for a policy without state
-    augmentation; raises :class:`PolicyArtifactError` when no such model is found.
-    """
-    if len(policy.observation_names) == len(BASE_NAMES):
-        return None
-    trained = policy.spec["plant"]
-    if observer is not None:
-        found = plant_sha256(observer)
-        if found != trained["sha256"]:
-            raise PolicyArtifactError(f"{observer} is not the plant the policy was trained on (sha256 "
-                                      f"{found[:12]}..., expected {trained['sha256'][:12]}...): its hidden states "
-                                      "would mean something else; pass the trained-on artifact with --observer")
-        return load_plant(observer)
-    for candidate in (pathlib.Path(trained["path"]), DEFAULT_PLANT_DIR):
-        if candidate.is_dir() and plant_sha256(candidate) == trained["sha256"]:
-            return load_plant(candidate)
-    raise PolicyArtifactError(f"the policy observes with the GRU plant it was trained on, {trained['path']} "
-                              f"(sha256 {trained['sha256'][:12]}...), which is neither there nor the default "
-                              "plant: pass that artifact with --observer")
 
 
 def validation_reference(reference: str | pathlib.Path, config: ValidationConfig) -> tuple[np.ndarray, int]:

@@ -44,7 +44,10 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 from h2df_plant.artifact import SPEC_FILE, WEIGHTS_FILE, check_weights, read_artifact, write_artifact
+from h2df_plant.gru import DEFAULT_PLANT_DIR, GruPlant, load_plant
 from h2df_plant.signals import ACTUATORS
+
+from h2df_agent.observation import BASE_NAMES
 
 FORMAT = "h2df-policy"
 """The ``format`` field of every policy spec."""
@@ -267,3 +270,29 @@ def load_policy(path: str | pathlib.Path) -> Policy:
     """The policy of the artifact directory ``path``, checked; :class:`PolicyArtifactError` says what is wrong."""
     weights, spec = read_artifact(path, "policy", REMEDY, PolicyArtifactError)
     return Policy(weights, spec, source=pathlib.Path(path))
+
+
+def observer_model(policy: Policy, observer: str | pathlib.Path | None = None) -> GruPlant | None:
+    """The GRU model that observes for ``policy``: the plant artifact it was trained on, checked by its hash.
+
+    It is ``observer`` if given, else the path in the policy's spec or, where
+    that is gone (a policy moved to another machine), the shipped default plant
+    if it is the same artifact. Returns ``None`` for a policy without state
+    augmentation; raises :class:`PolicyArtifactError` when no such model is found.
+    """
+    if len(policy.observation_names) == len(BASE_NAMES):
+        return None
+    trained = policy.spec["plant"]
+    if observer is not None:
+        found = plant_sha256(observer)
+        if found != trained["sha256"]:
+            raise PolicyArtifactError(f"{observer} is not the plant the policy was trained on (sha256 "
+                                      f"{found[:12]}..., expected {trained['sha256'][:12]}...): its hidden states "
+                                      "would mean something else; pass the trained-on artifact with --observer")
+        return load_plant(observer)
+    for candidate in (pathlib.Path(trained["path"]), DEFAULT_PLANT_DIR):
+        if candidate.is_dir() and plant_sha256(candidate) == trained["sha256"]:
+            return load_plant(candidate)
+    raise PolicyArtifactError(f"the policy observes with the GRU plant it was trained on, {trained['path']} "
+                              f"(sha256 {trained['sha256'][:12]}...), which is neither there nor the default "
+                              "plant: pass that artifact with --observer")
