@@ -114,7 +114,7 @@ def test_moved_policy_finds_its_observer_in_the_default_plant_by_hash(plant_dir,
 
     spec["plant"]["sha256"] = "f" * 64
     (moved / "spec.json").write_text(json.dumps(spec))
-    with pytest.raises(PolicyArtifactError, match="neither there nor the default plant: pass .* --observer"):
+    with pytest.raises(PolicyArtifactError, match="neither there nor the default plant: give that artifact as the observer"):
         validate(moved, plant_dir, "generated", config, tmp_path / "run2", progress=False)
 
 

@@ -284,15 +284,18 @@ def observer_model(policy: Policy, observer: str | pathlib.Path | None = None) -
         return None
     trained = policy.spec["plant"]
     if observer is not None:
+        if not pathlib.Path(observer, SPEC_FILE).is_file():
+            raise PolicyArtifactError(f"observer {observer} is not a GRU plant artifact (no {SPEC_FILE}); give the "
+                                      "directory of the plant the policy was trained on")
         found = plant_sha256(observer)
         if found != trained["sha256"]:
             raise PolicyArtifactError(f"{observer} is not the plant the policy was trained on (sha256 "
                                       f"{found[:12]}..., expected {trained['sha256'][:12]}...): its hidden states "
-                                      "would mean something else; pass the trained-on artifact with --observer")
+                                      "would mean something else; give the trained-on artifact as the observer")
         return load_plant(observer)
     for candidate in (pathlib.Path(trained["path"]), DEFAULT_PLANT_DIR):
         if candidate.is_dir() and plant_sha256(candidate) == trained["sha256"]:
             return load_plant(candidate)
     raise PolicyArtifactError(f"the policy observes with the GRU plant it was trained on, {trained['path']} "
                               f"(sha256 {trained['sha256'][:12]}...), which is neither there nor the default "
-                              "plant: pass that artifact with --observer")
+                              "plant: give that artifact as the observer (--observer, or the node's observer parameter)")
