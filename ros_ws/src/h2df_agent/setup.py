@@ -6,7 +6,7 @@ setup(
     name=PACKAGE,
     version="0.1.0",
     packages=find_packages(exclude=["test"]),
-    package_data={PACKAGE: ["data/policies/*/*"]},
+    package_data={PACKAGE: ["data/policies/*/*", "data/fallback_map/*"]},
     data_files=[
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
@@ -16,6 +16,8 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
+            "agent_node = h2df_agent.agent_node:main",
+            "selector_node = h2df_agent.selector_node:main",
         ],
     },
 )

@@ -10,6 +10,7 @@ files of this package start the same executables.
 
 from __future__ import annotations
 
+import json
 import os
 import pathlib
 import signal
@@ -34,17 +35,22 @@ def find_executable(package: str, executable: str) -> pathlib.Path:
     return path
 
 
-def ros_args(parameters: dict[str, object]) -> list[str]:
-    """``--ros-args -p name:=value ...`` for ``parameters`` (booleans as true/false, lists as YAML)."""
+def ros_args(parameters: dict[str, object], params_file: str | pathlib.Path | None = None,
+             node_name: str | None = None) -> list[str]:
+    """``--ros-args [-r __node:=NAME] [--params-file FILE] -p name:=value ...``.
+
+    ``node_name`` renames the node (so that it reads the section of that name
+    in a parameter YAML, as ``agent_ppo`` does); ``parameters`` come after the
+    file and win over it. Values are written as JSON, which rcl reads back as
+    YAML of the same type (a string stays a string even when it reads "1" or "").
+    """
     args = ["--ros-args"]
+    if node_name:
+        args += ["-r", f"__node:={node_name}"]
+    if params_file:
+        args += ["--params-file", str(params_file)]
     for name, value in parameters.items():
-        if isinstance(value, bool):
-            text = str(value).lower()
-        elif isinstance(value, (list, tuple)):
-            text = "[" + ", ".join(str(v) for v in value) + "]"
-        else:
-            text = str(value)
-        args += ["-p", f"{name}:={text}"]
+        args += ["-p", f"{name}:={json.dumps(list(value) if isinstance(value, tuple) else value, default=str)}"]
     return args
 
 
@@ -87,10 +93,11 @@ def running(command: list[str], log_path: pathlib.Path | None = None) -> Iterato
 
 
 def ros_run(package: str, executable: str, parameters: dict[str, object] | None = None,
-            log_dir: pathlib.Path | None = None):
-    """``ros2 run package executable --ros-args -p ...`` as a context manager (see :func:`running`).
+            log_dir: pathlib.Path | None = None, params_file: str | pathlib.Path | None = None,
+            node_name: str | None = None):
+    """``ros2 run package executable --ros-args ...`` as a context manager (see :func:`running`, :func:`ros_args`).
 
-    The log goes to ``log_dir/<executable>.log`` when ``log_dir`` is given.
+    The log goes to ``log_dir/<node_name or executable>.log`` when ``log_dir`` is given.
     """
-    command = [str(find_executable(package, executable)), *ros_args(parameters or {})]
-    return running(command, log_dir / f"{executable}.log" if log_dir else None)
+    command = [str(find_executable(package, executable)), *ros_args(parameters or {}, params_file, node_name)]
+    return running(command, log_dir / f"{node_name or executable}.log" if log_dir else None)

@@ -1,0 +1,169 @@
+"""The agent node: one trained policy answering each engine cycle k with its candidate actuation for cycle k+1.
+
+``ros2 run h2df_agent agent_node --ros-args -r __node:=agent_<agent>`` (the graph runner and the launch files
+name it so; several agents run side by side, one process each) with parameters:
+
+- ``agent``: the agent's name (default ``ppo``): it goes into every candidate and the diagnostics name
+  ``h2df_agent: agent_<agent>``, and without ``policy`` it picks the shipped policy of that name.
+- ``policy``: the policy artifact directory (``h2df agent train`` writes RUN_DIR/policy/); ``""`` takes the
+  shipped ``h2df_agent/data/policies/<agent>``.
+- ``observer``: the GRU plant artifact the policy was trained on, its state observer; ``""`` takes the one the
+  policy names. Either way its hash must be the one in the policy's spec.
+- ``fault``, ``fault_delay_s``, ``fault_start_cycle``: the test rig's fault injection for the fault matrix
+  (issue 8). From candidate cycle ``fault_start_cycle`` on, ``fault:=nan`` or ``fault:=inf`` publishes every
+  actuation value as NaN or +infinity, and ``fault:=late`` waits ``fault_delay_s`` before publishing each
+  candidate. ``""`` (the default): no fault. On the command line quote the text (``-p 'fault:="nan"'``): a bare
+  ``nan`` or ``inf`` reads as a number. Never set on a real engine: the selector must reject such candidates,
+  which is what the fault matrix checks.
+
+It subscribes to ``EngineCycle`` (``/h2df/engine_cycle``) and ``LoadReference`` (``/h2df/reference``) and,
+once it has engine cycle k and the request for k+1, publishes a ``PolicyAction`` on ``/h2df/candidates``:
+the unshielded actuation for k+1, its compute time (observer, observation and policy), ``received_stamp``
+(when engine cycle k arrived) and ``header.stamp`` (when published). Without the request there is no
+candidate. Lost, late, repeated, out-of-order and non-finite input are handled by
+:class:`h2df_agent.agent_core.AgentCore` (see there); a dropped non-finite input is reported on
+``/diagnostics`` at once (WARN), and the counters once a second.
+
+A bad parameter or artifact is reported in one line and the node exits with status 2 before subscribing.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import time
+
+import numpy as np
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from h2df_msgs.msg import EngineCycle, LoadReference, PolicyAction
+from h2df_plant import signals
+from h2df_plant.graph import (CANDIDATE_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC,
+                              run_node, stamp_from_ns)
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.exceptions import InvalidParameterTypeException
+from rclpy.node import Node
+
+from h2df_agent.agent_core import AgentCore, Candidate, shipped_policy
+from h2df_agent.policy import load_policy
+
+FAULT_VALUES = {"nan": math.nan, "inf": math.inf}
+"""What ``fault:=nan|inf`` writes into every actuation value of a candidate."""
+FAULTS = ("", *FAULT_VALUES, "late")
+TYPE_HINTS = {str: "give it as quoted text, -p '{name}:=\"VALUE\"' (a bare nan or inf reads as a number)",
+              float: "give it with a decimal point, e.g. {name}:=1.0", int: "give it as a whole number"}
+"""How to write a parameter of each type on the command line, for the error when it came with another type."""
+
+
+class AgentNode(Node):
+    """Publishes ``PolicyAction`` on ``/h2df/candidates`` for each engine cycle with its load request."""
+
+    def __init__(self) -> None:
+        super().__init__("agent")
+        self._agent = self._parameter("agent", "ppo", "agent name: in each candidate and the diagnostics; "
+                                                      "picks the shipped policy when policy is empty")
+        policy_path = self._parameter("policy", "", "policy artifact directory; empty: the shipped policy "
+                                                    "h2df_agent/data/policies/<agent>")
+        observer = self._parameter("observer", "", "GRU plant artifact the policy was trained on (its state "
+                                                   "observer, hash-checked); empty: the one the policy names")
+        self._fault = self._parameter("fault", "", "test-rig fault injection: empty (none) | nan | inf | late")
+        self._fault_delay_s = self._parameter("fault_delay_s", 0.0, "fault:=late: delay before each candidate, s")
+        self._fault_start_cycle = self._parameter("fault_start_cycle", 0, "first candidate cycle with the fault")
+
+        if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self._agent):
+            raise ValueError(f"parameter agent={self._agent!r}: use letters, digits and _ (it names the node "
+                             "agent_<agent>), e.g. agent:=ppo")
+        if self._fault not in FAULTS:
+            raise ValueError(f"parameter fault={self._fault!r}; use one of nan, inf, late, or leave it empty")
+        if not (math.isfinite(self._fault_delay_s) and self._fault_delay_s >= 0.0):
+            raise ValueError(f"parameter fault_delay_s={self._fault_delay_s} must be a finite delay >= 0 s")
+        if self._fault == "late" and self._fault_delay_s == 0.0:
+            raise ValueError("fault:=late needs fault_delay_s:=<seconds> above 0")
+        if self._fault_start_cycle < 0:
+            raise ValueError(f"parameter fault_start_cycle={self._fault_start_cycle} must be >= 0")
+        self._policy_dir = policy_path or shipped_policy(self._agent)
+        self._core = AgentCore(load_policy(self._policy_dir), observer or None)
+        self._non_finite_reported = 0
+
+        self._publisher = self.create_publisher(PolicyAction, CANDIDATE_TOPIC, CYCLE_QOS)
+        self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        self.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, self._on_engine_cycle, CYCLE_QOS)
+        self.create_subscription(LoadReference, REFERENCE_TOPIC, self._on_reference, CYCLE_QOS)
+        self.create_timer(1.0, self._publish_diagnostics)
+        policy = self._core.policy
+        self.get_logger().info(
+            f"agent {self._agent}: {policy.algorithm} policy {self._policy_dir} ({policy.observation_size} "
+            f"observations){f', fault {self._fault} from cycle {self._fault_start_cycle}' if self._fault else ''}")
+
+    def _parameter(self, name: str, default, description: str):
+        """The value of the declared parameter ``name``; ``ValueError`` saying how to write it if its type is wrong."""
+        try:
+            return self.declare_parameter(name, default, ParameterDescriptor(description=description)).value
+        except InvalidParameterTypeException as error:
+            raise ValueError(f"{error}; {TYPE_HINTS[type(default)].format(name=name)}") from None
+
+    def _on_engine_cycle(self, message: EngineCycle) -> None:
+        received_ns = self.get_clock().now().nanoseconds
+        candidate = self._core.on_engine_cycle(
+            message.cycle, [getattr(message, f) for f in signals.OUTPUT_FIELDS],
+            [getattr(message, f) for f in signals.ACTUATOR_FIELDS], received_ns)
+        self._report_non_finite(f"engine cycle {message.cycle}")
+        if candidate is not None:
+            self._publish(candidate)
+
+    def _on_reference(self, message: LoadReference) -> None:
+        candidate = self._core.on_reference(message.cycle, message.imep_ref_bar)
+        self._report_non_finite(f"the load request for cycle {message.cycle}")
+        if candidate is not None:
+            self._publish(candidate)
+
+    def _publish(self, candidate: Candidate) -> None:
+        actuation = candidate.actuation
+        if self._fault and candidate.cycle >= self._fault_start_cycle:
+            if self._fault == "late":
+                time.sleep(self._fault_delay_s)
+            else:
+                actuation = np.full(len(signals.ACTUATORS), FAULT_VALUES[self._fault])
+        message = PolicyAction(cycle=candidate.cycle, answers_cycle=candidate.answers_cycle, agent=self._agent,
+                               compute_time_us=candidate.compute_time_us,
+                               received_stamp=stamp_from_ns(candidate.received_ns))
+        for name, value in zip(signals.ACTUATOR_FIELDS, actuation):
+            setattr(message, name, float(value))
+        message.header.stamp = self.get_clock().now().to_msg()
+        self._publisher.publish(message)
+
+    def _report_non_finite(self, what: str) -> None:
+        """A WARN on /diagnostics (and the log) if the input just taken was dropped as non-finite."""
+        if self._core.counters.non_finite_inputs == self._non_finite_reported:
+            return
+        self._non_finite_reported = self._core.counters.non_finite_inputs
+        text = f"dropped {what}: not finite; no candidate from it, resynchronising at the next good cycle"
+        self.get_logger().warning(text, throttle_duration_sec=1.0)
+        self._publish_diagnostics(DiagnosticStatus.WARN, text)
+
+    def _publish_diagnostics(self, level: bytes | None = None, text: str | None = None) -> None:
+        """The counters; by default OK (WARN while a fault is injected), with what the agent is doing."""
+        if level is None:
+            level = DiagnosticStatus.WARN if self._fault else DiagnosticStatus.OK
+            if self._fault:
+                text = f"fault injection {self._fault} from cycle {self._fault_start_cycle}"
+            elif self._core.last_cycle is None:
+                text = "waiting for engine cycles"
+            else:
+                text = "running"
+        status = DiagnosticStatus(name=f"h2df_agent: agent_{self._agent}", hardware_id=str(self._policy_dir),
+                                  level=level, message=text)
+        values = {**self._core.counters.as_dict(), "last_cycle": self._core.last_cycle,
+                  "algorithm": self._core.policy.algorithm,
+                  "observer_sha256": self._core.policy.spec["plant"]["sha256"] if self._core.observer else None}
+        status.values = [KeyValue(key=key, value=str(value)) for key, value in values.items()]
+        array = DiagnosticArray(status=[status])
+        array.header.stamp = self.get_clock().now().to_msg()
+        self._diagnostics.publish(array)
+
+
+def main(args: list[str] | None = None) -> None:
+    run_node(AgentNode, args)
+
+
+if __name__ == "__main__":
+    main()
