@@ -1,0 +1,402 @@
+"""The cascaded policy selector with its safety shield, without ROS: one decision per engine cycle.
+
+Per engine cycle k, :meth:`Selector.decide` takes the cycle as measured
+(:class:`EngineInput`: outputs, the actuation applied in it, whether it is
+stale), the load request for k+1, and the candidates that arrived for k+1 in
+time (agent name -> actuation (4,)), and returns the one actuation to apply in
+k+1 with everything that explains it (:class:`Decision`)::
+
+    operating state (steady | transient | near_limit)  -->  the agents' order for this cycle
+    for each agent in that order:
+        a candidate for k+1 that arrived in time?          else "late"        (SHIELD_LATE)
+        finite?                                            else "non-finite"  (SHIELD_NON_FINITE)
+        bounds and rate limits from the last applied actuation (h2df_agent.shield)
+        the GRU's one-step prediction of k+1 keeps every output <= (1 - margin) x hard limit
+                                                           else "predicted ..." (SHIELD_PREDICTED_VIOLATION)
+        -> applied
+    none passed: the fallback map's actuation for the request, through the same shield and check
+                 (applied even if predicted to violate: it is the safe map, and the violation is flagged)
+
+- A stale or invalid engine cycle (``STATUS_STALE``, or a NaN or infinity in
+  its outputs or applied actuation) applies the fallback, flagged
+  ``SHIELD_STALE_INPUT``, rate-limited from the last actuation this selector
+  decided.
+- No load request yet: the last applied actuation is held (``SOURCE_HOLD``).
+  A missing request after the first one repeats the last request.
+- ``force`` (an agent's name or ``"fallback"``) replaces the order by that one
+  source (``SHIELD_FORCED``); the shield and the prediction still apply, and a
+  forced agent that fails goes to the fallback.
+
+The prediction. A :class:`~h2df_agent.observation.GruObserver` runs beside
+the engine: each valid cycle it is stepped with the applied actuation and the
+measured IMEP, and it resynchronises (``GruObserver.resync``) after a gap in
+the cycle counter or an invalid cycle. Every actuation the cycle needs (the
+last one held, the fallback's, each finite candidate's after the shield) is
+predicted from the observer's state in one batched call of its model, which is
+what ``GruObserver.predict`` does for one.
+
+The operating state (:func:`operating_state`), in this priority:
+
+- ``near_limit``: an output measured in k, or predicted for k+1 with the last
+  actuation held, above ``near_limit_fraction`` x its soft limit;
+- ``transient``: the request moves, ``|ref(k+1) - ref(k)| > transient_step_bar``,
+  or is not met, ``|ref(k+1) - imep(k)| > transient_error_bar``;
+- ``steady`` otherwise.
+
+Each state has its order of agents in :class:`SelectorConfig`. The defaults
+come from running the shipped PPO and TD3 policies in this cascade on the
+shipped GRU plant (``bench/bench_selector.py``; the tables in ``docs/selector.md``),
+chosen on a tuning load cycle (seed 1) and confirmed on the validation cycle
+of ``h2df agent validate`` (seed 2024), IMEP RMSE in bar:
+
+- PPO tracks better in steady state (alone: 0.125 against TD3's 0.189 over
+  the steady cycles of the tuning cycle) and near the limits (0.148 against
+  0.324, with its NOx peak at 47 % of the soft limit against TD3's 76 %):
+  PPO leads there.
+- TD3 answers large steps better: leading only in transients (PPO elsewhere)
+  gives 0.281 / 0.191 (tuning / validation) against 0.287 / 0.195 for PPO
+  everywhere and 0.297 / 0.233 for TD3 everywhere; the best of all eight
+  leader combinations.
+- The transient thresholds decide how long TD3 keeps the lead: with a step
+  of 0.05 bar and an error of 0.3 bar it also takes ramps and settling and
+  the cascade gets worse (0.290 / 0.207); 0.2 bar per cycle (steps and steep
+  ramps, not the usual ramps of the load cycles) and 0.6 bar (about four times
+  the plant model's one-step IMEP error) lie in a flat optimum.
+- ``near_limit_fraction`` 0.9 marks the top of the load range (IMEP above
+  8.55 bar) and any NOx above 1080 ppm, soot above 0.72 mg/m^3 or MPRR above
+  10.8 bar/deg.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+
+import numpy as np
+from h2df_plant.bag import message_class
+from h2df_plant.gru import GruPlant
+from h2df_plant.signals import BASE_CALIBRATION, OUTPUT_HARD_LIMITS, OUTPUT_SOFT_LIMITS, OUTPUTS, clip_to_bounds
+
+from h2df_agent.fallback_map import FallbackMap
+from h2df_agent.observation import GruObserver
+from h2df_agent.shield import bound_and_rate_limit
+
+Actuation = message_class("h2df_msgs/msg/Actuation")
+"""The rosbags Actuation class, for its SOURCE_* and SHIELD_* constants (defined once, in the .msg file)."""
+
+STEADY, TRANSIENT, NEAR_LIMIT = "steady", "transient", "near_limit"
+OPERATING_STATES = (STEADY, TRANSIENT, NEAR_LIMIT)
+"""The operating states, each with its order of agents."""
+FALLBACK, HOLD = "fallback", "hold"
+"""The ``chosen`` names of the two sources that are not agents; no agent may be called so."""
+
+DEFAULT_MARGIN = 0.1
+"""Default margin: a predicted output must stay at most 90 % of its hard limit."""
+
+
+def output_ceiling(margin: float) -> np.ndarray:
+    """(4,) the highest output a prediction may reach with ``margin``: ``(1 - margin) x`` each hard limit."""
+    return (1.0 - margin) * OUTPUT_HARD_LIMITS
+
+
+@dataclass(frozen=True)
+class SelectorConfig:
+    """Which agents the selector cascades over, in which order per operating state, and how strictly."""
+
+    agents: tuple[str, ...] = ("ppo", "td3")
+    """The agents whose candidates are expected every cycle (the order of those no state order names)."""
+    steady_order: tuple[str, ...] = ("ppo", "td3")
+    """Order of the agents in steady state (PPO tracks better there); agents it does not name follow in
+    ``agents`` order, names that are not in ``agents`` are skipped."""
+    transient_order: tuple[str, ...] = ("td3", "ppo")
+    """Order of the agents while the request moves or is not met (TD3 answers large steps better)."""
+    near_limit_order: tuple[str, ...] = ("ppo", "td3")
+    """Order of the agents near an output limit (PPO tracks better and keeps more margin there)."""
+    margin: float = DEFAULT_MARGIN
+    """A candidate passes only if every output of the GRU's one-step prediction is at most
+    ``(1 - margin)`` x its hard limit."""
+    transient_step_bar: float = 0.2
+    """Transient when the request changes by more than this from cycle k to k+1 [bar]."""
+    transient_error_bar: float = 0.6
+    """Transient when the request for k+1 differs from the IMEP measured in k by more than this [bar]."""
+    near_limit_fraction: float = 0.9
+    """Near a limit when an output (measured in k, or predicted for k+1 with the last actuation held) is
+    above this fraction of its soft limit."""
+
+    def __post_init__(self) -> None:
+        for name in ("agents", *(f"{state}_order" for state in OPERATING_STATES)):
+            value = getattr(self, name)
+            if isinstance(value, str) or not all(isinstance(a, str) and a for a in value):
+                raise ValueError(f"{name} must be a list of agent names, got {value!r}")
+            if len(set(value)) != len(value):
+                raise ValueError(f"{name} names an agent twice: {list(value)}")
+            object.__setattr__(self, name, tuple(value))
+        reserved = sorted({FALLBACK, HOLD} & set(self.agents))
+        if reserved:
+            raise ValueError(f"agents may not be called {', '.join(reserved)}: those names mean the selector's "
+                             "own sources")
+        if not (math.isfinite(self.margin) and 0.0 <= self.margin < 1.0):
+            raise ValueError(f"margin must be in [0, 1), got {self.margin}")
+        for name in ("transient_step_bar", "transient_error_bar", "near_limit_fraction"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} must be a positive number, got {value}")
+
+    def order(self, state: str) -> tuple[str, ...]:
+        """The agents in cascade order for operating ``state``."""
+        named = [a for a in getattr(self, f"{state}_order") if a in self.agents]
+        return (*named, *(a for a in self.agents if a not in named))
+
+
+@dataclass(frozen=True)
+class EngineInput:
+    """Engine cycle k as the selector needs it (the content of an ``EngineCycle`` message)."""
+
+    cycle: int
+    """Cycle counter k."""
+    outputs: np.ndarray
+    """(4,) IMEP [bar], NOx [ppm], soot [mg/m^3], MPRR [bar/deg] measured in k."""
+    applied: np.ndarray
+    """(4,) the actuation applied in k, message units: the shield's starting point for k+1."""
+    stale: bool = False
+    """The source had no fresh measurement (``EngineCycle.STATUS_STALE``)."""
+
+    def problem(self) -> str:
+        """Why the cycle cannot be used (``"stale"``, ``"non-finite"``), or ``""`` if it can."""
+        if self.stale:
+            return "stale"
+        if not (np.isfinite(self.outputs).all() and np.isfinite(self.applied).all()):
+            return "non-finite"
+        return ""
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The actuation for cycle k+1 and why: what ``Actuation`` and ``SelectorStatus`` carry."""
+
+    cycle: int
+    """The cycle the actuation is for, k+1."""
+    answers_cycle: int
+    """The engine cycle it answers, k."""
+    actuation: np.ndarray
+    """(4,) the actuation to apply, message units: within the bounds and rate limits."""
+    source: int
+    """``Actuation.SOURCE_*``."""
+    chosen: str
+    """The chosen agent's name, ``"fallback"`` or ``"hold"``."""
+    leader: str
+    """The source the cascade tried first (an agent, or ``"fallback"`` when no agent was tried)."""
+    reason: str
+    """Why, in words, e.g. ``"ppo late; td3 passed"``."""
+    operating_state: str
+    """The operating state that set the order (``""`` when none was determined: no request, invalid cycle)."""
+    candidates: tuple[str, ...]
+    """The agents considered, in cascade order."""
+    rejections: tuple[str, ...]
+    """Per agent in ``candidates``: ``""`` if accepted or not reached, else why it was rejected."""
+    predicted: np.ndarray
+    """(4,) the GRU's one-step prediction of k+1 under ``actuation`` (NaN when there is none)."""
+    shield_flags: int
+    """``Actuation.SHIELD_*`` bits: what the shield changed or rejected in this cycle."""
+    interventions: int
+    """Shield interventions in this cycle: rejected candidates, plus a clip and a rate limit of the applied."""
+    reference_bar: float
+    """The load request for k+1 the decision was made for (NaN for a hold without one)."""
+    agent: str = field(init=False)
+    """The chosen agent's name, ``""`` unless ``source`` is ``SOURCE_AGENT`` (the ``Actuation.agent`` field)."""
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "agent", self.chosen if self.source == Actuation.SOURCE_AGENT else "")
+
+
+def operating_state(config: SelectorConfig, measured: np.ndarray, predicted_hold: np.ndarray,
+                    reference_next: float, reference_now: float) -> str:
+    """The operating state of cycle k (see the module docstring): ``near_limit``, ``transient`` or ``steady``.
+
+    ``measured`` (4,) are the outputs of k, ``predicted_hold`` (4,) the
+    prediction of k+1 with the last actuation held (NaN: not known),
+    ``reference_next`` and ``reference_now`` the requests for k+1 and k [bar].
+    """
+    near = config.near_limit_fraction * OUTPUT_SOFT_LIMITS
+    if np.any(measured > near) or np.any(predicted_hold > near):
+        return NEAR_LIMIT
+    if (abs(reference_next - reference_now) > config.transient_step_bar
+            or abs(reference_next - measured[0]) > config.transient_error_bar):
+        return TRANSIENT
+    return STEADY
+
+
+_CLIP_AND_RATE = (Actuation.SHIELD_CLIPPED_BOUNDS, Actuation.SHIELD_RATE_LIMITED)
+_NO_PREDICTION = np.full(len(OUTPUTS), np.nan)
+
+
+class Selector:
+    """The cascade over ``config.agents`` with the shield, the GRU's one-step check and the fallback map.
+
+    ``observer_model`` is the GRU plant model that predicts; ``fallback_map``
+    the safe map. One instance follows one engine: call :meth:`decide` once
+    per engine cycle, in cycle order.
+    """
+
+    def __init__(self, config: SelectorConfig, observer_model: GruPlant, fallback_map: FallbackMap) -> None:
+        self.config = config
+        self.fallback_map = fallback_map
+        self.observer = GruObserver(observer_model, 1)
+        self._ceiling = output_ceiling(config.margin)
+        self._force = ""
+        self._synced_cycle: int | None = None         # the engine cycle the observer was last stepped with
+        self._last_actuation: np.ndarray | None = None  # what the last decision applied
+        self._last_reference: float | None = None     # the request of the last decision
+
+    @property
+    def force(self) -> str:
+        """``""`` (the cascade decides), an agent's name or ``"fallback"``: the one source tried."""
+        return self._force
+
+    @force.setter
+    def force(self, name: str) -> None:
+        allowed = ("", *self.config.agents, FALLBACK)
+        if name not in allowed:
+            raise ValueError(f"force={name!r} is neither a configured agent ({', '.join(self.config.agents) or 'none'})"
+                             f" nor 'fallback'; use one of those, or '' to let the cascade decide")
+        self._force = name
+
+    def decide(self, engine: EngineInput, reference: float | None,
+               candidates: Mapping[str, np.ndarray]) -> Decision:
+        """The actuation for cycle ``engine.cycle + 1`` and why.
+
+        ``reference`` is the load request for k+1 [bar] (``None`` or NaN: not
+        here); ``candidates`` maps agent names to the actuation (4,) each
+        offered for k+1 in time (a configured agent without one is "late";
+        names that are not configured are ignored).
+        """
+        problem = engine.problem()
+        if problem:
+            self._synced_cycle = None
+            base = self._last_actuation
+        else:
+            base = clip_to_bounds(np.asarray(engine.applied, dtype=float))
+            self._track(engine)
+        if reference is None or not math.isfinite(reference):
+            reference = self._last_reference   # a missing request repeats the last one
+        if reference is None:
+            decision = self._hold(engine, base, problem)
+        elif problem:
+            decision = self._fallback_on_bad_input(engine, base, reference, problem)
+        else:
+            reference_now = self._last_reference if self._last_reference is not None else reference
+            decision = self._cascade(engine, base, reference, reference_now, candidates)
+        if reference is not None:
+            self._last_reference = reference
+        self._last_actuation = decision.actuation
+        return decision
+
+    def _track(self, engine: EngineInput) -> None:
+        """Step the observer with cycle k, or resynchronise it from k after a gap or an invalid cycle."""
+        applied, imep = np.asarray(engine.applied, dtype=float)[None], np.array([engine.outputs[0]], dtype=float)
+        if self._synced_cycle is not None and engine.cycle == self._synced_cycle + 1:
+            self.observer.step(applied, imep)
+        else:
+            self.observer.resync(applied, imep)
+        self._synced_cycle = engine.cycle
+
+    def _predict(self, actuation: np.ndarray) -> np.ndarray:
+        """The observer's one-step prediction (m, 4) for each of m actuations (m, 4), in one batched call."""
+        m = len(actuation)
+        return self.observer.plant.step(actuation, np.repeat(self.observer.imep_prev, m),
+                                        np.repeat(self.observer.hidden, m, axis=0))[0]
+
+    def _violation(self, predicted: np.ndarray) -> str:
+        """``""`` if every predicted output is within the ceiling, else which are not, in words."""
+        above = [f"{o.name} {y:.4g} > {c:.4g} {o.unit}" for o, y, c in zip(OUTPUTS, predicted, self._ceiling)
+                 if not y <= c]
+        return "predicted " + ", ".join(above) if above else ""
+
+    def _hold(self, engine: EngineInput, base: np.ndarray | None, problem: str) -> Decision:
+        """No load request yet: hold the last applied actuation (the base calibration if none is known)."""
+        actuation = base if base is not None else BASE_CALIBRATION.copy()
+        predicted = _NO_PREDICTION if problem else self._predict(actuation[None])[0]
+        flags = Actuation.SHIELD_STALE_INPUT if problem else 0
+        why = "no load request yet" + (f", engine cycle {engine.cycle} {problem}" if problem else "")
+        return Decision(cycle=engine.cycle + 1, answers_cycle=engine.cycle, actuation=actuation,
+                        source=Actuation.SOURCE_HOLD, chosen=HOLD, leader="", reason=f"{why}: hold",
+                        operating_state="", candidates=(), rejections=(), predicted=predicted, shield_flags=flags,
+                        interventions=0, reference_bar=math.nan)
+
+    def _fallback_on_bad_input(self, engine: EngineInput, base: np.ndarray | None, reference: float,
+                               problem: str) -> Decision:
+        """A stale or invalid engine cycle: the fallback, rate-limited from the last decision, no prediction."""
+        wanted = self.fallback_map.actuation(reference)
+        if base is None:
+            actuation, flags = wanted, 0
+        else:
+            shielded = bound_and_rate_limit(wanted, base)
+            actuation, flags = shielded.actuation, int(shielded.flags)
+        flags |= Actuation.SHIELD_STALE_INPUT
+        return Decision(cycle=engine.cycle + 1, answers_cycle=engine.cycle, actuation=actuation,
+                        source=Actuation.SOURCE_FALLBACK, chosen=FALLBACK, leader=FALLBACK,
+                        reason=f"engine cycle {engine.cycle} {problem}: fallback", operating_state="",
+                        candidates=(), rejections=(), predicted=_NO_PREDICTION, shield_flags=flags,
+                        interventions=sum(bool(flags & bit) for bit in _CLIP_AND_RATE), reference_bar=reference)
+
+    def _cascade(self, engine: EngineInput, base: np.ndarray, reference: float, reference_now: float,
+                 candidates: Mapping[str, np.ndarray]) -> Decision:
+        """A valid engine cycle with a request: the agents in order, then the fallback."""
+        # Everything this cycle may apply, shielded and predicted together: the held actuation, the
+        # fallback's, then each configured agent's finite candidate.
+        offered = {name: np.asarray(candidates[name], dtype=float) for name in self.config.agents
+                   if name in candidates}
+        finite = [name for name, u in offered.items() if np.isfinite(u).all()]
+        wanted = np.array([base, self.fallback_map.actuation(reference), *(offered[name] for name in finite)])
+        shielded = bound_and_rate_limit(wanted, base)   # the held one passes unchanged
+        predicted = self._predict(shielded.actuation)
+        row = {name: 2 + i for i, name in enumerate(finite)}
+
+        state = operating_state(self.config, engine.outputs, predicted[0], reference, reference_now)
+        if self._force:
+            order = () if self._force == FALLBACK else (self._force,)
+        else:
+            order = self.config.order(state)
+
+        flags, rejections, notes, chosen = 0, [], [], None
+        for name in order:
+            if chosen is not None:
+                rejections.append("")
+                continue
+            if name not in offered:
+                why, bit = "late", Actuation.SHIELD_LATE
+            elif name not in row:
+                why, bit = "non-finite", Actuation.SHIELD_NON_FINITE
+            else:
+                why, bit = self._violation(predicted[row[name]]), Actuation.SHIELD_PREDICTED_VIOLATION
+            if why:
+                flags |= bit
+                notes.append(f"{name} {why}")
+            else:
+                chosen = name
+                notes.append(f"{name} passed")
+            rejections.append(why)
+
+        interventions = sum(1 for why in rejections if why)
+        if chosen is None:
+            index, source, chosen = 1, Actuation.SOURCE_FALLBACK, FALLBACK
+            violation = self._violation(predicted[1])
+            if violation:
+                flags |= Actuation.SHIELD_PREDICTED_VIOLATION
+                notes.append(f"fallback {violation}, applied anyway (the safe map)")
+            else:
+                notes.append("fallback" if order or self._force else "no agents configured: fallback")
+        else:
+            index, source = row[chosen], Actuation.SOURCE_AGENT
+        applied_flags = int(shielded.flags[index])
+        flags |= applied_flags
+        interventions += sum(bool(applied_flags & bit) for bit in _CLIP_AND_RATE)
+        if self._force:
+            flags |= Actuation.SHIELD_FORCED
+            notes[0] = f"forced: {notes[0]}"
+        return Decision(cycle=engine.cycle + 1, answers_cycle=engine.cycle, actuation=shielded.actuation[index],
+                        source=source, chosen=chosen, leader=order[0] if order else FALLBACK,
+                        reason="; ".join(notes), operating_state=state, candidates=tuple(order),
+                        rejections=tuple(rejections), predicted=predicted[index], shield_flags=flags,
+                        interventions=interventions, reference_bar=reference)

@@ -1,0 +1,253 @@
+"""The selector core: the order rule, rejections that fall through to the next candidate or the fallback within
+the same cycle, force, the shield on every output, stale input, holding without a request, reasons filled."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from h2df_agent.fallback_map import load_fallback_map
+from h2df_agent.observation import GruObserver
+from h2df_agent.selector import (FALLBACK, HOLD, NEAR_LIMIT, STEADY, TRANSIENT, EngineInput, Selector, SelectorConfig,
+                                 operating_state)
+from h2df_plant import signals
+from h2df_plant.bag import message_class
+from h2df_plant.gru import load_plant
+from h2df_plant.plant_core import GruPlantSimulation
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
+
+Actuation = message_class("h2df_msgs/msg/Actuation")
+STEP = signals.ACTUATOR_MAX_STEP
+CONFIG = SelectorConfig(agents=("ppo", "td3"), steady_order=("ppo", "td3"), transient_order=("td3", "ppo"),
+                        near_limit_order=("ppo", "td3"))
+"""Orders fixed here, so that the tests do not depend on the measured defaults."""
+
+
+@pytest.fixture(scope="module")
+def plant(plant_dir):
+    return load_plant(plant_dir)
+
+
+@pytest.fixture(scope="module")
+def fallback():
+    return load_fallback_map()
+
+
+@pytest.fixture(scope="module")
+def engine(plant):
+    """Cycle 0 of the GRU surrogate settled at the base calibration (about 6.5 bar), as the plant node starts."""
+    record = GruPlantSimulation(plant).advance(None)
+    return EngineInput(cycle=0, outputs=record.outputs, applied=record.applied)
+
+
+@pytest.fixture
+def selector(plant, fallback):
+    return Selector(CONFIG, plant, fallback)
+
+
+def steady_request(engine: EngineInput) -> float:
+    """A request the engine already meets: no transient."""
+    return float(engine.outputs[0])
+
+
+def near(engine: EngineInput, u: np.ndarray) -> np.ndarray:
+    """A candidate half a rate-limit step from the applied actuation: inside every bound and limit."""
+    return engine.applied + 0.5 * STEP * np.sign(u)
+
+
+@pytest.mark.parametrize(("outputs", "held", "reference_next", "reference_now", "state"), [
+    ([6.5, 500.0, 0.3, 4.0], [6.5, 500.0, 0.3, 4.0], 6.5, 6.5, STEADY),
+    ([6.5, 500.0, 0.3, 4.0], [6.5, 500.0, 0.3, 4.0], 6.6, 6.5, STEADY),        # a slow ramp
+    ([6.5, 500.0, 0.3, 4.0], [6.5, 500.0, 0.3, 4.0], 7.5, 6.5, TRANSIENT),     # a step in the request
+    ([5.5, 500.0, 0.3, 4.0], [5.6, 500.0, 0.3, 4.0], 6.5, 6.5, TRANSIENT),     # the request not met
+    ([6.5, 1150.0, 0.3, 4.0], [6.5, 900.0, 0.3, 4.0], 7.5, 6.5, NEAR_LIMIT),   # measured NOx near its soft limit
+    ([6.5, 500.0, 0.3, 4.0], [6.5, 500.0, 0.3, 11.5], 6.5, 6.5, NEAR_LIMIT),   # predicted MPRR near its soft limit
+    ([6.5, 500.0, 0.3, 4.0], [np.nan] * 4, 6.5, 6.5, STEADY),                  # no prediction
+])
+def test_operating_state_rule(outputs, held, reference_next, reference_now, state):
+    config = SelectorConfig(transient_step_bar=0.2, transient_error_bar=0.6, near_limit_fraction=0.9)
+    assert operating_state(config, np.array(outputs), np.array(held), reference_next, reference_now) == state
+
+
+def test_each_state_orders_its_agents_then_the_rest():
+    config = SelectorConfig(agents=("ppo", "td3", "mpc"), steady_order=("mpc",), transient_order=("td3", "other"),
+                            near_limit_order=("ppo", "td3", "mpc"))
+    assert config.order(STEADY) == ("mpc", "ppo", "td3")
+    assert config.order(TRANSIENT) == ("td3", "ppo", "mpc")   # names not configured are skipped
+    assert config.order(NEAR_LIMIT) == ("ppo", "td3", "mpc")
+
+
+@pytest.mark.parametrize(("change", "message"), [
+    ({"agents": ("ppo", "ppo")}, "names an agent twice"),
+    ({"agents": ("ppo", "fallback")}, "may not be called fallback"),
+    ({"steady_order": "ppo"}, "must be a list of agent names"),
+    ({"margin": 1.0}, r"margin must be in \[0, 1\)"),
+    ({"transient_error_bar": 0.0}, "transient_error_bar must be a positive number"),
+    ({"near_limit_fraction": float("nan")}, "near_limit_fraction must be a positive number"),
+])
+def test_bad_configurations_are_refused(change, message):
+    with pytest.raises(ValueError, match=message):
+        dataclasses.replace(CONFIG, **change)
+
+
+def test_the_leader_passes_and_the_decision_explains_it(selector, engine):
+    candidate = near(engine, np.ones(4))
+    decision = selector.decide(engine, steady_request(engine), {"ppo": candidate, "td3": engine.applied})
+    assert (decision.cycle, decision.answers_cycle) == (1, 0)
+    assert (decision.source, decision.chosen, decision.agent, decision.leader) == (Actuation.SOURCE_AGENT, "ppo",
+                                                                                   "ppo", "ppo")
+    assert decision.operating_state == STEADY
+    assert decision.candidates == ("ppo", "td3") and decision.rejections == ("", "")
+    assert decision.reason == "ppo passed"
+    np.testing.assert_allclose(decision.actuation, candidate)
+    assert decision.shield_flags == 0 and decision.interventions == 0
+    expected = GruObserver(selector.observer.plant)
+    expected.resync(engine.applied[None], engine.outputs[:1])
+    np.testing.assert_allclose(decision.predicted, expected.predict(candidate[None])[0])
+
+
+@pytest.mark.parametrize(("leader", "why", "flag"), [
+    (np.full(4, np.nan), "non-finite", Actuation.SHIELD_NON_FINITE),
+    (np.array([0.3, 900.0, np.inf, 3.0]), "non-finite", Actuation.SHIELD_NON_FINITE),
+    (None, "late", Actuation.SHIELD_LATE),
+])
+def test_a_rejected_leader_falls_through_to_the_next_agent_in_the_same_cycle(selector, engine, leader, why, flag):
+    candidates = {"td3": engine.applied} if leader is None else {"ppo": leader, "td3": engine.applied}
+    decision = selector.decide(engine, steady_request(engine), candidates)
+    assert decision.chosen == "td3" and decision.leader == "ppo"
+    assert decision.rejections == (why, "")
+    assert decision.reason == f"ppo {why}; td3 passed"
+    assert decision.shield_flags == flag and decision.interventions == 1
+
+
+def predicted_imep(selector: Selector, engine: EngineInput, actuation: np.ndarray) -> float:
+    """The one-step IMEP a fresh selector predicts at its first decision (the observer resynced from ``engine``)."""
+    observer = GruObserver(selector.observer.plant)
+    observer.resync(engine.applied[None], engine.outputs[:1])
+    return float(observer.predict(actuation[None])[0, 0])
+
+
+def test_a_predicted_violation_falls_through(plant, fallback, engine):
+    more, less = near(engine, np.ones(4)), near(engine, -np.ones(4))
+    imep_more, imep_less = (predicted_imep(Selector(CONFIG, plant, fallback), engine, u) for u in (more, less))
+    assert imep_more > imep_less
+    ceiling = (imep_more + imep_less) / 2   # between the two: the first is predicted above it, the second not
+    selector = Selector(dataclasses.replace(CONFIG, margin=1.0 - ceiling / signals.output("imep").hard_limit),
+                        plant, fallback)
+    decision = selector.decide(engine, steady_request(engine), {"ppo": more, "td3": less})
+    assert decision.chosen == "td3"
+    assert decision.rejections[0].startswith("predicted imep") and decision.rejections[1] == ""
+    assert decision.reason.startswith("ppo predicted imep") and decision.reason.endswith("td3 passed")
+    assert decision.shield_flags == Actuation.SHIELD_PREDICTED_VIOLATION
+    assert decision.predicted[0] <= ceiling
+
+
+def test_no_candidate_passing_applies_the_fallback_shielded(selector, engine, fallback):
+    request = 8.5   # a step up: transient, td3 leads
+    decision = selector.decide(engine, request, {"ppo": np.full(4, np.nan)})
+    assert decision.source == Actuation.SOURCE_FALLBACK and decision.chosen == FALLBACK
+    assert (decision.operating_state, decision.leader) == (TRANSIENT, "td3")
+    assert decision.rejections == ("late", "non-finite")
+    assert decision.reason == "td3 late; ppo non-finite; fallback"
+    wanted = fallback.actuation(request)
+    np.testing.assert_allclose(decision.actuation, signals.limit_rate(wanted, engine.applied))
+    assert decision.shield_flags & Actuation.SHIELD_RATE_LIMITED
+    assert decision.interventions == 3   # two rejections and the rate limit
+
+
+def test_the_fallback_is_applied_even_when_predicted_to_violate(plant, fallback, engine):
+    selector = Selector(dataclasses.replace(CONFIG, margin=0.9), plant, fallback)   # nothing can pass 10 % of a limit
+    decision = selector.decide(engine, steady_request(engine), {"ppo": engine.applied, "td3": engine.applied})
+    assert decision.chosen == FALLBACK
+    assert decision.shield_flags & Actuation.SHIELD_PREDICTED_VIOLATION
+    assert "applied anyway (the safe map)" in decision.reason
+
+
+def test_without_agents_the_fallback_drives(plant, fallback, engine):
+    selector = Selector(dataclasses.replace(CONFIG, agents=()), plant, fallback)
+    decision = selector.decide(engine, steady_request(engine), {"ppo": engine.applied})
+    assert (decision.chosen, decision.leader, decision.candidates) == (FALLBACK, FALLBACK, ())
+    assert decision.reason == "no agents configured: fallback"
+
+
+def test_force_overrides_the_order_but_not_the_checks(selector, engine):
+    good = {"ppo": near(engine, np.ones(4)), "td3": engine.applied}
+    selector.force = "td3"
+    decision = selector.decide(engine, steady_request(engine), good)
+    assert (decision.chosen, decision.candidates, decision.reason) == ("td3", ("td3",), "forced: td3 passed")
+    assert decision.shield_flags == Actuation.SHIELD_FORCED
+
+    failing = selector.decide(dataclasses.replace(engine, cycle=1), steady_request(engine),
+                              {"ppo": engine.applied, "td3": np.full(4, np.nan)})
+    assert failing.chosen == FALLBACK and failing.reason == "forced: td3 non-finite; fallback"
+    both = Actuation.SHIELD_FORCED | Actuation.SHIELD_NON_FINITE
+    assert failing.shield_flags & both == both
+
+    selector.force = "fallback"
+    forced = selector.decide(dataclasses.replace(engine, cycle=2), steady_request(engine), good)
+    assert (forced.chosen, forced.leader, forced.reason) == (FALLBACK, FALLBACK, "forced: fallback")
+    assert forced.shield_flags & Actuation.SHIELD_FORCED
+
+    selector.force = ""
+    assert selector.decide(dataclasses.replace(engine, cycle=3), steady_request(engine), good).chosen == "ppo"
+    with pytest.raises(ValueError, match="force='mpc' is neither a configured agent"):
+        selector.force = "mpc"
+
+
+@pytest.mark.parametrize(("change", "why"), [
+    ({"stale": True}, "stale"),
+    ({"outputs": np.array([np.nan, 500.0, 0.3, 4.0])}, "non-finite"),
+    ({"applied": np.array([0.3, np.inf, -2.0, 3.0])}, "non-finite"),
+])
+def test_a_stale_or_invalid_engine_cycle_applies_the_fallback(selector, engine, fallback, change, why):
+    first = selector.decide(engine, 6.5, {"ppo": engine.applied, "td3": engine.applied})
+    bad = dataclasses.replace(engine, cycle=1, **change)
+    decision = selector.decide(bad, 8.5, {"ppo": engine.applied, "td3": engine.applied})
+    assert decision.chosen == FALLBACK and decision.reason == f"engine cycle 1 {why}: fallback"
+    assert decision.shield_flags & Actuation.SHIELD_STALE_INPUT
+    assert np.isnan(decision.predicted).all()
+    np.testing.assert_allclose(decision.actuation, signals.limit_rate(fallback.actuation(8.5), first.actuation))
+
+
+def test_without_any_request_the_last_actuation_is_held(selector, engine):
+    decision = selector.decide(engine, None, {"ppo": engine.applied})
+    assert (decision.source, decision.chosen) == (Actuation.SOURCE_HOLD, HOLD)
+    assert decision.reason == "no load request yet: hold"
+    np.testing.assert_array_equal(decision.actuation, engine.applied)
+    # Once a request came, a missing one repeats it.
+    selector.decide(dataclasses.replace(engine, cycle=1), 6.0, {})
+    again = selector.decide(dataclasses.replace(engine, cycle=2), float("nan"), {})
+    assert again.chosen == FALLBACK and again.reference_bar == 6.0
+
+
+def test_the_observer_resynchronises_after_a_gap(plant, fallback, engine):
+    candidates = {"ppo": engine.applied, "td3": engine.applied}
+    followed = Selector(CONFIG, plant, fallback)
+    for k in range(5):
+        followed.decide(dataclasses.replace(engine, cycle=k), 6.5, candidates)
+    after_gap = followed.decide(dataclasses.replace(engine, cycle=20), 6.5, candidates)
+    fresh = Selector(CONFIG, plant, fallback).decide(dataclasses.replace(engine, cycle=20), 6.5, candidates)
+    np.testing.assert_allclose(after_gap.predicted, fresh.predicted)
+
+
+actuations = arrays(float, 4, elements=st.one_of(st.floats(-1e4, 1e4), st.just(np.nan), st.just(np.inf)))
+
+
+@settings(max_examples=200, deadline=None)
+@given(ppo=actuations, td3=actuations, start=arrays(float, 4, elements=st.floats(0.0, 1.0)),
+       request=st.floats(0.0, 15.0), stale=st.booleans())
+def test_every_decision_is_finite_inside_the_bounds_and_rate_limits(plant, fallback, engine, ppo, td3, start,
+                                                                    request, stale):
+    applied = signals.ACTUATOR_LOWER + start * (signals.ACTUATOR_UPPER - signals.ACTUATOR_LOWER)
+    selector = Selector(CONFIG, plant, fallback)
+    decision = selector.decide(EngineInput(0, engine.outputs, applied), request, {"ppo": ppo, "td3": td3})
+    for previous, decision in ((applied, decision), (decision.actuation, selector.decide(
+            EngineInput(1, engine.outputs, decision.actuation, stale=stale), request, {"ppo": td3, "td3": ppo}))):
+        u = decision.actuation
+        assert np.isfinite(u).all()
+        assert np.all((u >= signals.ACTUATOR_LOWER) & (u <= signals.ACTUATOR_UPPER))
+        assert np.all(np.abs(u - previous) <= STEP * (1 + 1e-12))
+        assert decision.reason and len(decision.rejections) == len(decision.candidates)
