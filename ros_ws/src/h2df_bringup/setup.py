@@ -20,6 +20,7 @@ setup(
     entry_points={
         "console_scripts": [
             "reference_node = h2df_bringup.reference_node:main",
+            "recorder_node = h2df_bringup.recorder_node:main",
         ],
     },
 )

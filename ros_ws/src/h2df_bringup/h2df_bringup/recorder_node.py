@@ -1,0 +1,121 @@
+"""The recorder node: every ``/h2df`` topic and ``/diagnostics`` into ``<run_dir>/bag/``, a rosbag2 MCAP bag.
+
+``ros2 run h2df_bringup recorder_node --ros-args -p run_dir:=runs/<id>`` with parameters:
+
+- ``run_dir``: the run directory; the bag goes to ``<run_dir>/bag/``. An
+  existing ``bag/`` that is not empty is refused (exit status 2): a bag is
+  never overwritten.
+- ``topics``: the topics to record, each one of ``h2df_plant.topics.MESSAGE_TYPES``
+  (default: all of them).
+- ``flush_period_s``: how often what was received is made safe in the files
+  (at most 1 s, default 0.5 s).
+
+Messages are written as the subscriptions deliver them, serialised CDR
+(``raw=True``, never deserialised), with the time of receipt (ROS clock, never
+decreasing) as log time. Every topic is subscribed with :data:`RECORDER_QOS`:
+reliable like ``CYCLE_QOS``, with a deeper queue, so that a burst or a pause
+of this process (a flush, a busy machine) loses nothing.
+
+Stopping: on SIGINT or SIGTERM rclpy's signal handlers end the spin after the
+callback that runs; the bag is then closed (indexed summary and final
+``metadata.yaml``) and the node exits with status 0. Crash safety: every
+``flush_period_s`` the bag is flushed as :mod:`h2df_plant.bag` describes, so a
+recorder killed with SIGKILL leaves a bag that rosbags and the mcap library
+open, holding everything received up to the last flush (at most
+``flush_period_s`` lost). In the rare case that the kill tore the last write,
+``h2df_plant.bag.recover_bag`` (run by ``h2df report``) cuts the torn record off.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import pathlib
+
+import rclpy.logging
+from h2df_plant.bag import BagWriter
+from h2df_plant.graph import CYCLE_QOS, run_node
+from h2df_plant.topics import MESSAGE_TYPES
+from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.node import Node
+from rclpy.qos import QoSProfile
+
+BAG_DIR = "bag"
+"""The bag's directory inside a run directory."""
+MAX_FLUSH_PERIOD_S = 1.0
+"""The longest allowed flush period: a killed recorder loses at most this much."""
+RECORDER_QOS = QoSProfile(depth=1000, reliability=CYCLE_QOS.reliability, history=CYCLE_QOS.history)
+"""``CYCLE_QOS`` (reliable, keep last) with a queue of 1,000 messages instead of 50. On the 2-core development
+machine under load, the recorder then kept all of 10,000 messages published at 2,000 and 3,000 per second (a
+lockstep graph run publishes about 1,300), where a queue of 50 lost 0.3 to 24 % (bench/bench_recorder.py). The
+depth does not enter QoS matching: every publisher of the graph still matches."""
+
+
+def ros_message_type(name: str) -> type:
+    """The generated Python class of a ROS message type name, e.g. ``"h2df_msgs/msg/EngineCycle"``."""
+    package, _, type_name = name.split("/")
+    return getattr(importlib.import_module(f"{package}.msg"), type_name)
+
+
+class RecorderNode(Node):
+    """Subscribes to the configured topics and writes each message, as received, into the run's bag."""
+
+    def __init__(self) -> None:
+        super().__init__("recorder")
+        describe = lambda text: ParameterDescriptor(description=text)  # noqa: E731
+        run_dir = self.declare_parameter(
+            "run_dir", "", describe("run directory; the bag goes to <run_dir>/bag/ (must not hold a bag)")).value
+        topics = self.declare_parameter(
+            "topics", list(MESSAGE_TYPES), describe("topics to record (default: every h2df topic and /diagnostics)")
+        ).value
+        flush_period_s = self.declare_parameter(
+            "flush_period_s", 0.5, describe(f"seconds between flushes to disk (at most {MAX_FLUSH_PERIOD_S})")).value
+
+        if not run_dir:
+            raise ValueError("parameter run_dir is required: -p run_dir:=<directory> (the bag goes to <run_dir>/bag/)")
+        if unknown := [t for t in topics if t not in MESSAGE_TYPES]:
+            raise ValueError(f"parameter topics: unknown {', '.join(unknown)}; known: {', '.join(MESSAGE_TYPES)}")
+        if not 0.0 < flush_period_s <= MAX_FLUSH_PERIOD_S:
+            raise ValueError(f"parameter flush_period_s={flush_period_s} must be in (0, {MAX_FLUSH_PERIOD_S}] s")
+        topics = list(dict.fromkeys(topics))   # each once, in the given order
+        bag_dir = pathlib.Path(run_dir) / BAG_DIR
+        if bag_dir.is_dir() and not any(bag_dir.iterdir()):
+            bag_dir.rmdir()   # an empty folder made for the bag is taken
+        if bag_dir.exists():
+            raise ValueError(f"{bag_dir} exists and is not empty; a bag is never overwritten: choose another run_dir")
+
+        self._bag = BagWriter(bag_dir, {"recorder": json.dumps({"topics": topics, "flush_period_s": flush_period_s})})
+        self._bag.open()
+        for topic in topics:
+            self._bag.add_topic(topic, MESSAGE_TYPES[topic])
+        self._bag.flush()   # metadata.yaml names every topic from the start
+        self._last_ns = 0
+        self._written = dict.fromkeys(topics, 0)
+        for topic in topics:
+            self.create_subscription(ros_message_type(MESSAGE_TYPES[topic]), topic,
+                                     lambda cdr, topic=topic: self._record(topic, cdr), RECORDER_QOS, raw=True)
+        self.create_timer(flush_period_s, self._bag.flush)
+        self.get_logger().info(f"recording {len(topics)} topics into {bag_dir}, flushed every {flush_period_s} s")
+
+    def _record(self, topic: str, cdr: bytes) -> None:
+        self._last_ns = max(self._last_ns, self.get_clock().now().nanoseconds)   # unindexed reads need log-time order
+        self._bag.write_raw(topic, self._last_ns, cdr)
+        self._written[topic] += 1
+
+    def destroy_node(self) -> None:
+        """Close the bag (indexed summary, final metadata.yaml), then destroy the node."""
+        if self._bag is not None:
+            self._bag.close()
+            self._bag = None
+            # rclpy's context may be shut down already (SIGINT, SIGTERM): a logger that has no /rosout publisher
+            rclpy.logging.get_logger(f"{self.get_name()}.bag").info(
+                "closed the bag: " + ", ".join(f"{t} {n}" for t, n in self._written.items()))
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> None:
+    run_node(RecorderNode, args)
+
+
+if __name__ == "__main__":
+    main()
