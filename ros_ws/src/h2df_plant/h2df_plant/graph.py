@@ -11,6 +11,7 @@ from collections.abc import Callable
 
 import rclpy
 from builtin_interfaces.msg import Time
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -37,8 +38,8 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> No
     """Create the node, spin it until Ctrl-C or shutdown, and exit.
 
     A ``ValueError`` or ``FileNotFoundError`` while the node is made (a bad
-    parameter, a missing file) is printed as one line and exits with status 2,
-    before anything was published.
+    parameter, a missing file) or a parameter of the wrong type is printed as
+    one line and exits with status 2, before anything was published.
     """
     rclpy.init(args=args)
     node = None
@@ -50,6 +51,10 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None) -> No
         pass
     except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
+        status = 2
+    except ParameterException as error:
+        print(f"error: {error}; give the value in the parameter's type (a float with a decimal point, 1.0; "
+              "a string that reads as a number quoted, 'name:=\"nan\"')", file=sys.stderr)
         status = 2
     finally:
         if node is not None:
