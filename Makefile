@@ -15,7 +15,7 @@ BUILD_STAMP := ros_ws/install/.h2df-built
 # (the symlink install links them), so editing a module costs no rebuild.
 WORKSPACE_SOURCES := $(shell find ros_ws/src -type f -not -path 'ros_ws/src/*/h2df_*/*' -not -name '*.pyc' 2>/dev/null)
 
-.PHONY: setup demo test plant-model policies clean help
+.PHONY: setup demo test plant-model policies fallback-map clean help
 
 help:
 	@echo "make setup  - create .venv, install pinned dependencies, build ros_ws (idempotent)"
@@ -23,6 +23,7 @@ help:
 	@echo "make test   - set up if needed, then run the whole test suite"
 	@echo "make plant-model - re-fit the shipped GRU plant on Test_502 (about 10 minutes) and ship it"
 	@echo "make policies - re-train the shipped PPO and TD3 policies on the shipped plant (about 15 minutes) and ship them"
+	@echo "make fallback-map - re-fit the shipped fallback map on Test_502 against the shipped plant (seconds) and ship it"
 	@echo "make clean  - remove .venv and the workspace build"
 
 setup: $(BUILD_STAMP)
@@ -66,6 +67,7 @@ plant-model: setup
 	cp $$run/fit/metrics.json $$run/fit/*.png docs/plant_test502/ && \
 	echo "shipped $$run/fit/plant as $(SHIPPED_PLANT)"
 
+SHIPPED_FALLBACK_MAP := ros_ws/src/h2df_agent/h2df_agent/data/fallback_map
 SHIPPED_POLICIES := ros_ws/src/h2df_agent/h2df_agent/data/policies
 policies: setup
 	source env.sh && run=runs/policies-$$(date +%Y%m%d-%H%M%S) && \
@@ -75,6 +77,12 @@ policies: setup
 	    rm -rf $(SHIPPED_POLICIES)/$$algo && cp -r $$run/$$algo/policy $(SHIPPED_POLICIES)/$$algo && \
 	    cp $$run/$$algo/learning_curve.* $$run/$$algo/metrics.json $$run/$$algo/config.json docs/policies/$$algo/; \
 	done && echo "shipped the policies of $$run"
+
+fallback-map: setup
+	source env.sh && run=runs/fallback-map-$$(date +%Y%m%d-%H%M%S) && \
+	h2df agent fit-fallback --data "$$H2DF_DATA_DIR/Test_502_NoPress.mat" --out $$run && \
+	rm -rf $(SHIPPED_FALLBACK_MAP) && cp -r $$run/fallback_map $(SHIPPED_FALLBACK_MAP) && \
+	cp $$run/fallback_map.png docs/fallback_map.png && echo "shipped the fallback map of $$run"
 
 clean:
 	rm -rf $(VENV) ros_ws/build ros_ws/install ros_ws/log

@@ -16,6 +16,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     add_train(commands)
     add_validate(commands)
     add_curves(commands)
+    add_fit_fallback(commands)
 
 
 def load_config(default, path: pathlib.Path | None):
@@ -79,22 +80,32 @@ def train_command(args: argparse.Namespace) -> int:
 
 
 def add_validate(commands: argparse._SubParsersAction) -> None:
-    """``h2df agent validate --policy POLICY --plant PLANT|virtual --reference REF.csv|generated ...``."""
+    """``h2df agent validate [--controller policy|mpc] --policy POLICY --plant PLANT|virtual --reference ...``."""
     parser = commands.add_parser(
-        "validate", help="run a policy closed loop over a long load cycle on the GRU plant or the virtual engine",
-        description="Run the NumPy policy closed loop (observation builder, GRU observer, shield as in training) "
-                    "over a load cycle: the generated 5,000-cycle validation cycle or a CSV (one column "
-                    "imep_ref_bar, one row per cycle). Writes the run directory: bag/ (MCAP, cycle by cycle), "
-                    "metrics.json, config.json and validation.png.")
-    parser.add_argument("--policy", type=pathlib.Path, required=True, metavar="POLICY", help="policy artifact")
+        "validate", help="run a policy or the GRU NMPC closed loop over a long load cycle on the GRU plant or the "
+                         "virtual engine",
+        description="Run the NumPy policy (observation builder, GRU observer, shield as in training) or the GRU "
+                    "NMPC (h2df_agent.nmpc, through the same shield) closed loop over a load cycle: the generated "
+                    "5,000-cycle validation cycle or a CSV (one column imep_ref_bar, one row per cycle). Writes "
+                    "the run directory: bag/ (MCAP, cycle by cycle), metrics.json (with the compute time per "
+                    "cycle), config.json and validation.png.")
+    parser.add_argument("--controller", choices=("policy", "mpc"), default="policy",
+                        help="what drives the loop: the policy artifact of --policy (default) or the GRU NMPC")
+    parser.add_argument("--policy", type=pathlib.Path, default=None, metavar="POLICY",
+                        help="policy artifact (with --controller policy)")
     parser.add_argument("--plant", required=True, metavar="PLANT|virtual",
                         help="GRU plant artifact directory, or 'virtual' for the virtual engine")
     parser.add_argument("--reference", default="generated", metavar="REF.csv|generated",
                         help="load cycle: 'generated' (default) or a CSV file")
     parser.add_argument("--observer", type=pathlib.Path, default=None, metavar="PLANT",
-                        help="the plant artifact the policy was trained on, if it no longer lies where its spec says")
+                        help="the plant artifact the policy was trained on, if it no longer lies where its spec says; "
+                             "with --controller mpc the GRU artifact the NMPC predicts with (default: the shipped "
+                             "plant)")
     parser.add_argument("--config", type=pathlib.Path, default=None, metavar="FILE",
                         help="YAML or JSON file overriding settings of ValidationConfig (h2df_training.validation)")
+    parser.add_argument("--nmpc-config", type=pathlib.Path, default=None, metavar="FILE",
+                        help="with --controller mpc: YAML or JSON file overriding settings of NmpcConfig "
+                             "(h2df_agent.nmpc; default: the public H2DF NMPC's formulation)")
     parser.add_argument("--json", type=pathlib.Path, default=None, metavar="OUT.json",
                         help="also write the metrics here")
     parser.add_argument("--out", type=pathlib.Path, required=True, metavar="RUN_DIR",
@@ -104,11 +115,22 @@ def add_validate(commands: argparse._SubParsersAction) -> None:
 
 def validate_command(args: argparse.Namespace) -> int:
     """Validate, write the run directory, print the main figures."""
-    from h2df_training.validation import ValidationConfig, validate, write_json
+    from h2df_agent.nmpc import NmpcConfig
+    from h2df_training.validation import ValidationConfig, validate, validate_mpc, write_json
 
     config = load_config(ValidationConfig(), args.config)
+    if args.controller == "policy" and args.policy is None:
+        raise UserError("--policy POLICY is needed to validate a policy (or choose --controller mpc)")
+    if args.controller == "policy" and args.nmpc_config is not None:
+        raise UserError("--nmpc-config configures the NMPC: use it with --controller mpc")
+    if args.controller == "mpc" and args.policy is not None:
+        raise UserError("--controller mpc validates the NMPC, not a policy: leave out --policy")
     try:
-        metrics = validate(args.policy, args.plant, args.reference, config, args.out, observer=args.observer)
+        if args.controller == "mpc":
+            nmpc_config = load_config(NmpcConfig(), args.nmpc_config)
+            metrics = validate_mpc(args.plant, args.reference, config, args.out, nmpc_config, model=args.observer)
+        else:
+            metrics = validate(args.policy, args.plant, args.reference, config, args.out, observer=args.observer)
     except (ValueError, FileExistsError) as error:
         raise UserError(str(error)) from None
     if args.json is not None:
@@ -116,7 +138,9 @@ def validate_command(args: argparse.Namespace) -> int:
         write_json(args.json, metrics)
     limits = ", ".join(f"{name} {m['cycles_above_hard']}" for name, m in metrics["limits"].items())
     print(f"wrote {args.out}: {metrics['cycles']} cycles, IMEP RMSE {metrics['imep_rmse_bar']:.3f} bar "
-          f"(largest error {metrics['imep_max_abs_error_bar']:.2f} bar); cycles above the hard limits: {limits}")
+          f"(largest error {metrics['imep_max_abs_error_bar']:.2f} bar); cycles above the hard limits: {limits}; "
+          f"compute time per cycle {metrics['compute_time_us']['median']:.0f} us median, "
+          f"{metrics['compute_time_us']['p99']:.0f} us p99")
     return 0
 
 
@@ -144,4 +168,45 @@ def curves_command(args: argparse.Namespace) -> int:
               f"(worst {group['min_return'][-1]:.2f}, best {group['max_return'][-1]:.2f}) "
               f"after {group['env_steps'][-1]:,} steps")
     print(f"wrote {args.out}")
+    return 0
+
+
+def add_fit_fallback(commands: argparse._SubParsersAction) -> None:
+    """``h2df agent fit-fallback --data MAT|BAG_DIR [--plant PLANT] [--config FILE] --out RUN_DIR``."""
+    parser = commands.add_parser(
+        "fit-fallback", help="fit the selector's fallback map (load request -> safe actuation) from engine data",
+        description="Fit the fallback map from engine data (settled cycles well under the soft limits, binned by "
+                    "IMEP, per-bin medians of the actuation), then verify and correct it with the GRU plant held in "
+                    "steady state at each knot (doi_main searched so that the IMEP meets the request with every "
+                    "output at most (1 - margin) x its hard limit). Writes the run directory: fallback_map/ (the "
+                    "artifact, its spec with what the map achieves per knot), fallback_map.png and config.json.")
+    parser.add_argument("--data", type=pathlib.Path, required=True, metavar="MAT|BAG_DIR",
+                        help="a logged test file (e.g. $H2DF_DATA_DIR/Test_502_NoPress.mat) or a bag of EngineCycle "
+                             "messages (e.g. from `h2df data import`)")
+    parser.add_argument("--plant", type=pathlib.Path, default=None, metavar="PLANT",
+                        help="GRU plant artifact to verify with (default: the one shipped with h2df_plant)")
+    parser.add_argument("--config", type=pathlib.Path, default=None, metavar="FILE",
+                        help="YAML or JSON file overriding settings of FallbackFitConfig (h2df_training.fallback_fit)")
+    parser.add_argument("--out", type=pathlib.Path, required=True, metavar="RUN_DIR",
+                        help="run directory to create (must not exist)")
+    parser.set_defaults(func=fit_fallback_command)
+
+
+def fit_fallback_command(args: argparse.Namespace) -> int:
+    """Fit, write the run directory, print what the map achieves."""
+    from h2df_plant.gru import DEFAULT_PLANT_DIR
+    from h2df_training.fallback_fit import ARTIFACT_DIR, FallbackFitConfig, fit_fallback_map
+
+    config = load_config(FallbackFitConfig(), args.config)
+    try:
+        spec = fit_fallback_map(args.data, args.plant or DEFAULT_PLANT_DIR, config, args.out)
+    except (ValueError, FileExistsError) as error:
+        raise UserError(str(error)) from None
+    result = spec["verification"]["summary"]
+    margins = ", ".join(f"{name} {value:.2f}" for name, value in result["min_margin_to_hard"].items())
+    print(f"wrote {args.out / ARTIFACT_DIR}: {spec['knots']} knots from {spec['fit']['cycles_kept']} of "
+          f"{spec['fit']['data_cycles']} cycles; steady-state IMEP error at the knots RMS "
+          f"{result['knots_rms_imep_error_bar']:.3f} bar, largest {result['knots_max_abs_imep_error_bar']:.3f} bar; "
+          f"smallest margin to the hard limits: {margins} (required {result['required_margin']}); "
+          f"all safe: {result['all_safe']}")
     return 0

@@ -1,9 +1,11 @@
 """The ``h2df`` command: one entry point, one subcommand group per part of the workflow.
 
 Each group lives in its own module with ``add_commands(subparsers)``, which
-adds its subcommands; each subcommand sets ``func(args) -> int`` (the exit
-status). Errors a user can fix (a missing file, a bad value) are raised as
-:class:`UserError` and printed as one line, exit status 2.
+adds its subcommands, or, for a group that is one command (``h2df report
+RUN_DIR``), ``add_arguments(parser)``; each (sub)command sets
+``func(args) -> int`` (the exit status). Errors a user can fix (a missing
+file, a bad value) are raised as :class:`UserError` and printed as one line,
+exit status 2.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ GROUPS = {
     "agent": ("h2df_training.agent_commands", "train, validate and export RL agents"),
     "engine": ("h2df_training.engine_commands", "fit and evaluate the virtual engine"),
     "rig": ("h2df_training.rig_commands", "drive the test bench or the virtual one through the MABX bridge"),
+    "report": ("h2df_training.report_commands", "turn a run's bag into metrics.json and plots"),
 }
 """Subcommand group -> (module that adds its commands, one-line help)."""
 
@@ -34,8 +37,12 @@ def build_parser() -> argparse.ArgumentParser:
     groups = parser.add_subparsers(dest="group", metavar="GROUP", required=True)
     for name, (module_name, help_text) in GROUPS.items():
         group = groups.add_parser(name, help=help_text, description=help_text)
-        commands = group.add_subparsers(dest="command", metavar="COMMAND", required=True)
-        importlib.import_module(module_name).add_commands(commands)
+        module = importlib.import_module(module_name)
+        if hasattr(module, "add_arguments"):   # a group that is one command
+            module.add_arguments(group)
+            group.set_defaults(command=None)
+        else:
+            module.add_commands(group.add_subparsers(dest="command", metavar="COMMAND", required=True))
     return parser
 
 
@@ -45,7 +52,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return args.func(args)
     except (UserError, FileNotFoundError) as error:
-        print(f"h2df {args.group} {args.command}: error: {error}", file=sys.stderr)
+        print(f"h2df {' '.join(filter(None, (args.group, args.command)))}: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -1,13 +1,16 @@
-"""Fit metrics, the same everywhere (plant model, virtual engine, published model).
+"""Metrics computed the same everywhere: model fits and closed-loop runs.
 
-RMSE in physical units; RMSPE as the paper and the public code define it,
-100 * RMSE / (max - min of the training targets); R^2.
+Fit metrics (plant model, virtual engine, published model): RMSE in physical
+units; RMSPE as the paper and the public code define it, 100 * RMSE / (max -
+min of the training targets); R^2. Closed-loop metrics (validation and the
+report of any run's bag): tracking, limits, emissions, fuel, shield activity.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from h2df_plant.signals import OUTPUTS
+from h2df_plant.bag import message_class
+from h2df_plant.signals import OUTPUT_HARD_LIMITS, OUTPUT_SOFT_LIMITS, OUTPUTS
 
 
 def fit_metrics(predicted: np.ndarray, measured: np.ndarray, train_range: np.ndarray) -> dict[str, dict[str, float]]:
@@ -36,3 +39,72 @@ def format_metrics(metrics: dict[str, dict[str, float]]) -> str:
     for name, m in metrics.items():
         lines.append(f"{name:<8}{m['rmse']:>12.4g} {m['unit']:<12}{m['rmspe']:>9.2f}{m['r2']:>8.3f}")
     return "\n".join(lines)
+
+
+SHIELD_BITS = {
+    "cycles_clipped_to_bounds": "SHIELD_CLIPPED_BOUNDS",
+    "cycles_rate_limited": "SHIELD_RATE_LIMITED",
+    "cycles_predicted_violation_rejected": "SHIELD_PREDICTED_VIOLATION",
+    "cycles_non_finite_rejected": "SHIELD_NON_FINITE",
+    "cycles_late_rejected": "SHIELD_LATE",
+    "cycles_stale_input": "SHIELD_STALE_INPUT",
+    "cycles_forced": "SHIELD_FORCED",
+}
+"""Key in the metrics -> the ``Actuation.SHIELD_*`` bit it counts cycles of."""
+
+
+def closed_loop_metrics(reference: np.ndarray, outputs: np.ndarray, applied: np.ndarray,
+                        shield_flags: np.ndarray | None = None,
+                        h2_energy_share_pct: np.ndarray | None = None) -> dict:
+    """Tracking, output limits, emission means, fuel and shield activity of T closed-loop cycles.
+
+    ``reference`` (T,) is the load request of each cycle [bar] (NaN where
+    none was requested: tracking covers the other cycles), ``outputs``
+    (T, 4) the outputs [IMEP, NOx, soot, MPRR] and ``applied`` (T, 4) the
+    actuation applied, in message units; ``shield_flags`` (T,) the
+    ``Actuation.SHIELD_*`` bits of each applied command and
+    ``h2_energy_share_pct`` (T,) the hydrogen share where known (its mean
+    covers the finite values; ``None`` when there are none). Absent values
+    are ``None``, so the result is JSON without NaN.
+    """
+    reference, outputs, applied = (np.asarray(a, float) for a in (reference, outputs, applied))
+    tracked = np.isfinite(reference)
+    error = outputs[tracked, 0] - reference[tracked]
+    limits = {}
+    for i, o in enumerate(OUTPUTS):
+        y = outputs[:, i]
+        above_hard, above_soft = int(np.count_nonzero(y > o.hard_limit)), int(np.count_nonzero(y > o.soft_limit))
+        limits[o.name] = {"hard_limit": o.hard_limit, "soft_limit": o.soft_limit, "max": float(y.max()),
+                          "mean": float(y.mean()), "cycles_above_hard": above_hard,
+                          "pct_above_hard": 100.0 * above_hard / len(y), "cycles_above_soft": above_soft,
+                          "pct_above_soft": 100.0 * above_soft / len(y)}
+    share = None if h2_energy_share_pct is None else np.asarray(h2_energy_share_pct, float)
+    share = None if share is None or not np.isfinite(share).any() else float(np.nanmean(share))
+    metrics = {
+        "cycles": len(outputs),
+        "tracked_cycles": int(tracked.sum()),
+        "imep_rmse_bar": float(np.sqrt(np.mean(error ** 2))) if error.size else None,
+        "imep_max_abs_error_bar": float(np.max(np.abs(error))) if error.size else None,
+        "imep_mean_abs_error_bar": float(np.mean(np.abs(error))) if error.size else None,
+        "cycles_above_any_hard_limit": int(np.count_nonzero(np.any(outputs > OUTPUT_HARD_LIMITS, axis=1))),
+        "cycles_above_any_soft_limit": int(np.count_nonzero(np.any(outputs > OUTPUT_SOFT_LIMITS, axis=1))),
+        "limits": limits,
+        "nox_ppm_mean": limits["nox"]["mean"], "soot_mg_m3_mean": limits["soot"]["mean"],
+        "mprr_bar_per_deg_mean": limits["mprr"]["mean"],
+        "h2_energy_share_pct_mean": share,
+        "fuel": {"doi_main_ms_mean": float(applied[:, 0].mean()), "doi_h2_ms_mean": float(applied[:, 3].mean())},
+    }
+    if shield_flags is not None:
+        actuation = message_class("h2df_msgs/msg/Actuation")
+        flags = np.asarray(shield_flags, np.uint32)
+        metrics["shield"] = {key: int(np.count_nonzero(flags & getattr(actuation, bit)))
+                             for key, bit in SHIELD_BITS.items()}
+    return metrics
+
+
+def percentile_summary(values) -> dict | None:
+    """Median, 99th percentile and largest of ``values`` (``None`` when there are none)."""
+    values = np.asarray(values, float)
+    if values.size == 0:
+        return None
+    return {"median": float(np.median(values)), "p99": float(np.percentile(values, 99)), "max": float(values.max())}

@@ -1,5 +1,6 @@
-"""Closed-loop validation of a policy: the NumPy runtime driving the GRU plant or the virtual engine over a long
-load cycle, with the env's observation builder, GRU observer, shield and objective.
+"""Closed-loop validation of a policy or the NMPC: the NumPy runtime (or ``h2df_agent.nmpc.GruNmpc``) driving the
+GRU plant or the virtual engine over a long load cycle, with the env's observation builder, GRU observer, shield and
+objective.
 
 The loop is the env's own (:class:`h2df_training.env.H2dfBatch`), so that what
 is validated is what was trained and what the agent node runs: each cycle the
@@ -8,7 +9,11 @@ plant, and the observation is built from the measured outputs. Differences
 from a training episode, all in :class:`ValidationConfig`: the load cycle is
 8 episodes long (5,000 cycles) or a user's CSV, and the outputs are seen
 without added noise by default (as the plant node publishes them; the virtual
-engine has its own cycle-to-cycle variability).
+engine has its own cycle-to-cycle variability). The NMPC runs in the same
+loop (:class:`NmpcActor`): it reads the measured outputs, the applied
+actuation and the load request of each cycle instead of the observation, as
+it gets them from ``EngineCycle`` and ``LoadReference`` in the node graph.
+Each controller call is timed (``compute_time_us`` in the metrics).
 
 A validation run is a directory: ``bag/`` (a rosbag2 MCAP bag of the run cycle
 by cycle: ``LoadReference`` on ``/h2df/reference``, ``EngineCycle`` on
@@ -22,23 +27,26 @@ from __future__ import annotations
 import dataclasses
 import json
 import pathlib
+import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import matplotlib
 import numpy as np
+from h2df_agent.nmpc import GruNmpc, NmpcConfig
 from h2df_agent.objective import RewardTerms
 from h2df_agent.observation import observation_scaling
 from h2df_agent.policy import load_policy, observer_model, plant_sha256
 from h2df_agent.reference import ReferenceConfig, generate_load_reference, read_load_cycle_csv
 from h2df_plant import signals
 from h2df_plant.bag import BagWriter, message_class
-from h2df_plant.gru import load_plant
+from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 from h2df_plant.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC
 from h2df_plant.virtual_engine import fuel_energy
 from tqdm import tqdm
 
 from h2df_training.env import EnvConfig, H2dfBatch, VirtualEngineCore, make_plant_core
+from h2df_training.metrics import closed_loop_metrics
 
 matplotlib.use("Agg")
 from matplotlib import pyplot as plt  # noqa: E402  (after choosing the non-interactive backend)
@@ -106,6 +114,8 @@ class Rollout:
     """(n, 4) the outputs of the settled cycle 0 the first action answers."""
     start_applied: np.ndarray
     """(n, 4) the actuation of cycle 0."""
+    compute_s: np.ndarray
+    """(T,) wall time of each controller call [s] (one call acts for all n engines)."""
 
     @property
     def cycles(self) -> int:
@@ -129,8 +139,11 @@ def run_closed_loop(act: Callable[[np.ndarray], np.ndarray], batch: H2dfBatch,
     shield_flags = np.empty((n, cycles), np.uint32)
     terms = np.empty((n, cycles, len(RewardTerms.NAMES)))
     share = None if batch.core.h2_energy_share_pct is None else np.empty((n, cycles))
+    compute_s = np.empty(cycles)
     for t in tqdm(range(cycles), desc="closed loop", unit="cycle", disable=not progress):
+        start = time.perf_counter()
         action[:, t] = act(observation)
+        compute_s[t] = time.perf_counter() - start
         observation = batch.step(action[:, t])
         applied[:, t], shield_flags[:, t] = batch.applied, batch.shield_flags
         outputs[:, t], measured[:, t] = batch.outputs, batch.measured
@@ -139,7 +152,8 @@ def run_closed_loop(act: Callable[[np.ndarray], np.ndarray], batch: H2dfBatch,
             share[:, t] = batch.core.h2_energy_share_pct
     return Rollout(reference=batch.reference[:, :cycles].copy(), action=action, applied=applied,
                    shield_flags=shield_flags, outputs=outputs, measured=measured, reward_terms=terms,
-                   h2_energy_share_pct=share, start_measured=start_measured, start_applied=start_applied)
+                   h2_energy_share_pct=share, start_measured=start_measured, start_applied=start_applied,
+                   compute_s=compute_s)
 
 
 def episode_metrics(rollout: Rollout, index: int = 0, fuel_params=None) -> dict:
@@ -148,45 +162,15 @@ def episode_metrics(rollout: Rollout, index: int = 0, fuel_params=None) -> dict:
     ``fuel_params`` (the virtual engine's parameters) adds the injected fuel
     masses from its injector model; the GRU plant does not model them.
     """
-    imep = rollout.outputs[index, :, 0]
-    error = imep - rollout.reference[index]
-    limits = {}
-    for i, o in enumerate(signals.OUTPUTS):
-        y = rollout.outputs[index, :, i]
-        above_hard, above_soft = int(np.count_nonzero(y > o.hard_limit)), int(np.count_nonzero(y > o.soft_limit))
-        limits[o.name] = {"hard_limit": o.hard_limit, "soft_limit": o.soft_limit, "max": float(y.max()),
-                          "mean": float(y.mean()), "cycles_above_hard": above_hard,
-                          "pct_above_hard": 100.0 * above_hard / len(y), "cycles_above_soft": above_soft,
-                          "pct_above_soft": 100.0 * above_soft / len(y)}
-    applied = rollout.applied[index]
-    fuel = {"doi_main_ms_mean": float(applied[:, 0].mean()), "doi_h2_ms_mean": float(applied[:, 3].mean())}
-    if fuel_params is not None:
-        main, pilot, h2 = fuel_energy(fuel_params, applied)
-        fuel["diesel_mg_per_cycle"] = float(np.mean(main + pilot) / fuel_params.lhv_diesel_j_per_mg)
-        fuel["h2_mg_per_cycle"] = float(np.mean(h2) / fuel_params.lhv_h2_j_per_mg)
     share = rollout.h2_energy_share_pct
-    flags = rollout.shield_flags[index]
-    return {
-        "cycles": rollout.cycles,
-        "imep_rmse_bar": float(np.sqrt(np.mean(error ** 2))),
-        "imep_max_abs_error_bar": float(np.max(np.abs(error))),
-        "imep_mean_abs_error_bar": float(np.mean(np.abs(error))),
-        "cycles_above_any_hard_limit": int(np.count_nonzero(np.any(rollout.outputs[index] > signals.OUTPUT_HARD_LIMITS,
-                                                                   axis=1))),
-        "cycles_above_any_soft_limit": int(np.count_nonzero(np.any(rollout.outputs[index] > signals.OUTPUT_SOFT_LIMITS,
-                                                                   axis=1))),
-        "limits": limits,
-        "nox_ppm_mean": limits["nox"]["mean"], "soot_mg_m3_mean": limits["soot"]["mean"],
-        "mprr_bar_per_deg_mean": limits["mprr"]["mean"],
-        "h2_energy_share_pct_mean": None if share is None else float(share[index].mean()),
-        "fuel": fuel,
-        "return": float(rollout.reward_terms[index, :, -1].sum()),
-        "reward_terms": dict(zip(RewardTerms.NAMES, rollout.reward_terms[index].sum(axis=0).tolist())),
-        "shield": {name: int(np.count_nonzero(flags & bit)) for name, bit in
-                   (("cycles_clipped_to_bounds", Actuation.SHIELD_CLIPPED_BOUNDS),
-                    ("cycles_rate_limited", Actuation.SHIELD_RATE_LIMITED),
-                    ("cycles_non_finite_rejected", Actuation.SHIELD_NON_FINITE))},
-    }
+    metrics = closed_loop_metrics(rollout.reference[index], rollout.outputs[index], rollout.applied[index],
+                                  rollout.shield_flags[index], None if share is None else share[index])
+    if fuel_params is not None:
+        main, pilot, h2 = fuel_energy(fuel_params, rollout.applied[index])
+        metrics["fuel"]["diesel_mg_per_cycle"] = float(np.mean(main + pilot) / fuel_params.lhv_diesel_j_per_mg)
+        metrics["fuel"]["h2_mg_per_cycle"] = float(np.mean(h2) / fuel_params.lhv_h2_j_per_mg)
+    return {**metrics, "return": float(rollout.reward_terms[index, :, -1].sum()),
+            "reward_terms": dict(zip(RewardTerms.NAMES, rollout.reward_terms[index].sum(axis=0).tolist()))}
 
 
 def _stamp(nanoseconds: int) -> Time:
@@ -284,9 +268,7 @@ def validate(policy_dir: str | pathlib.Path, plant: str | pathlib.Path, referenc
     ``run_dir`` exists and :class:`PolicyArtifactError` for an unusable policy,
     before running.
     """
-    run_dir = pathlib.Path(run_dir)
-    if run_dir.exists():
-        raise FileExistsError(f"{run_dir} exists; a run directory is never overwritten: choose another --out")
+    run_dir = _new_run_dir(run_dir)
     policy = load_policy(policy_dir)
     load_cycle, origin = validation_reference(reference, config)
     model = observer_model(policy, observer)
@@ -299,26 +281,126 @@ def validate(policy_dir: str | pathlib.Path, plant: str | pathlib.Path, referenc
     batch = H2dfBatch(core, env_config, own_model)
     policy.require_layout(batch.builder.names, *observation_scaling(env_config.augment, batch.builder.hidden_size))
 
-    rollout = run_closed_loop(policy.act, batch, [np.random.default_rng(config.plant_seed)],
-                              reference=np.append(load_cycle, load_cycle[-1])[None], progress=progress)
-    metrics = {"policy": str(policy_dir), "algorithm": policy.algorithm, "plant": str(plant),
-               "reference": str(reference), "augment": env_config.augment,
-               **episode_metrics(rollout, 0, core.engine.params if isinstance(core, VirtualEngineCore) else None)}
-
-    run_dir.mkdir(parents=True)
-    custom = {"policy": str(policy_dir), "plant": str(plant), "reference": str(reference),
-              "cycle": "0 is the settled start; the policy acts from cycle 1"}
-    with BagWriter(run_dir / BAG_DIR, custom) as bag:
-        declare_episode_topics(bag)
-        write_episode(bag, rollout, 0, policy.algorithm, "virtual_engine" if virtual else "gru_plant", origin,
-                      EngineCycle.SOURCE_UNKNOWN if virtual else EngineCycle.SOURCE_GRU_PLANT)
+    head = {"controller": "policy", "policy": str(policy_dir), "algorithm": policy.algorithm, "plant": str(plant),
+            "reference": str(reference), "augment": env_config.augment}
     resolved = {"validation": dataclasses.asdict(config), "policy": str(policy_dir), "plant": str(plant),
                 "reference": str(reference), "observer": str(observer) if observer else policy.spec["plant"]["path"],
                 "env": dataclasses.asdict(env_config)}
+    return _run_validation(policy.act, batch, load_cycle, origin, config, run_dir, policy.algorithm, head, resolved,
+                           progress)
+
+
+def actuation_to_action(actuation: np.ndarray) -> np.ndarray:
+    """Actuation (..., 4) in message units as the action in [-1, 1] that ``shield.action_to_actuation`` maps onto it."""
+    return 2.0 * (np.asarray(actuation, dtype=float) - signals.ACTUATOR_LOWER) / (
+        signals.ACTUATOR_UPPER - signals.ACTUATOR_LOWER) - 1.0
+
+
+class NmpcActor:
+    """The NMPC as the closed loop's ``act`` for one engine: it reads the batch's last cycle, not the observation.
+
+    Each call steps the NMPC with the outputs measured in the cycle just run,
+    the actuation applied in it and the load request of the next cycle (what
+    the node graph's ``EngineCycle`` and ``LoadReference`` carry), and returns
+    its actuation as an action; the first call of an episode resyncs the
+    NMPC's observer. The solver statistics of every call are kept.
+    """
+
+    def __init__(self, nmpc: GruNmpc, batch: H2dfBatch) -> None:
+        if batch.n != 1:
+            raise ValueError(f"the NMPC controls one engine, the batch runs {batch.n}")
+        self.nmpc, self.batch = nmpc, batch
+        self.solve_s: list[float] = []
+        self.iterations: list[int] = []
+        self.statuses: list[str] = []
+
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        batch = self.batch
+        result = self.nmpc.step(batch.measured[0], batch.applied[0], batch.reference[0, batch.t],
+                                resync=batch.t == 0)
+        self.solve_s.append(result.solve_s)
+        self.iterations.append(result.iterations)
+        self.statuses.append(result.status)
+        return actuation_to_action(result.actuation)[None]
+
+    def summary(self) -> dict:
+        """The solver over the calls so far: solve time [us] (median, p99, max), iterations, solver statuses."""
+        statuses, counts = np.unique(self.statuses, return_counts=True)
+        return {"formulation": dataclasses.asdict(self.nmpc.config),
+                "solve_time_us": time_summary_us(np.array(self.solve_s)),
+                "iterations_mean": float(np.mean(self.iterations)), "iterations_max": int(np.max(self.iterations)),
+                "statuses": dict(zip(statuses.tolist(), counts.tolist()))}
+
+
+def validate_mpc(plant: str | pathlib.Path, reference: str | pathlib.Path, config: ValidationConfig,
+                 run_dir: str | pathlib.Path, nmpc_config: NmpcConfig = NmpcConfig(),
+                 model: str | pathlib.Path | None = None, progress: bool = True) -> dict:
+    """Validate the GRU NMPC on ``plant`` (a GRU artifact or ``"virtual"``) as :func:`validate` does a policy.
+
+    The NMPC predicts and observes with the GRU artifact ``model`` (default:
+    the shipped plant, on which the shipped policies were trained). The
+    metrics add the solver's statistics (:meth:`NmpcActor.summary`) under ``"mpc"``.
+    """
+    run_dir = _new_run_dir(run_dir)
+    load_cycle, origin = validation_reference(reference, config)
+    model = pathlib.Path(model) if model is not None else DEFAULT_PLANT_DIR
+    nmpc = GruNmpc(load_plant(model), nmpc_config)
+    env_config = EnvConfig(episode_cycles=len(load_cycle), augment=False, noise_std=config.noise_std)
+    core, _ = make_plant_core("virtual" if str(plant) == "virtual" else load_plant(plant), 1, augment=False)
+    batch = H2dfBatch(core, env_config, None)
+    actor = NmpcActor(nmpc, batch)
+
+    head = {"controller": "mpc", "model": str(model), "plant": str(plant), "reference": str(reference)}
+    resolved = {"validation": dataclasses.asdict(config), "nmpc": dataclasses.asdict(nmpc_config),
+                "model": str(model), "plant": str(plant), "reference": str(reference),
+                "env": dataclasses.asdict(env_config)}
+    return _run_validation(actor, batch, load_cycle, origin, config, run_dir, "mpc", head, resolved, progress,
+                           extra=actor.summary)
+
+
+def time_summary_us(seconds: np.ndarray) -> dict:
+    """Median, 99th percentile and largest of per-cycle times given in seconds, in microseconds."""
+    return {"median": float(np.median(seconds) * 1e6), "p99": float(np.percentile(seconds, 99) * 1e6),
+            "max": float(np.max(seconds) * 1e6)}
+
+
+def _new_run_dir(run_dir: str | pathlib.Path) -> pathlib.Path:
+    """``run_dir`` as a path, if it does not exist yet (``FileExistsError`` otherwise)."""
+    run_dir = pathlib.Path(run_dir)
+    if run_dir.exists():
+        raise FileExistsError(f"{run_dir} exists; a run directory is never overwritten: choose another --out")
+    return run_dir
+
+
+def _run_validation(act: Callable[[np.ndarray], np.ndarray], batch: H2dfBatch, load_cycle: np.ndarray, origin: int,
+                    config: ValidationConfig, run_dir: pathlib.Path, agent: str, head: dict, resolved: dict,
+                    progress: bool, extra: Callable[[], dict] | None = None) -> dict:
+    """Run ``act`` on ``batch`` over ``load_cycle`` and write ``run_dir``; return the metrics.
+
+    The metrics are ``head`` (what was validated), the episode's metrics, the
+    controller's ``compute_time_us`` per cycle and, after the run,
+    ``extra()`` under ``agent``; ``resolved`` becomes ``config.json``.
+    """
+    rollout = run_closed_loop(act, batch, [np.random.default_rng(config.plant_seed)],
+                              reference=np.append(load_cycle, load_cycle[-1])[None], progress=progress)
+    core = batch.core
+    virtual = isinstance(core, VirtualEngineCore)
+    metrics = {**head, **episode_metrics(rollout, 0, core.engine.params if virtual else None),
+               "compute_time_us": time_summary_us(rollout.compute_s)}
+    if extra is not None:
+        metrics[agent] = extra()
+
+    run_dir.mkdir(parents=True)
+    custom = {"controller": head.get("policy", agent), "plant": head["plant"], "reference": head["reference"],
+              "cycle": "0 is the settled start; the controller acts from cycle 1"}
+    with BagWriter(run_dir / BAG_DIR, custom) as bag:
+        declare_episode_topics(bag)
+        write_episode(bag, rollout, 0, agent, "virtual_engine" if virtual else "gru_plant", origin,
+                      EngineCycle.SOURCE_UNKNOWN if virtual else EngineCycle.SOURCE_GRU_PLANT)
     write_json(run_dir / "config.json", resolved)
     write_json(run_dir / "metrics.json", metrics)
     plot_episode(run_dir / "validation.png", rollout, 0,
-                 f"{policy.algorithm.upper()} on {'the virtual engine' if virtual else 'the GRU plant'}: IMEP RMSE "
+                 f"{agent.upper()} on {'the virtual engine' if virtual else 'the GRU plant'}: IMEP RMSE "
                  f"{metrics['imep_rmse_bar']:.3f} bar, {metrics['cycles_above_any_hard_limit']} cycles above a hard "
                  "limit")
     return metrics

@@ -1,0 +1,309 @@
+"""The report of a run: its bag as ``metrics.json`` and plots (``h2df report RUN_DIR``).
+
+Any run directory with a ``bag/`` is reported: a node-graph run (the
+recorder's bag, every topic), a validation run (``h2df agent validate``:
+reference, engine cycles and actuation only) or a data collection. Per engine
+cycle k the report joins
+
+- ``EngineCycle`` k: the outputs measured in k, the actuation applied in it,
+  the plant's status (``STATUS_FALLBACK_APPLIED``) and the hydrogen share;
+- ``LoadReference`` k: the load request for k (tracking error = IMEP(k) - request(k));
+- ``Actuation`` k and, where the selector ran, ``SelectorStatus`` k: the
+  source of the command for k (the status's ``chosen``, else the actuation's
+  agent, ``fallback`` or ``hold``), its shield flags and interventions;
+
+and, for the latencies, every ``PolicyAction`` (agent turnaround =
+``header.stamp - received_stamp``, and ``compute_time_us``) and every
+``SelectorStatus.turnaround_us``: median, p99 and max, or ``null`` where the
+bag has none (a validation run).
+
+The closed loop starts at the first cycle an ``Actuation`` was published for:
+the cycles before it are the plant's start (cycle 0 of a validation run), not
+control. Tracking, limits, emissions, fuel (:func:`h2df_training.metrics.closed_loop_metrics`,
+the same as validation's) and the shares of sources cover the cycles from
+there on; a bag without any ``Actuation`` is reported whole. Missing cycles
+are the gaps in the EngineCycle counters over the whole bag.
+
+Written into the run directory: ``metrics.json``, ``report.png`` (reference
+and IMEP, the four actuations with their bounds, NOx, soot and MPRR with
+their limits, the active source) and ``latency.png`` where there are
+latencies. A ``metrics.json`` that another command wrote (validation's) is
+never replaced: the report's metrics then go to ``json_path`` only.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+from collections import defaultdict
+from dataclasses import dataclass
+
+import matplotlib
+import numpy as np
+from h2df_plant import signals
+from h2df_plant.bag import bag_message_counts, message_class, read_messages, recover_bag
+from h2df_plant.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC,
+                               SELECTOR_STATUS_TOPIC)
+from tqdm import tqdm
+
+from h2df_training.metrics import closed_loop_metrics, percentile_summary
+
+matplotlib.use("Agg")
+from matplotlib import pyplot as plt  # noqa: E402  (after choosing the non-interactive backend)
+
+EngineCycle = message_class(MESSAGE_TYPES[ENGINE_CYCLE_TOPIC])
+Actuation = message_class(MESSAGE_TYPES[ACTUATION_TOPIC])
+
+BAG_DIR = "bag"
+"""The bag's directory inside a run directory."""
+WRITTEN_BY = "h2df report"
+"""The ``written_by`` of the report's ``metrics.json`` (a ``metrics.json`` without it is another command's)."""
+SOURCE_NAMES = {Actuation.SOURCE_FALLBACK: "fallback", Actuation.SOURCE_HOLD: "hold"}
+"""``Actuation.source`` -> the name of a source that is not an agent."""
+MAX_LISTED_GAPS = 20
+"""Gaps in the cycle counters listed one by one in the metrics (all are counted)."""
+
+
+@dataclass
+class RunRecord:
+    """A run's bag joined per engine cycle: arrays over the N engine cycles received, in cycle order."""
+
+    cycle: np.ndarray
+    """(N,) the cycle counters."""
+    outputs: np.ndarray
+    """(N, 4) the outputs measured [IMEP bar, NOx ppm, soot mg/m^3, MPRR bar/deg]."""
+    applied: np.ndarray
+    """(N, 4) the actuation applied, message units."""
+    status_flags: np.ndarray
+    """(N,) ``EngineCycle.STATUS_*`` bits."""
+    h2_energy_share_pct: np.ndarray
+    """(N,) the hydrogen energy share [%] (NaN where the plant does not give it)."""
+    reference: np.ndarray
+    """(N,) the load request of each cycle [bar] (NaN where none was recorded)."""
+    source: np.ndarray
+    """(N,) the source of the command for each cycle (an agent's name, "fallback", "hold"; "" where none)."""
+    shield_flags: np.ndarray
+    """(N,) ``Actuation.SHIELD_*`` bits of the command for each cycle (0 where none)."""
+    interventions: np.ndarray | None
+    """(N,) the selector's shield interventions per cycle, ``None`` when the bag has no selector status."""
+    duplicate_cycles: int
+    """EngineCycle messages that repeated a counter already seen (the first one is kept)."""
+    agent_turnaround_us: dict[str, np.ndarray]
+    """Agent -> turnaround of each of its candidates [us] (engine cycle received to candidate published)."""
+    agent_compute_us: dict[str, np.ndarray]
+    """Agent -> ``compute_time_us`` of each of its candidates."""
+    selector_turnaround_us: np.ndarray
+    """``SelectorStatus.turnaround_us`` of every decision."""
+
+    @property
+    def loop_start(self) -> int:
+        """Index of the first cycle with a command: where the closed loop starts (0 when no cycle has one)."""
+        commanded = np.flatnonzero(self.source != "")
+        return int(commanded[0]) if commanded.size else 0
+
+
+def _ns(stamp) -> int:
+    """Nanoseconds of a ``builtin_interfaces/Time`` (as rosbags reads it)."""
+    return stamp.sec * 1_000_000_000 + stamp.nanosec
+
+
+def read_run(bag: pathlib.Path) -> RunRecord:
+    """Read the bag at ``bag`` and join its messages per engine cycle; ``ValueError`` if it has no EngineCycle."""
+    topics = (ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, ACTUATION_TOPIC, SELECTOR_STATUS_TOPIC, CANDIDATE_TOPIC)
+    counts = bag_message_counts(bag)
+    engine, reference, actuation, status = {}, {}, {}, {}
+    duplicates = 0
+    turnaround, compute = defaultdict(list), defaultdict(list)
+    for topic, _, m in tqdm(read_messages(bag, topics), desc="reading the bag", unit="msg",
+                            total=sum(counts.get(t, 0) for t in topics), leave=False, disable=None):   # tty only
+        if topic == ENGINE_CYCLE_TOPIC:
+            duplicates += m.cycle in engine
+            engine.setdefault(m.cycle, m)
+        elif topic == REFERENCE_TOPIC:
+            reference[m.cycle] = m.imep_ref_bar
+        elif topic == ACTUATION_TOPIC:
+            actuation[m.cycle] = m
+        elif topic == SELECTOR_STATUS_TOPIC:
+            status[m.cycle] = m
+        else:
+            turnaround[m.agent].append((_ns(m.header.stamp) - _ns(m.received_stamp)) / 1e3)
+            compute[m.agent].append(m.compute_time_us)
+    if not engine:
+        raise ValueError(f"{bag} holds no {MESSAGE_TYPES[ENGINE_CYCLE_TOPIC]} messages on {ENGINE_CYCLE_TOPIC}: "
+                         "nothing to report")
+
+    cycles = sorted(engine)
+    messages = [engine[k] for k in cycles]
+
+    def source(k: int) -> str:
+        if k in status:
+            return status[k].chosen
+        if k in actuation:
+            a = actuation[k]
+            return a.agent if a.source == Actuation.SOURCE_AGENT else SOURCE_NAMES.get(a.source, f"source {a.source}")
+        return ""
+
+    return RunRecord(
+        cycle=np.array(cycles),
+        outputs=np.array([[getattr(m, f) for f in signals.OUTPUT_FIELDS] for m in messages]),
+        applied=np.array([[getattr(m, f) for f in signals.ACTUATOR_FIELDS] for m in messages]),
+        status_flags=np.array([m.status_flags for m in messages], np.uint32),
+        h2_energy_share_pct=np.array([m.h2_energy_share_pct for m in messages]),
+        reference=np.array([reference.get(k, np.nan) for k in cycles]),
+        source=np.array([source(k) for k in cycles]),
+        shield_flags=np.array([actuation[k].shield_flags if k in actuation else 0 for k in cycles], np.uint32),
+        interventions=np.array([status[k].interventions if k in status else 0 for k in cycles]) if status else None,
+        duplicate_cycles=duplicates,
+        agent_turnaround_us={a: np.array(v) for a, v in sorted(turnaround.items())},
+        agent_compute_us={a: np.array(v) for a, v in sorted(compute.items())},
+        selector_turnaround_us=np.array([s.turnaround_us for s in status.values()]))
+
+
+def cycle_gaps(cycles: np.ndarray) -> list[tuple[int, int]]:
+    """The runs of missing counters in sorted, distinct ``cycles``, as (first missing, last missing)."""
+    jumps = np.flatnonzero(np.diff(cycles) > 1)
+    return [(int(cycles[i]) + 1, int(cycles[i + 1]) - 1) for i in jumps]
+
+
+def run_metrics(run: RunRecord) -> dict:
+    """The report's metrics of ``run`` (see the module docstring), JSON without NaN."""
+    gaps = cycle_gaps(run.cycle)
+    loop = slice(run.loop_start, None)
+    metrics = {
+        "engine_cycles": len(run.cycle), "first_cycle": int(run.cycle[0]), "last_cycle": int(run.cycle[-1]),
+        "missing_cycles": sum(last - first + 1 for first, last in gaps),
+        "missing_cycle_ranges": [list(gap) for gap in gaps[:MAX_LISTED_GAPS]],
+        "duplicate_cycles": run.duplicate_cycles,
+        "closed_loop_from_cycle": int(run.cycle[run.loop_start]),
+        **closed_loop_metrics(run.reference[loop], run.outputs[loop], run.applied[loop], run.shield_flags[loop],
+                              run.h2_energy_share_pct[loop]),
+    }
+    metrics["shield"]["interventions"] = None if run.interventions is None else int(run.interventions[loop].sum())
+    names, counts = np.unique(run.source[loop], return_counts=True)
+    metrics["sources"] = {str(name or "none"): {"cycles": int(n), "share": float(n / counts.sum())}
+                          for name, n in zip(names, counts)}
+    metrics["plant_fallback_cycles"] = int(np.count_nonzero(run.status_flags[loop]
+                                                            & EngineCycle.STATUS_FALLBACK_APPLIED))
+    agents = {agent: {"candidates": len(run.agent_turnaround_us[agent]),
+                      "turnaround_us": percentile_summary(run.agent_turnaround_us[agent]),
+                      "compute_time_us": percentile_summary(run.agent_compute_us[agent])}
+              for agent in run.agent_turnaround_us}
+    metrics["latency"] = {"agents": agents or None,
+                          "selector_turnaround_us": percentile_summary(run.selector_turnaround_us)}
+    return metrics
+
+
+def plot_run(path: pathlib.Path, run: RunRecord, title: str) -> None:
+    """``report.png``: reference and IMEP, the four actuations with bounds, NOx, soot and MPRR with limits, sources."""
+    time_s = run.cycle * signals.CYCLE_TIME_S
+    limited = ("nox", "soot", "mprr")
+    panels = 1 + len(signals.ACTUATORS) + len(limited) + 1
+    figure, axes = plt.subplots(panels, 1, figsize=(12, 1.8 * panels), sharex=True)
+    axes[0].plot(time_s, run.reference, color="k", lw=1.0, ls="--", label="reference")
+    axes[0].plot(time_s, run.outputs[:, 0], color="tab:blue", lw=0.8, label="IMEP")
+    axes[0].set_ylabel(f"IMEP [{signals.output('imep').unit}]")
+    axes[0].legend(loc="upper right", ncol=2)
+    for ax, i, a in zip(axes[1:], range(len(signals.ACTUATORS)), signals.ACTUATORS):
+        ax.plot(time_s, run.applied[:, i], color="tab:green", lw=0.8)
+        for bound in (a.lower, a.upper):
+            ax.axhline(bound, color="0.6", lw=0.6, ls=":")
+        ax.set_ylabel(f"{a.name} [{a.unit}]")
+    for ax, name in zip(axes[1 + len(signals.ACTUATORS):], limited):
+        o = signals.output(name)
+        ax.plot(time_s, run.outputs[:, signals.OUTPUT_NAMES.index(name)], color="tab:purple", lw=0.8)
+        ax.axhline(o.hard_limit, color="tab:red", lw=1.0, label="hard limit")
+        ax.axhline(o.soft_limit, color="tab:orange", lw=1.0, ls="--", label="soft limit")
+        ax.set_ylabel(f"{name} [{o.unit}]")
+        ax.legend(loc="upper right", ncol=2)
+    commanded = run.source != ""
+    names = sorted(set(run.source[commanded]))
+    for row, name in enumerate(names):
+        axes[-1].plot(time_s[run.source == name], np.full(np.count_nonzero(run.source == name), row), "|", ms=6)
+    axes[-1].set_yticks(range(len(names)), names)
+    axes[-1].set_ylim(-0.5, max(len(names), 1) - 0.5)
+    axes[-1].set_ylabel("source")
+    axes[-1].set_xlabel("engine time [s] (cycle x 0.08 s)")
+    figure.suptitle(title)
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def plot_latency(path: pathlib.Path, run: RunRecord) -> None:
+    """``latency.png``: histograms of each agent's turnaround and the selector's."""
+    series = {f"agent {a}": v for a, v in run.agent_turnaround_us.items()}
+    if run.selector_turnaround_us.size:
+        series["selector"] = run.selector_turnaround_us
+    figure, ax = plt.subplots(figsize=(8, 4))
+    every = np.concatenate(list(series.values()))
+    bins = np.geomspace(max(every.min(), 1.0), max(every.max(), 2.0), 60)
+    for name, values in series.items():
+        ax.hist(np.clip(values, bins[0], bins[-1]), bins=bins, histtype="step", lw=1.2,
+                label=f"{name}: p99 {np.percentile(values, 99):.0f} us")
+    ax.set_xscale("log")
+    ax.set_xlabel("turnaround [us]")
+    ax.set_ylabel("cycles")
+    ax.legend()
+    figure.tight_layout()
+    figure.savefig(path, dpi=110)
+    plt.close(figure)
+
+
+def report_run(run_dir: pathlib.Path, json_path: pathlib.Path | None = None) -> dict:
+    """Report the run at ``run_dir``: write ``metrics.json`` and the plots there (and the metrics to ``json_path``).
+
+    A bag whose recorder was killed inside a flush is first recovered
+    (:func:`h2df_plant.bag.recover_bag`). Raises ``FileNotFoundError`` when
+    ``run_dir`` has no bag, ``ValueError`` when the bag has no engine cycles
+    or ``run_dir/metrics.json`` is another command's and no ``json_path`` was
+    given. Returns the metrics.
+    """
+    run_dir = pathlib.Path(run_dir)
+    bag = run_dir / BAG_DIR
+    if not (bag / "metadata.yaml").is_file():
+        raise FileNotFoundError(f"{run_dir} is not a run directory: no rosbag2 bag in {bag} (a run directory "
+                                "holds bag/ from the recorder, `h2df rig run` or `h2df agent validate`)")
+    targets = metrics_targets(run_dir, json_path)
+    recovered_bytes = recover_bag(bag)
+    run = read_run(bag)
+    metrics = {"written_by": WRITTEN_BY, "run_dir": str(run_dir), "recovered_bytes": recovered_bytes,
+               **run_metrics(run)}
+    for target in targets:
+        target.write_text(json.dumps(metrics, indent=2, allow_nan=False) + "\n")
+    rmse = metrics["imep_rmse_bar"]
+    plot_run(run_dir / "report.png", run,
+             f"{run_dir.name}: IMEP RMSE {'n/a' if rmse is None else f'{rmse:.3f} bar'}, "
+             f"{metrics['cycles_above_any_hard_limit']} cycles above a hard limit, "
+             f"{metrics['missing_cycles']} cycles missing")
+    if run.agent_turnaround_us or run.selector_turnaround_us.size:
+        plot_latency(run_dir / "latency.png", run)
+    return metrics
+
+
+def metrics_targets(run_dir: pathlib.Path, json_path: pathlib.Path | None = None) -> list[pathlib.Path]:
+    """Where :func:`report_run` writes the metrics: ``run_dir/metrics.json`` unless another command's lies there,
+    and ``json_path``; ``ValueError`` when that leaves nowhere."""
+    metrics_file = pathlib.Path(run_dir) / "metrics.json"
+    foreign = metrics_file.is_file() and json.loads(metrics_file.read_text()).get("written_by") != WRITTEN_BY
+    if foreign and json_path is None:
+        raise ValueError(f"{metrics_file} was written by another command and is kept; pass --json PATH to write "
+                         "the report's metrics elsewhere")
+    return ([] if foreign else [metrics_file]) + ([pathlib.Path(json_path)] if json_path is not None else [])
+
+
+def format_summary(metrics: dict) -> str:
+    """A few lines for the terminal: cycles, tracking, limits, sources and latency p99s of the report's metrics."""
+    rmse = metrics["imep_rmse_bar"]
+    lines = [f"cycles {metrics['engine_cycles']} ({metrics['first_cycle']}..{metrics['last_cycle']}), "
+             f"missing {metrics['missing_cycles']}, closed loop from cycle {metrics['closed_loop_from_cycle']}",
+             f"IMEP RMSE {'n/a' if rmse is None else f'{rmse:.3f} bar'}, cycles above a hard limit "
+             f"{metrics['cycles_above_any_hard_limit']}, above a soft limit {metrics['cycles_above_any_soft_limit']}, "
+             f"plant fallback cycles {metrics['plant_fallback_cycles']}",
+             "sources: " + ", ".join(f"{name} {s['share']:.1%}" for name, s in metrics["sources"].items())]
+    latency = metrics["latency"]
+    for agent, figures in (latency["agents"] or {}).items():
+        lines.append(f"agent {agent}: turnaround p99 {figures['turnaround_us']['p99']:.0f} us, "
+                     f"compute p99 {figures['compute_time_us']['p99']:.0f} us")
+    if latency["selector_turnaround_us"] is not None:
+        lines.append(f"selector: turnaround p99 {latency['selector_turnaround_us']['p99']:.0f} us")
+    return "\n".join(lines)
