@@ -22,7 +22,7 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from h2df_agent.agent_core import AgentCore, shipped_agents, shipped_policy
+from h2df_agent.agent_core import AgentCore, PolicyController, shipped_agents, shipped_policy
 from h2df_agent.policy import load_policy
 from h2df_plant.gru import DEFAULT_PLANT_DIR
 from h2df_training.env import EnvConfig, H2dfBatch, make_plant_core
@@ -57,7 +57,7 @@ def measure(agent: str, config: BenchConfig) -> dict:
     applied = np.concatenate([rollout.start_applied, rollout.applied[0]])
     request = batch.reference[0]   # request[k] is for cycle k + 1
 
-    agent_core = AgentCore(policy)
+    agent_core = AgentCore(PolicyController(policy))
     compute_us, call_us = np.empty(config.cycles), np.empty(config.cycles)
     for k in tqdm(range(config.cycles), desc=agent, unit="cycle"):
         start = time.perf_counter()

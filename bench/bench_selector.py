@@ -29,7 +29,7 @@ import time
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from h2df_agent.agent_core import AgentCore, shipped_policy
+from h2df_agent.agent_core import AgentCore, PolicyController, shipped_policy
 from h2df_agent.fallback_map import load_fallback_map
 from h2df_agent.policy import load_policy
 from h2df_agent.reference import generate_load_reference
@@ -77,7 +77,7 @@ class Run:
 def closed_loop(config: SelectorConfig, reference: np.ndarray, force: str = "") -> Run:
     """Run the shipped agents and the selector on the shipped GRU plant over the load cycle ``reference``."""
     plant = load_plant(DEFAULT_PLANT_DIR)
-    agents = {name: AgentCore(load_policy(shipped_policy(name))) for name in config.agents}
+    agents = {name: AgentCore(PolicyController(load_policy(shipped_policy(name)))) for name in config.agents}
     selector = Selector(config, plant, load_fallback_map())
     selector.force = force
     simulation = GruPlantSimulation(plant)

@@ -1,5 +1,6 @@
-"""The agent core: its candidates equal the training env's actions over the same cycles, and lost, late, repeated,
-out-of-order and non-finite input resynchronise it or are ignored, as its module docstring promises."""
+"""The agent core: with a policy its candidates equal the training env's actions over the same cycles, with the NMPC
+they equal ``GruNmpc.step``'s, and lost, late, repeated, out-of-order and non-finite input resynchronise it or are
+ignored, as its module docstring promises."""
 
 from __future__ import annotations
 
@@ -8,11 +9,12 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
-from h2df_agent.agent_core import AgentCore, shipped_agents, shipped_policy
+from h2df_agent.agent_core import AgentCore, NmpcController, PolicyController, shipped_agents, shipped_policy
+from h2df_agent.nmpc import GruNmpc
 from h2df_agent.observation import observation_names, observation_scaling
 from h2df_agent.policy import PolicyArtifactError, load_policy, plant_sha256, policy_spec, save_policy
 from h2df_agent.shield import action_to_actuation
-from h2df_plant.gru import DEFAULT_PLANT_DIR
+from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 
 from h2df_training.env import EnvConfig, H2dfBatch, make_plant_core
 from h2df_training.validation import run_closed_loop
@@ -77,7 +79,7 @@ def feed(core: AgentCore, run: RecordedRun, cycles, reference_first: bool = Fals
 
 
 def test_candidates_equal_the_env_loop_in_either_arrival_order(policy, run):
-    core = AgentCore(policy)
+    core = AgentCore(PolicyController(policy))
     candidates = {}
     for k in range(CYCLES):   # the reference arrives before its engine cycle every other cycle
         candidates.update(feed(core, run, [k], reference_first=k % 2 == 1))
@@ -92,10 +94,10 @@ def test_candidates_equal_the_env_loop_in_either_arrival_order(policy, run):
 
 
 def test_a_lost_cycle_resyncs_as_a_fresh_agent_started_after_it(policy, run):
-    core = AgentCore(policy)
+    core = AgentCore(PolicyController(policy))
     feed(core, run, range(0, 40))
     after_gap = feed(core, run, range(42, 60))      # cycles 40 and 41 lost
-    fresh = feed(AgentCore(policy), run, range(42, 60))
+    fresh = feed(AgentCore(PolicyController(policy)), run, range(42, 60))
     assert core.counters.lost_cycles == 2 and core.counters.resyncs == 2
     assert after_gap[43].resynced and not after_gap[44].resynced
     for k in fresh:
@@ -103,7 +105,7 @@ def test_a_lost_cycle_resyncs_as_a_fresh_agent_started_after_it(policy, run):
 
 
 def test_repeated_and_older_cycles_are_ignored_and_the_sequence_goes_on(policy, run):
-    core = AgentCore(policy)
+    core = AgentCore(PolicyController(policy))
     feed(core, run, range(0, 30))
     assert core.on_engine_cycle(*run.engine_cycle(29)) is None    # repeated
     assert core.on_engine_cycle(*run.engine_cycle(12)) is None    # older, out of order
@@ -115,7 +117,7 @@ def test_repeated_and_older_cycles_are_ignored_and_the_sequence_goes_on(policy, 
 
 
 def test_a_cycle_without_its_reference_in_time_is_late_and_the_next_resyncs(policy, run):
-    core = AgentCore(policy)
+    core = AgentCore(PolicyController(policy))
     feed(core, run, range(0, 20))
     assert core.on_engine_cycle(*run.engine_cycle(20)) is None    # its reference (cycle 21) does not come in time
     assert core.on_engine_cycle(*run.engine_cycle(21)) is None
@@ -128,7 +130,7 @@ def test_a_cycle_without_its_reference_in_time_is_late_and_the_next_resyncs(poli
 @pytest.mark.parametrize("where", ["measured", "applied", "reference"])
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
 def test_a_non_finite_input_gives_no_candidate_and_the_next_good_cycle_resyncs(policy, run, where, bad):
-    core = AgentCore(policy)
+    core = AgentCore(PolicyController(policy))
     feed(core, run, range(0, 20))
     k, measured, applied = run.engine_cycle(20)
     measured, applied, request = measured.copy(), applied.copy(), run.request[21]
@@ -146,7 +148,7 @@ def test_a_non_finite_input_gives_no_candidate_and_the_next_good_cycle_resyncs(p
 
 
 def test_received_time_is_handed_back_with_the_candidate(policy, run):
-    core = AgentCore(policy)
+    core = AgentCore(PolicyController(policy))
     assert core.on_engine_cycle(*run.engine_cycle(0), received_ns=123_456_789) is None
     assert core.on_reference(*run.reference(1)).received_ns == 123_456_789
 
@@ -160,8 +162,8 @@ def test_an_observer_that_is_not_the_trained_on_plant_is_refused(policy, tmp_pat
     other = shutil.copytree(DEFAULT_PLANT_DIR, tmp_path / "other_plant")
     (other / "spec.json").write_text((other / "spec.json").read_text().replace("}", " }", 1))   # same model, other hash
     with pytest.raises(PolicyArtifactError, match="is not the plant the policy was trained on"):
-        AgentCore(policy, other)
-    assert AgentCore(policy, DEFAULT_PLANT_DIR).observer_model is not None   # the trained-on one is taken
+        PolicyController(policy, other)
+    assert PolicyController(policy, DEFAULT_PLANT_DIR).observer_model is not None   # the trained-on one is taken
 
 
 def test_a_policy_for_another_observation_layout_is_refused(policy, tmp_path):
@@ -171,4 +173,34 @@ def test_a_policy_for_another_observation_layout_is_refused(policy, tmp_path):
                        {"path": str(DEFAULT_PLANT_DIR), "sha256": plant_sha256(DEFAULT_PLANT_DIR)}, {})
     weights = dict(np.load(policy.source / "weights.npz"))
     with pytest.raises(PolicyArtifactError, match="the policy reads observations laid out as"):
-        AgentCore(load_policy(save_policy(tmp_path / "policy", weights, spec)))
+        PolicyController(load_policy(save_policy(tmp_path / "policy", weights, spec)))
+
+
+@pytest.fixture(scope="module")
+def nmpc_run() -> RecordedRun:
+    """The cycles of a PPO episode, for the NMPC to answer."""
+    return record(load_policy(shipped_policy("ppo")))
+
+
+def test_nmpc_candidates_equal_its_own_steps_resynced_where_the_core_resyncs(nmpc_run, plant_dir):
+    """Cycles 0-24, a non-finite cycle 25, 26-39, cycles 40-41 lost, 42-59: the core resyncs the NMPC at 0, 26 and
+    42, and each candidate is what ``GruNmpc.step`` gives on the same cycles with the same resyncs."""
+    plant = load_plant(plant_dir)
+    controller = NmpcController(GruNmpc(plant))
+    core = AgentCore(controller)
+    candidates = feed(core, nmpc_run, range(0, 25), reference_first=True)
+    k, _, applied = nmpc_run.engine_cycle(25)
+    assert core.on_engine_cycle(k, np.full(4, np.nan), applied) is None   # no NMPC step for it: nothing to refuse
+    candidates.update(feed(core, nmpc_run, range(26, 40)) | feed(core, nmpc_run, range(42, 60)))
+
+    answered = [*range(0, 25), *range(26, 40), *range(42, 60)]
+    assert sorted(candidates) == [k + 1 for k in answered]
+    assert [k for k in answered if candidates[k + 1].resynced] == [0, 26, 42]
+    assert core.counters.resyncs == 3 and core.counters.lost_cycles == 2 and core.counters.non_finite_inputs == 1
+    alone = GruNmpc(plant)
+    for k in answered:
+        expected = alone.step(nmpc_run.measured[k], nmpc_run.applied[k], nmpc_run.request[k + 1],
+                              resync=k in (0, 26, 42))
+        np.testing.assert_array_equal(candidates[k + 1].actuation, expected.actuation)
+        assert candidates[k + 1].compute_time_us > 0.0
+    assert sum(controller.diagnostics()["statuses"].values()) == len(answered)

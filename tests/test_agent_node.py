@@ -1,6 +1,7 @@
 """The agent node as a process (started as `ros2 run h2df_agent agent_node` would): two agents beside the lockstep GRU
 plant and the reference node answer every engine cycle k with a candidate for k+1, a non-finite input publishes
-nothing and says so on /diagnostics, and bad parameters or artifacts exit 2 saying what to do."""
+nothing and says so on /diagnostics, and bad parameters or artifacts exit 2 saying what to do. The NMPC node
+(`mpc_node`, the agent node with the NMPC) does the same in the lockstep loop."""
 
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ from ros_processes import ros_run, wait_until
 
 CYCLES = 60
 FAULT_START = 20
+MPC_CYCLES = 40
 
 
 def run_agent(agent: str, log_dir, **parameters):
@@ -164,11 +166,11 @@ def test_a_non_finite_engine_cycle_publishes_nothing_and_warns_on_diagnostics(tm
     assert last["non_finite_inputs"] == "1" and last["resyncs"] == "2"
 
 
-def run_to_exit(parameters: dict, log_dir) -> tuple[int, str]:
-    """Run an agent node with ``parameters`` until it exits; its exit status and log."""
-    with ros_run("h2df_agent", "agent_node", parameters, log_dir) as process:
+def run_to_exit(parameters: dict, log_dir, executable: str = "agent_node") -> tuple[int, str]:
+    """Run an agent node (or another h2df_agent ``executable``) with ``parameters`` until it exits; status and log."""
+    with ros_run("h2df_agent", executable, parameters, log_dir) as process:
         assert wait_until(lambda: process.poll() is not None, 30.0)
-    return process.returncode, (log_dir / "agent_node.log").read_text()
+    return process.returncode, (log_dir / f"{executable}.log").read_text()
 
 
 @pytest.mark.parametrize("parameters, message", [
@@ -188,3 +190,51 @@ def test_a_damaged_policy_exits_2_saying_what_to_do(tmp_path):
     (policy / "spec.json").write_text('{"format": "h2df-policy", ')
     status, log = run_to_exit({"policy": str(policy)}, tmp_path)
     assert status == 2 and "spec.json: not valid JSON" in log and "re-export the policy with `h2df agent train`" in log
+
+
+def test_the_nmpc_node_beside_the_lockstep_plant_answers_each_cycle_with_the_next(plant_dir, tmp_path):
+    rig = Rig(agents=("mpc",))   # the rig applies the NMPC's candidates
+    plant = {"mode": "gru", "plant": str(plant_dir), "clock": "lockstep", "deadline_s": 1.0, "n_cycles": MPC_CYCLES,
+             "min_subscribers": 3}   # reference, the NMPC, this test
+    try:
+        with (ros_run("h2df_bringup", "reference_node", {"seed": 7}, tmp_path),
+              ros_run("h2df_agent", "mpc_node", {}, tmp_path, node_name="agent_mpc")):
+            assert wait_until(lambda: rig.node.count_subscribers(REFERENCE_TOPIC) == 1
+                              and rig.node.count_publishers(REFERENCE_TOPIC) == 2
+                              and rig.node.count_publishers(CANDIDATE_TOPIC) == 1, 20.0, rig.spin)
+            with ros_run("h2df_plant", "plant_node", plant, tmp_path) as plant_process:
+                assert wait_until(lambda: plant_process.poll() is not None, 60.0, rig.spin), \
+                    (tmp_path / "plant_node.log").read_text()
+            assert wait_until(lambda: any(counters(s)["last_cycle"] == str(MPC_CYCLES - 1)
+                                          for s in rig.diagnostics["h2df_agent: agent_mpc"]), 5.0, rig.spin)
+    finally:
+        rig.close()
+    assert plant_process.returncode == 0
+
+    mpc = rig.candidates["mpc"]
+    assert [c.cycle for c in mpc] == list(range(mpc[0].cycle, MPC_CYCLES + 1)) and mpc[0].cycle <= 2
+    for candidate in mpc:
+        assert candidate.answers_cycle == candidate.cycle - 1
+        turnaround_us = (ns_from_stamp(candidate.header.stamp) - ns_from_stamp(candidate.received_stamp)) / 1e3
+        assert 0.0 < candidate.compute_time_us <= turnaround_us
+        u = actuation(candidate)
+        assert np.all(np.isfinite(u)) and np.all((signals.ACTUATOR_LOWER <= u) & (u <= signals.ACTUATOR_UPPER))
+    for candidate in mpc[:-1]:   # the plant ran them
+        np.testing.assert_array_equal(actuation(rig.cycles[candidate.cycle]), actuation(candidate))
+    last = rig.diagnostics["h2df_agent: agent_mpc"][-1]
+    assert last.level == DiagnosticStatus.OK and counters(last)["solver"] == "sqp (qpoases)"
+    assert "qpOASES" not in (tmp_path / "agent_mpc.log").read_text()   # the solver's banner is kept out of the log
+
+
+@pytest.mark.parametrize("settings, message", [
+    (None, "nmpc_config: {path} does not exist; give a YAML or JSON file of NmpcConfig settings"),
+    ("horizn: 3\n", "{path}: unknown NmpcConfig setting(s) horizn; known: horizon,"),
+    ("horizon: 0\n", "{path}: horizon and max_iterations must be at least 1"),
+    ("solver: acados\n", "{path}: solver must be one of sqp, ipopt"),
+])
+def test_the_nmpc_node_refuses_a_bad_settings_file_with_exit_2(settings, message, tmp_path):
+    path = tmp_path / "nmpc.yaml"
+    if settings is not None:
+        path.write_text(settings)
+    status, log = run_to_exit({"nmpc_config": str(path)}, tmp_path, "mpc_node")
+    assert status == 2 and message.format(path=path) in log

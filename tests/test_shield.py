@@ -1,10 +1,10 @@
-"""The shield's bounds-and-rate-limit stage: action mapping, clipping, rate limits, rejection, flags."""
+"""The shield's bounds-and-rate-limit stage: action mapping (and back), clipping, rate limits, rejection, flags."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
-from h2df_agent.shield import (CLIPPED_BOUNDS, NON_FINITE, RATE_LIMITED, action_to_actuation,
+from h2df_agent.shield import (CLIPPED_BOUNDS, NON_FINITE, RATE_LIMITED, action_to_actuation, actuation_to_action,
                                bound_and_rate_limit)
 from h2df_plant import signals
 from h2df_plant.bag import message_class
@@ -26,6 +26,15 @@ def test_flags_are_the_actuation_message_bits():
 def test_actions_map_onto_the_actuator_bounds(action, expected):
     np.testing.assert_allclose(action_to_actuation(np.full(4, action)), expected, rtol=1e-15)
     assert action_to_actuation(np.full((3, 4), action, dtype=np.float32)).shape == (3, 4)
+
+
+@settings(max_examples=200, deadline=None)
+@given(action=arrays(float, (2, 4), elements=st.floats(-1.5, 1.5)))
+def test_actuation_to_action_inverts_action_to_actuation(action):
+    actuation = action_to_actuation(action)
+    np.testing.assert_allclose(actuation_to_action(actuation), action, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(action_to_actuation(actuation_to_action(actuation)), actuation, rtol=1e-12, atol=0)
+    np.testing.assert_array_equal(actuation_to_action(np.array([LOWER, UPPER])), [[-1.0] * 4, [1.0] * 4])
 
 
 def test_a_small_change_inside_the_bounds_passes_unchanged():

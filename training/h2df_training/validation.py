@@ -38,6 +38,7 @@ from h2df_agent.objective import RewardTerms
 from h2df_agent.observation import observation_scaling
 from h2df_agent.policy import load_policy, observer_model, plant_sha256
 from h2df_agent.reference import ReferenceConfig, generate_load_reference, read_load_cycle_csv
+from h2df_agent.shield import actuation_to_action
 from h2df_plant import signals
 from h2df_plant.bag import BagWriter, message_class
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
@@ -46,7 +47,7 @@ from h2df_plant.virtual_engine import fuel_energy
 from tqdm import tqdm
 
 from h2df_training.env import EnvConfig, H2dfBatch, VirtualEngineCore, make_plant_core
-from h2df_training.metrics import closed_loop_metrics
+from h2df_training.metrics import closed_loop_metrics, percentile_summary
 
 matplotlib.use("Agg")
 from matplotlib import pyplot as plt  # noqa: E402  (after choosing the non-interactive backend)
@@ -290,12 +291,6 @@ def validate(policy_dir: str | pathlib.Path, plant: str | pathlib.Path, referenc
                            progress)
 
 
-def actuation_to_action(actuation: np.ndarray) -> np.ndarray:
-    """Actuation (..., 4) in message units as the action in [-1, 1] that ``shield.action_to_actuation`` maps onto it."""
-    return 2.0 * (np.asarray(actuation, dtype=float) - signals.ACTUATOR_LOWER) / (
-        signals.ACTUATOR_UPPER - signals.ACTUATOR_LOWER) - 1.0
-
-
 class NmpcActor:
     """The NMPC as the closed loop's ``act`` for one engine: it reads the batch's last cycle, not the observation.
 
@@ -327,7 +322,7 @@ class NmpcActor:
         """The solver over the calls so far: solve time [us] (median, p99, max), iterations, solver statuses."""
         statuses, counts = np.unique(self.statuses, return_counts=True)
         return {"formulation": dataclasses.asdict(self.nmpc.config),
-                "solve_time_us": time_summary_us(np.array(self.solve_s)),
+                "solve_time_us": percentile_summary(1e6 * np.array(self.solve_s)),
                 "iterations_mean": float(np.mean(self.iterations)), "iterations_max": int(np.max(self.iterations)),
                 "statuses": dict(zip(statuses.tolist(), counts.tolist()))}
 
@@ -358,12 +353,6 @@ def validate_mpc(plant: str | pathlib.Path, reference: str | pathlib.Path, confi
                            extra=actor.summary)
 
 
-def time_summary_us(seconds: np.ndarray) -> dict:
-    """Median, 99th percentile and largest of per-cycle times given in seconds, in microseconds."""
-    return {"median": float(np.median(seconds) * 1e6), "p99": float(np.percentile(seconds, 99) * 1e6),
-            "max": float(np.max(seconds) * 1e6)}
-
-
 def _new_run_dir(run_dir: str | pathlib.Path) -> pathlib.Path:
     """``run_dir`` as a path, if it does not exist yet (``FileExistsError`` otherwise)."""
     run_dir = pathlib.Path(run_dir)
@@ -386,7 +375,7 @@ def _run_validation(act: Callable[[np.ndarray], np.ndarray], batch: H2dfBatch, l
     core = batch.core
     virtual = isinstance(core, VirtualEngineCore)
     metrics = {**head, **episode_metrics(rollout, 0, core.engine.params if virtual else None),
-               "compute_time_us": time_summary_us(rollout.compute_s)}
+               "compute_time_us": percentile_summary(1e6 * rollout.compute_s)}
     if extra is not None:
         metrics[agent] = extra()
 

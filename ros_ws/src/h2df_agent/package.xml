@@ -13,6 +13,8 @@
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <exec_depend>python3-yaml</exec_depend>
+  <!-- CasADi (the NMPC of mpc_node) has no rosdep key: pip install casadi (pinned in requirements/base.txt) -->
 
   <export>
     <build_type>ament_python</build_type>

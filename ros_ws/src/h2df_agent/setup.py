@@ -18,6 +18,7 @@ setup(
         "console_scripts": [
             "agent_node = h2df_agent.agent_node:main",
             "selector_node = h2df_agent.selector_node:main",
+            "mpc_node = h2df_agent.mpc_node:main",
         ],
     },
 )

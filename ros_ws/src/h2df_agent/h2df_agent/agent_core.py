@@ -1,19 +1,27 @@
-"""The agent without ROS: engine cycles and load requests in, the policy's candidate actuation for the next cycle out.
+"""The agent without ROS: engine cycles and load requests in, a controller's candidate actuation for the next cycle out.
 
-One agent runs one policy beside the engine, exactly as the Gymnasium env
-(``h2df_training.env.H2dfBatch``) ran it in training::
+:class:`AgentCore` pairs each engine cycle k with the load request for k+1,
+keeps the cycles in sequence and times the controller; the controller (any
+:class:`Controller`) turns the pair into the actuation for k+1:
+
+- :class:`PolicyController`, one trained policy exactly as the Gymnasium env
+  (``h2df_training.env.H2dfBatch``) ran it in training::
 
     EngineCycle k (outputs measured in k, actuation applied in k)  +  LoadReference k+1
         --GRU observer, stepped with the applied actuation and the measured IMEP-->  hidden state after k
         --observation builder-->  observation after k  --policy-->  action  --action_to_actuation-->  candidate k+1
 
+- :class:`NmpcController`, the GRU NMPC (``h2df_agent.nmpc.GruNmpc``, with its
+  own GRU observer) solving for the next cycle.
+
 The candidate is *unshielded*: the selector applies the shield. Engine cycles
 and references may arrive in any order; the candidate for k+1 comes from
 whichever of the two completes the pair.
 
-Synchronisation. The observer and the builder carry state from cycle to
-cycle, so the agent answers cycle k by continuing from cycle k-1 only if it
-answered k-1. Otherwise it *resynchronises* from cycle k alone, as the env
+Synchronisation. A controller carries state from cycle to cycle (the
+observer, the builder, the NMPC's warm start), so the agent answers cycle k
+by continuing from cycle k-1 only if it answered k-1. Otherwise it
+*resynchronises*: the controller restarts from cycle k alone, as the env
 starts an episode (``ObservationBuilder.reset`` and ``GruObserver.resync``
 from the measured cycle). That happens at the first cycle and after
 
@@ -32,7 +40,9 @@ from __future__ import annotations
 import math
 import pathlib
 import time
+from collections import Counter
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 from h2df_plant.signals import ACTUATORS, OUTPUTS
@@ -40,6 +50,9 @@ from h2df_plant.signals import ACTUATORS, OUTPUTS
 from h2df_agent.observation import GruObserver, ObservationBuilder, observation_scaling
 from h2df_agent.policy import Policy, observer_model
 from h2df_agent.shield import action_to_actuation
+
+if TYPE_CHECKING:   # the NMPC needs CasADi: the policy agents do without it
+    from h2df_agent.nmpc import GruNmpc, NmpcResult
 
 SHIPPED_POLICIES_DIR = pathlib.Path(__file__).resolve().parent / "data" / "policies"
 """The policy artifacts shipped with h2df_agent, one directory per agent name (``make policies`` writes them)."""
@@ -61,9 +74,95 @@ def shipped_policy(agent: str) -> pathlib.Path:
     return SHIPPED_POLICIES_DIR / agent
 
 
+class Controller(Protocol):
+    """What turns engine cycle k and the load request for k+1 into the actuation for k+1."""
+
+    def act(self, measured: np.ndarray, applied: np.ndarray, reference: float, resync: bool) -> np.ndarray:
+        """The unshielded actuation (4,) for cycle k+1, message units.
+
+        ``measured`` (4,) are the outputs measured in cycle k and ``applied``
+        (4,) the actuation applied in it (message units, finite), ``reference``
+        the load request for k+1 [bar]. With ``resync`` the controller restarts
+        from cycle k alone; without, cycle k follows the cycle of its last call.
+        """
+
+    def diagnostics(self) -> dict[str, object]:
+        """What the controller runs and how it is going, for the agent node's ``/diagnostics`` values."""
+
+
+class PolicyController:
+    """One policy with its GRU observer and observation builder, stepped as the env steps them.
+
+    ``observer`` is the GRU plant artifact the policy was trained on (``None``:
+    the one its spec names), checked by its hash with
+    ``h2df_agent.policy.observer_model``. Raises ``PolicyArtifactError`` if the
+    observer is not that plant or the policy reads another observation layout.
+    """
+
+    def __init__(self, policy: Policy, observer: str | pathlib.Path | None = None) -> None:
+        self.policy = policy
+        self.observer_model = observer_model(policy, observer)
+        augment = self.observer_model is not None
+        hidden_size = self.observer_model.hidden_size if augment else 0
+        self.builder = ObservationBuilder(1, augment, hidden_size)
+        policy.require_layout(self.builder.names, *observation_scaling(augment, hidden_size))
+        self.observer = GruObserver(self.observer_model, 1) if augment else None
+
+    def act(self, measured: np.ndarray, applied: np.ndarray, reference: float, resync: bool) -> np.ndarray:
+        """See :meth:`Controller.act`: observer step, observation, policy, ``action_to_actuation``."""
+        measured, applied, reference = measured[None], applied[None], np.array([reference])
+        if resync:
+            self.builder.reset(measured, reference)
+        hidden = None
+        if self.observer is not None:
+            step = self.observer.resync if resync else self.observer.step
+            hidden = step(applied, measured[:, 0])
+        observation = self.builder.observe(measured, reference, hidden)
+        return action_to_actuation(self.policy.act(observation[0]))
+
+    def diagnostics(self) -> dict[str, object]:
+        """The policy's algorithm and the hash of its observer's plant (``None`` without state augmentation)."""
+        return {"algorithm": self.policy.algorithm,
+                "observer_sha256": self.policy.spec["plant"]["sha256"] if self.observer else None}
+
+
+class NmpcController:
+    """The GRU NMPC as a controller: :meth:`GruNmpc.step <h2df_agent.nmpc.GruNmpc.step>` once per cycle.
+
+    The NMPC keeps its own GRU observer and warm start, and restarts both
+    when resynchronised. The candidate is the solve's actuation, also where
+    the solve ended at the iteration limit or failed (it keeps the actuator
+    bounds and rate limits; the selector's shield checks it like any other).
+    """
+
+    def __init__(self, nmpc: GruNmpc) -> None:
+        self.nmpc = nmpc
+        self.last: NmpcResult | None = None
+        """The result of the last solve (``None`` before the first)."""
+        self.statuses: Counter[str] = Counter()
+        """Solver return status -> solves that ended with it."""
+
+    def act(self, measured: np.ndarray, applied: np.ndarray, reference: float, resync: bool) -> np.ndarray:
+        """See :meth:`Controller.act`: observer step and solve."""
+        self.last = self.nmpc.step(measured, applied, reference, resync=resync)
+        self.statuses[self.last.status] += 1
+        return self.last.actuation
+
+    def diagnostics(self) -> dict[str, object]:
+        """The solver and horizon, the solves per return status and, after the first, the last one's status,
+        iterations and time."""
+        config, last = self.nmpc.config, self.last
+        values = {"solver": config.solver if config.solver == "ipopt" else f"{config.solver} ({config.qp_solver})",
+                  "horizon": config.horizon, "statuses": dict(self.statuses)}
+        if last is not None:
+            values |= {"last_status": last.status, "last_iterations": last.iterations,
+                       "last_solve_us": round(1e6 * last.solve_s)}
+        return values
+
+
 @dataclass(frozen=True)
 class Candidate:
-    """The policy's actuation for cycle ``cycle``, computed from engine cycle ``answers_cycle``."""
+    """The controller's actuation for cycle ``cycle``, computed from engine cycle ``answers_cycle``."""
 
     cycle: int
     """The cycle the actuation is for, k+1."""
@@ -72,9 +171,9 @@ class Candidate:
     actuation: np.ndarray
     """(4,) the unshielded actuation in message units (``h2df_plant.signals.ACTUATORS`` order)."""
     compute_time_us: float
-    """Time to step the observer, build the observation and evaluate the policy, microseconds."""
+    """Time the controller took for it (policy: observer, observation and policy; NMPC: observer and solve), us."""
     resynced: bool
-    """Whether the observer and the builder restarted from cycle k for it."""
+    """Whether the controller restarted from cycle k for it."""
     received_ns: int | None
     """When engine cycle k arrived, as given to :meth:`AgentCore.on_engine_cycle` (the caller's clock)."""
 
@@ -108,33 +207,21 @@ class AgentCounters:
 @dataclass
 class _EngineCycle:
     cycle: int
-    measured: np.ndarray   # (1, 4)
-    applied: np.ndarray    # (1, 4)
+    measured: np.ndarray   # (4,)
+    applied: np.ndarray    # (4,)
     received_ns: int | None
 
 
 class AgentCore:
-    """One policy with its GRU observer and observation builder, answering engine cycles with candidates.
+    """A controller answering engine cycles with candidates: pairing, resynchronisation, counters and timing."""
 
-    ``observer`` is the GRU plant artifact the policy was trained on (``None``:
-    the one its spec names), checked by its hash with
-    ``h2df_agent.policy.observer_model``. Raises ``PolicyArtifactError`` if the
-    observer is not that plant or the policy reads another observation layout.
-    """
-
-    def __init__(self, policy: Policy, observer: str | pathlib.Path | None = None) -> None:
-        self.policy = policy
-        self.observer_model = observer_model(policy, observer)
-        augment = self.observer_model is not None
-        hidden_size = self.observer_model.hidden_size if augment else 0
-        self.builder = ObservationBuilder(1, augment, hidden_size)
-        policy.require_layout(self.builder.names, *observation_scaling(augment, hidden_size))
-        self.observer = GruObserver(self.observer_model, 1) if augment else None
+    def __init__(self, controller: Controller) -> None:
+        self.controller = controller
         self.counters = AgentCounters()
         self.last_cycle: int | None = None
         """The newest engine cycle taken in."""
         self._pending: _EngineCycle | None = None      # the newest engine cycle, until it is answered
-        self._answered: int | None = None              # the cycle the observer and builder are synchronised to
+        self._answered: int | None = None              # the cycle the controller is synchronised to
         self._references: dict[int, float] = {}        # cycle -> load request [bar], for cycles not yet answered
 
     def on_engine_cycle(self, cycle: int, measured, applied, received_ns: int | None = None) -> Candidate | None:
@@ -156,8 +243,8 @@ class AgentCore:
         self.counters.engine_cycles += 1
         for old in [c for c in self._references if c <= cycle]:
             del self._references[old]
-        measured = np.asarray(measured, dtype=float).reshape(1, len(OUTPUTS))
-        applied = np.asarray(applied, dtype=float).reshape(1, len(ACTUATORS))
+        measured = np.asarray(measured, dtype=float).reshape(len(OUTPUTS))
+        applied = np.asarray(applied, dtype=float).reshape(len(ACTUATORS))
         if not (np.isfinite(measured).all() and np.isfinite(applied).all()):
             self._drop_non_finite()
             return None
@@ -191,20 +278,11 @@ class AgentCore:
         """The candidate for the pending engine cycle k, if the load request for k+1 is here."""
         if self._pending is None or self._pending.cycle + 1 not in self._references:
             return None
-        start = time.perf_counter()
         k, measured, applied = self._pending.cycle, self._pending.measured, self._pending.applied
-        reference = np.array([self._references.pop(k + 1)])
+        reference = self._references.pop(k + 1)
         resync = self._answered != k - 1
-        if resync:
-            self.builder.reset(measured, reference)
-        hidden = None
-        if self.observer is not None:
-            if resync:
-                hidden = self.observer.resync(applied, measured[:, 0])
-            else:
-                hidden = self.observer.step(applied, measured[:, 0])
-        observation = self.builder.observe(measured, reference, hidden)
-        actuation = action_to_actuation(self.policy.act(observation[0]))
+        start = time.perf_counter()
+        actuation = self.controller.act(measured, applied, reference, resync)
         compute_time_us = 1e6 * (time.perf_counter() - start)
 
         self._answered = k

@@ -24,6 +24,9 @@ candidate. Lost, late, repeated, out-of-order and non-finite input are handled b
 :class:`h2df_agent.agent_core.AgentCore` (see there); a dropped non-finite input is reported on
 ``/diagnostics`` at once (WARN), and the counters once a second.
 
+The policy is one controller (:class:`h2df_agent.agent_core.PolicyController`); ``h2df_agent.mpc_node`` runs the
+NMPC in the same node by overriding :meth:`AgentNode.make_controller`.
+
 A bad parameter or artifact is reported in one line and the node exits with status 2 before subscribing.
 """
 
@@ -43,7 +46,7 @@ from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
 
-from h2df_agent.agent_core import AgentCore, Candidate, shipped_policy
+from h2df_agent.agent_core import AgentCore, Candidate, Controller, PolicyController, shipped_policy
 from h2df_agent.policy import load_policy
 
 FAULT_VALUES = {"nan": math.nan, "inf": math.inf}
@@ -55,16 +58,18 @@ TYPE_HINTS = {str: "give it as quoted text, -p '{name}:=\"VALUE\"' (a bare nan o
 
 
 class AgentNode(Node):
-    """Publishes ``PolicyAction`` on ``/h2df/candidates`` for each engine cycle with its load request."""
+    """Publishes ``PolicyAction`` on ``/h2df/candidates`` for each engine cycle with its load request.
+
+    A subclass runs another controller: it overrides :meth:`make_controller` (and ``DEFAULT_AGENT``).
+    """
+
+    DEFAULT_AGENT = "ppo"
+    """The default of parameter ``agent``."""
 
     def __init__(self) -> None:
         super().__init__("agent")
-        self._agent = self._parameter("agent", "ppo", "agent name: in each candidate and the diagnostics; "
-                                                      "picks the shipped policy when policy is empty")
-        policy_path = self._parameter("policy", "", "policy artifact directory; empty: the shipped policy "
-                                                    "h2df_agent/data/policies/<agent>")
-        observer = self._parameter("observer", "", "GRU plant artifact the policy was trained on (its state "
-                                                   "observer, hash-checked); empty: the one the policy names")
+        self._agent = self._parameter("agent", self.DEFAULT_AGENT,
+                                      "agent name: in each candidate and the diagnostics name agent_<agent>")
         self._fault = self._parameter("fault", "", "test-rig fault injection: empty (none) | nan | inf | late")
         self._fault_delay_s = self._parameter("fault_delay_s", 0.0, "fault:=late: delay before each candidate, s")
         self._fault_start_cycle = self._parameter("fault_start_cycle", 0, "first candidate cycle with the fault")
@@ -80,8 +85,8 @@ class AgentNode(Node):
             raise ValueError("fault:=late needs fault_delay_s:=<seconds> above 0")
         if self._fault_start_cycle < 0:
             raise ValueError(f"parameter fault_start_cycle={self._fault_start_cycle} must be >= 0")
-        self._policy_dir = policy_path or shipped_policy(self._agent)
-        self._core = AgentCore(load_policy(self._policy_dir), observer or None)
+        controller, self._artifact = self.make_controller()
+        self._core = AgentCore(controller)
         self._non_finite_reported = 0
 
         self._publisher = self.create_publisher(PolicyAction, CANDIDATE_TOPIC, CYCLE_QOS)
@@ -89,10 +94,24 @@ class AgentNode(Node):
         self.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, self._on_engine_cycle, CYCLE_QOS)
         self.create_subscription(LoadReference, REFERENCE_TOPIC, self._on_reference, CYCLE_QOS)
         self.create_timer(1.0, self._publish_diagnostics)
-        policy = self._core.policy
+        described = ", ".join(f"{key} {value}" for key, value in controller.diagnostics().items())
         self.get_logger().info(
-            f"agent {self._agent}: {policy.algorithm} policy {self._policy_dir} ({policy.observation_size} "
-            f"observations){f', fault {self._fault} from cycle {self._fault_start_cycle}' if self._fault else ''}")
+            f"agent {self._agent}: {self._artifact} ({described})"
+            f"{f', fault {self._fault} from cycle {self._fault_start_cycle}' if self._fault else ''}")
+
+    def make_controller(self) -> tuple[Controller, str]:
+        """Declare the controller's parameters and build it; return it with the artifact it runs.
+
+        The artifact's path is the diagnostics' ``hardware_id``. Here: the
+        policy of parameter ``policy`` with its observer. A bad value or
+        artifact raises ``ValueError``.
+        """
+        policy_path = self._parameter("policy", "", "policy artifact directory; empty: the shipped policy "
+                                                    "h2df_agent/data/policies/<agent>")
+        observer = self._parameter("observer", "", "GRU plant artifact the policy was trained on (its state "
+                                                   "observer, hash-checked); empty: the one the policy names")
+        policy_dir = policy_path or shipped_policy(self._agent)
+        return PolicyController(load_policy(policy_dir), observer or None), str(policy_dir)
 
     def _parameter(self, name: str, default, description: str):
         """The value of the declared parameter ``name``; ``ValueError`` saying how to write it if its type is wrong."""
@@ -141,7 +160,7 @@ class AgentNode(Node):
         self._publish_diagnostics(DiagnosticStatus.WARN, text)
 
     def _publish_diagnostics(self, level: bytes | None = None, text: str | None = None) -> None:
-        """The counters; by default OK (WARN while a fault is injected), with what the agent is doing."""
+        """The counters and the controller's values; by default OK (WARN while a fault is injected)."""
         if level is None:
             level = DiagnosticStatus.WARN if self._fault else DiagnosticStatus.OK
             if self._fault:
@@ -150,11 +169,10 @@ class AgentNode(Node):
                 text = "waiting for engine cycles"
             else:
                 text = "running"
-        status = DiagnosticStatus(name=f"h2df_agent: agent_{self._agent}", hardware_id=str(self._policy_dir),
+        status = DiagnosticStatus(name=f"h2df_agent: agent_{self._agent}", hardware_id=self._artifact,
                                   level=level, message=text)
         values = {**self._core.counters.as_dict(), "last_cycle": self._core.last_cycle,
-                  "algorithm": self._core.policy.algorithm,
-                  "observer_sha256": self._core.policy.spec["plant"]["sha256"] if self._core.observer else None}
+                  **self._core.controller.diagnostics()}
         status.values = [KeyValue(key=key, value=str(value)) for key, value in values.items()]
         array = DiagnosticArray(status=[status])
         array.header.stamp = self.get_clock().now().to_msg()

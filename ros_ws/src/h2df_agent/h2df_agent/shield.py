@@ -2,7 +2,9 @@
 
 A policy acts in ``[-1, 1]^4``; :func:`action_to_actuation` maps that
 linearly onto the actuator bounds of ``h2df_plant.signals``
-(``lower + (action + 1) / 2 * (upper - lower)``). :func:`bound_and_rate_limit`
+(``lower + (action + 1) / 2 * (upper - lower)``), and :func:`actuation_to_action`
+back (for a controller that gives actuation, such as the NMPC, in a loop that
+takes actions). :func:`bound_and_rate_limit`
 then makes a candidate actuation safe to apply after the last applied one:
 
 1. a candidate with any non-finite value is rejected: the last applied
@@ -44,6 +46,14 @@ def action_to_actuation(action: np.ndarray) -> np.ndarray:
     outside the bounds (the shield clips them). A new float64 array.
     """
     return ACTUATOR_LOWER + (np.asarray(action, dtype=float) + 1.0) * _HALF_RANGE
+
+
+def actuation_to_action(actuation: np.ndarray) -> np.ndarray:
+    """Actuation (..., 4) in message units as the action that :func:`action_to_actuation` maps onto it.
+
+    The inverse of :func:`action_to_actuation`: the bounds map to -1 and +1. A new float64 array.
+    """
+    return (np.asarray(actuation, dtype=float) - ACTUATOR_LOWER) / _HALF_RANGE - 1.0
 
 
 @dataclass(frozen=True)
