@@ -10,11 +10,10 @@ The same loop without ROS (this process speaks UDP to the virtual MABX
 through a ``ReceiveLink``) is measured too: the ceiling of the protocol,
 the server and the engine.
 
-(b) Fuzz. ``--datagrams`` random and mutated datagrams (random bytes,
-bit flips, truncations, extensions, a wrong header field, valid CRC over
-invalid values) and one valid cycle report in ten go through a
-``ReceiveLink`` (decode included). Goal: no exception, every invalid one
-rejected and counted under its reason, every valid one accepted.
+(b) Fuzz. ``--datagrams`` datagrams through the bridge's receive path, as
+``bench_fuzz.py`` makes them (random and mutated bytes, valid datagrams with
+invalid or extreme values, the wrong role or direction, duplicates, reorders,
+late ones). Goal: no exception, every datagram counted where its kind belongs.
 
     python bench/bench_mabx.py [--quick] [--json OUT.json]
 
@@ -26,19 +25,15 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import pathlib
 import platform
 import socket
-import struct
 import subprocess
 import sys
 import time
-import zlib
 from dataclasses import asdict, dataclass
 
-import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from h2df_bringup.processes import free_udp_port, ros_run, stop
@@ -47,10 +42,11 @@ from h2df_plant import signals
 from h2df_plant.graph import ACTUATION_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC
 from tqdm import tqdm
 
-from h2df_mabx_bridge import bridge_node, codec
+from h2df_mabx_bridge import bridge_node
 from h2df_mabx_bridge.codec import ActuationCommand, CycleReport, Heartbeat, Mode, Role, encode
 from h2df_mabx_bridge.diagnostics import values_of
 from h2df_mabx_bridge.link import LinkConfig, ReceiveLink
+from bench_fuzz import FuzzConfig, fuzz_receive_path
 from timing import write_result
 
 GOALS = {"lockstep_cycles_per_s": 1000, "fuzz_crashes": 0}
@@ -184,87 +180,6 @@ def lockstep_through_bridge(config: BenchConfig, log_dir: pathlib.Path) -> dict:
             "bridge_counters": {k: int(v) for k, v in bridge_status.items() if v.lstrip("-").isdigit()}}
 
 
-# -- fuzz ------------------------------------------------------------------------------------------------------
-
-def valid_report(cycle: int, rng: np.random.Generator) -> CycleReport:
-    """A valid cycle report with random in-range values."""
-    return CycleReport(cycle=cycle, timestamp_us=cycle * 80_000,
-                       **dict(zip(signals.OUTPUT_FIELDS, rng.uniform(0.0, 10.0, 4).tolist())),
-                       **dict(zip(signals.ACTUATOR_FIELDS, rng.uniform(signals.ACTUATOR_LOWER,
-                                                                       signals.ACTUATOR_UPPER).tolist())),
-                       engine_speed_rpm=signals.ENGINE_SPEED_RPM, h2_energy_share_pct=50.0, ca50_deg=8.0,
-                       load_request_imep_bar=math.nan, status_flags=EngineCycle.STATUS_RL_ACTIVE,
-                       safety_stop_flags=0, load_request_valid=0)
-
-
-def resign(datagram: bytearray) -> bytes:
-    """``datagram`` with its CRC recomputed, so that only the value checks can reject it."""
-    datagram[-codec.CRC.size:] = codec.CRC.pack(zlib.crc32(datagram[:-codec.CRC.size]))
-    return bytes(datagram)
-
-
-def invalid_datagram(kind: str, template: bytes, rng: np.random.Generator) -> bytes:
-    """One invalid datagram of ``kind``, made from the valid ``template``."""
-    data = bytearray(template)
-    if kind == "random":
-        return rng.bytes(int(rng.integers(0, 200)))
-    if kind == "bit_flips":
-        for bit in rng.choice(len(data) * 8, size=int(rng.integers(1, 4)), replace=False):
-            data[bit // 8] ^= 1 << (bit % 8)
-        return bytes(data)
-    if kind == "truncated":
-        return bytes(data[:int(rng.integers(0, len(data)))])
-    if kind == "extended":
-        return bytes(data) + rng.bytes(int(rng.integers(1, 64)))
-    if kind == "header_field":
-        offset, value = [(0, b"H2DF"), (4, bytes([codec.VERSION + 1])), (5, bytes([0x7F]))][int(rng.integers(3))]
-        data[offset:offset + len(value)] = value
-        return bytes(data)
-    if kind == "bad_value":  # a non-finite measurement, or an undefined status bit, under a valid CRC
-        if rng.random() < 0.5:
-            offset = codec.HEADER.size + 8 * int(rng.integers(0, 8))
-            data[offset:offset + 8] = struct.pack("!d", [math.nan, math.inf, -math.inf][int(rng.integers(3))])
-        else:
-            offset = codec.HEADER.size + 8 * 12
-            data[offset:offset + 4] = struct.pack("!I", 1 << int(rng.integers(5, 32)))
-        return resign(data)
-    raise ValueError(kind)
-
-
-INVALID_KINDS = ("random", "bit_flips", "truncated", "extended", "header_field", "bad_value")
-
-
-def fuzz_receive_path(config: BenchConfig) -> dict:
-    """Feed ``config.datagrams`` datagrams (90 % invalid) through a ``ReceiveLink``; count what it did."""
-    rng = np.random.default_rng(config.seed)
-    link = ReceiveLink(CycleReport, Role.MABX, LinkConfig(timeout_s=1e9, deadline_s=1e9), 0.0)
-    made = {kind: 0 for kind in INVALID_KINDS}
-    valid = crashes = accepted = 0
-    cycle = 0
-    template = encode(valid_report(0, rng))
-    started = time.perf_counter()
-    for i in tqdm(range(config.datagrams), desc="fuzz", unit="datagram", mininterval=1.0):
-        if i % 10 == 0:
-            cycle += 1
-            template = encode(valid_report(cycle, rng))
-            datagram, valid = template, valid + 1
-        else:
-            kind = INVALID_KINDS[int(rng.integers(len(INVALID_KINDS)))]
-            made[kind] += 1
-            datagram = invalid_datagram(kind, template, rng)
-        try:
-            accepted += link.receive(datagram, cycle * 0.08) is not None
-        except Exception:  # noqa: BLE001 -- counting crashes is the point
-            crashes += 1
-    seconds = time.perf_counter() - started
-    counters = link.counters.as_dict()
-    invalid = config.datagrams - valid
-    return {"datagrams": config.datagrams, "valid": valid, "invalid": invalid, "by_kind": made,
-            "crashes": crashes, "accepted": accepted, "counters": counters,
-            "every_invalid_rejected": counters["rejected"] == invalid and accepted == valid == counters["accepted"],
-            "datagrams_per_s": config.datagrams / seconds}
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="1,000 cycles and 50,000 datagrams")
@@ -282,12 +197,12 @@ def main() -> None:
               "machine": platform.processor() or platform.machine(), "python": platform.python_version()}
     result["lockstep_through_bridge"] = lockstep_through_bridge(config, log_dir)
     result["lockstep_udp_only"] = lockstep_udp_only(config)
-    result["fuzz"] = fuzz_receive_path(config)
+    result["fuzz"] = fuzz_receive_path(FuzzConfig(inputs=config.datagrams, seed=config.seed))
     bridge, fuzz = result["lockstep_through_bridge"], result["fuzz"]
     result["goals_met"] = {
         "lockstep_cycles_per_s": bool(bridge["cycles_per_s"] >= GOALS["lockstep_cycles_per_s"] and bridge["contiguous"]
                                       and bridge["cycles_without_host_command"] == 0),
-        "fuzz_crashes": fuzz["crashes"] == 0 and fuzz["every_invalid_rejected"]}
+        "fuzz_crashes": fuzz["crashes"] == 0 and fuzz["misfiled"] == 0 and fuzz["every_input_counted"]}
     print(json.dumps({k: result[k] for k in ("lockstep_through_bridge", "lockstep_udp_only", "fuzz", "goals_met")},
                      indent=2))
     write_result(result, args.json)

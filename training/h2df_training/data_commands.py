@@ -42,11 +42,14 @@ def info_command(args: argparse.Namespace) -> int:
     """Print each topic's message count and cycle range, and the bag's custom metadata."""
     counts: collections.Counter[str] = collections.Counter()
     cycles: dict[str, list[int]] = {}
-    for topic, _, message in read_messages(args.bag):
-        counts[topic] += 1
-        if hasattr(message, "cycle"):
-            first_last = cycles.setdefault(topic, [message.cycle, message.cycle])
-            first_last[0], first_last[1] = min(first_last[0], message.cycle), max(first_last[1], message.cycle)
+    try:
+        for topic, _, message in read_messages(args.bag):
+            counts[topic] += 1
+            if hasattr(message, "cycle"):
+                first_last = cycles.setdefault(topic, [message.cycle, message.cycle])
+                first_last[0], first_last[1] = min(first_last[0], message.cycle), max(first_last[1], message.cycle)
+    except ValueError as error:   # a damaged bag
+        raise UserError(str(error)) from None
     print(f"bag {args.bag}")
     for topic, count in sorted(counts.items()):
         span = f"  cycles {cycles[topic][0]}..{cycles[topic][1]}" if topic in cycles else ""

@@ -22,7 +22,7 @@ import numpy as np
 from h2df_plant.bag import read_messages
 from h2df_plant.graph import ENGINE_CYCLE_TOPIC
 from h2df_plant.signals import ACTUATOR_FIELDS, OUTPUT_FIELDS
-from rosbags.rosbag2 import Reader
+from rosbags.rosbag2 import Reader, ReaderError
 
 SPLIT_FRACTIONS = (0.80, 0.15, 0.05)
 """Train, validation and test shares of a bag's samples, in this order in time (the paper's split)."""
@@ -149,14 +149,18 @@ def read_cycles(bag: str | pathlib.Path, topic: str = ENGINE_CYCLE_TOPIC) -> Cyc
     """The samples of the ``EngineCycle`` messages on ``topic`` of ``bag``, in cycle order.
 
     Raises ``FileNotFoundError`` if ``bag`` is no rosbag2 bag and
-    ``ValueError`` if it has no ``EngineCycle`` messages on ``topic`` or a cycle
-    number twice.
+    ``ValueError`` if it cannot be read (damaged or cut short), has no
+    ``EngineCycle`` messages on ``topic`` or has a cycle number twice.
     """
     bag = pathlib.Path(bag)
     if not (bag / "metadata.yaml").is_file():
         raise FileNotFoundError(f"{bag} is not a rosbag2 bag (no metadata.yaml); import data with `h2df data import`")
-    with Reader(bag) as reader:
-        types = {c.topic: c.msgtype for c in reader.connections}
+    try:
+        with Reader(bag) as reader:
+            types = {c.topic: c.msgtype for c in reader.connections}
+    except ReaderError as error:
+        raise ValueError(f"{bag} cannot be read ({error}); import the data again with `h2df data import`, or "
+                         "repair a bag whose recorder was killed with h2df_plant.bag.recover_bag") from None
     if types.get(topic) != "h2df_msgs/msg/EngineCycle":
         found = ", ".join(f"{t} ({m})" for t, m in sorted(types.items())) or "none"
         raise ValueError(f"{bag} has no h2df_msgs/msg/EngineCycle topic {topic}; its topics: {found}")

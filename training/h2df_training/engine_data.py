@@ -115,7 +115,8 @@ def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
     """
     path = pathlib.Path(path)
     if not path.is_file():
-        raise FileNotFoundError(f"{path} does not exist (the data is at the DOI in shared/data/h2df_engine/README.md)")
+        problem = "is a directory, not a logged test file" if path.is_dir() else "does not exist"
+        raise FileNotFoundError(f"{path} {problem} (the data is at the DOI in shared/data/h2df_engine/README.md)")
     try:
         file = h5py.File(path, "r")
     except OSError as error:

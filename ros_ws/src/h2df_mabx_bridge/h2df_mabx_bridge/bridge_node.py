@@ -30,6 +30,7 @@ import socket
 import threading
 import time
 
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from h2df_msgs.msg import Actuation, EngineCycle, LoadReference
 from h2df_plant import signals
@@ -51,6 +52,25 @@ DIAGNOSTIC_NAME = "h2df_mabx_bridge: link"
 """``name`` of the bridge's status on /diagnostics."""
 FRAME_ID = "mabx"
 """``header.frame_id`` of the published engine cycles."""
+LAST_CYCLE = 2 ** 64 - 1
+"""The highest cycle number of the protocol and of the messages (uint64); it has no next cycle."""
+
+
+def cycle_messages(report: CycleReport, stamp: Time) -> tuple[EngineCycle, LoadReference | None]:
+    """What the bridge publishes for a fresh ``report``, stamped ``stamp``: its ``EngineCycle`` and, when the
+    bench sent a load request with it, the ``LoadReference`` for the next cycle (none after :data:`LAST_CYCLE`)."""
+    cycle = EngineCycle(cycle=report.cycle, source=EngineCycle.SOURCE_MABX)
+    cycle.header.stamp = stamp
+    cycle.header.frame_id = FRAME_ID
+    for field in CYCLE_REPORT_FIELDS:
+        value = getattr(report, field.name)
+        setattr(cycle, field.name, bool(value) if field.rule is BOOLEAN else value)
+    if not report.load_request_valid or report.cycle == LAST_CYCLE:
+        return cycle, None
+    reference = LoadReference(cycle=report.cycle + 1, origin=LoadReference.ORIGIN_BENCH,
+                              imep_ref_bar=report.load_request_imep_bar)
+    reference.header.stamp = stamp
+    return cycle, reference
 
 
 class BridgeNode(Node):
@@ -187,18 +207,9 @@ class BridgeNode(Node):
                 self._publish_cycle(report)
 
     def _publish_cycle(self, report: CycleReport) -> None:
-        stamp = self.get_clock().now().to_msg()
-        cycle = EngineCycle(cycle=report.cycle, source=EngineCycle.SOURCE_MABX)
-        cycle.header.stamp = stamp
-        cycle.header.frame_id = FRAME_ID
-        for field in CYCLE_REPORT_FIELDS:
-            value = getattr(report, field.name)
-            setattr(cycle, field.name, bool(value) if field.rule is BOOLEAN else value)
+        cycle, reference = cycle_messages(report, self.get_clock().now().to_msg())
         self._cycles.publish(cycle)
-        if report.load_request_valid:
-            reference = LoadReference(cycle=report.cycle + 1, origin=LoadReference.ORIGIN_BENCH,
-                                      imep_ref_bar=report.load_request_imep_bar)
-            reference.header.stamp = stamp
+        if reference is not None:
             self._references.publish(reference)
 
     def _publish_diagnostics(self, now: float, state: LinkState) -> None:

@@ -75,6 +75,11 @@ class VirtualMabxConfig:
         for name in ("deadline_s", "timeout_s", "heartbeat_period_s"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name}={getattr(self, name)}: must be above 0 s")
+        for name, unset in (("port", "any free port"), ("host_port", "unset")):
+            if not 0 <= getattr(self, name) <= 65535:
+                raise ValueError(f"{name}={getattr(self, name)}: must be a UDP port, 1..65535 (0: {unset})")
+        if self.seed < 0:
+            raise ValueError(f"seed={self.seed}: must be at least 0")
         if self.cycles < 0:
             raise ValueError(f"cycles={self.cycles}: must be at least 0 (0: run until stopped)")
         if not (self.load_request_bar >= 0.0 and math.isfinite(self.load_request_bar)):
@@ -122,7 +127,11 @@ class VirtualMabx:
     """A UDP server that runs the virtual engine one cycle at a time, as the MABX does on the bench."""
 
     def __init__(self, config: VirtualMabxConfig) -> None:
-        """Bind the socket and set up the engine; ``OSError`` if the address cannot be bound."""
+        """Bind the socket and set up the engine.
+
+        ``ValueError`` if the address cannot be bound or the parameter file is
+        damaged, ``FileNotFoundError`` if that file is missing.
+        """
         self.config = config
         params = VirtualEngineParams.load(config.engine_params) if config.engine_params else None
         self.engine = VirtualEngine(params, seed=config.seed)
@@ -136,9 +145,10 @@ class VirtualMabx:
         self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             self._socket.bind((config.address, config.port))
-        except OSError:
+        except OSError as error:
             self._socket.close()
-            raise
+            raise ValueError(f"cannot listen on {config.address}:{config.port} ({error}); choose another port "
+                             "or address") from None
         self._socket.setblocking(False)
         self.address: tuple[str, int] = self._socket.getsockname()
         """The (address, port) the server listens on."""

@@ -36,11 +36,8 @@ DIAGNOSTIC_NAME = "h2df_mabx_bridge: virtual_mabx"
 
 def start_server(config: VirtualMabxConfig, until_finished: bool) -> tuple[VirtualMabx, threading.Event,
                                                                             threading.Thread]:
-    """The server, the event that stops it, and its started thread; ``ValueError`` if it cannot listen."""
-    try:
-        server = VirtualMabx(config)
-    except OSError as error:
-        raise ValueError(f"cannot listen on {config.address}:{config.port} ({error}); choose another port") from None
+    """The server, the event that stops it, and its started thread; the errors of :class:`VirtualMabx`."""
+    server = VirtualMabx(config)
     stop = threading.Event()
     thread = threading.Thread(target=server.serve, args=(stop, until_finished), name="virtual_mabx", daemon=True)
     thread.start()

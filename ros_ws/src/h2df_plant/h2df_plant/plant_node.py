@@ -82,8 +82,12 @@ class PlantNode(Node):
             raise ValueError(f"parameter mode={mode!r}; use one of {', '.join(MODES)}")
         if self._clock_mode not in CLOCKS:
             raise ValueError(f"parameter clock={self._clock_mode!r}; use one of {', '.join(CLOCKS)}")
-        if self._deadline_s <= 0.0:
-            raise ValueError(f"parameter deadline_s={self._deadline_s} must be positive")
+        if not (math.isfinite(self._deadline_s) and self._deadline_s > 0.0):
+            raise ValueError(f"parameter deadline_s={self._deadline_s} must be a positive number of seconds")
+        if self._n_cycles < 0:
+            raise ValueError(f"parameter n_cycles={self._n_cycles} must be >= 0 (0: run until stopped)")
+        if self._min_subscribers < 0:
+            raise ValueError(f"parameter min_subscribers={self._min_subscribers} must be >= 0")
         if mode == "gru":
             self._source = GruPlantSimulation(load_plant(plant_path), noise_std=np.array(noise_std), seed=seed)
         else:

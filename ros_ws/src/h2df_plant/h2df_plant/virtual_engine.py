@@ -315,6 +315,9 @@ class VirtualEngineParams:
         missing or unknown parameters, values that are no finite numbers.
         """
         path = pathlib.Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no virtual engine parameter file there; give the file `h2df engine fit` "
+                                    "wrote, or leave it out for the parameters shipped with h2df_plant")
         try:
             document = json.loads(path.read_text())
         except (json.JSONDecodeError, UnicodeDecodeError) as error:
