@@ -1,10 +1,14 @@
-"""``h2df rig ...``: drive the test bench (or the virtual one) through the MABX bridge."""
+"""``h2df rig ...``: run the node graph, and drive the test bench (or the virtual one) through the MABX bridge."""
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 import pathlib
+import time
+
+from h2df_bringup.rig import BAG_DIR, BENCH, CLOCKS, FALLBACK, PLANTS, NodeDied, RigConfig, RigRun, plan_graph
 
 from h2df_training.cli import UserError
 from h2df_training.excitation import ExcitationConfig
@@ -13,6 +17,48 @@ from h2df_training.sysid import SysidConfig, run_sysid
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
     """Add the ``rig`` subcommands."""
+    rig_defaults = RigConfig()
+    run = commands.add_parser(
+        "run", help="run the closed-loop node graph: plant, agents, selector, reference, recorder",
+        description="Start the node graph as processes (recorder, one agent_node per agent, the selector, the "
+                    "reference node, then the source: the GRU plant, a replayed bag, or the MABX bridge with a "
+                    "virtual MABX unless --mabx-address names a real one), run it for --cycles engine cycles, "
+                    "stop it, and report the run: RUN_DIR/bag/ (MCAP), config.json, logs/, metrics.json and "
+                    "plots. Parameters come from the parameter YAML (default: h2df_bringup's config/rig.yaml), "
+                    "then from these options, then from --set. Ctrl-C ends the run early; what was recorded "
+                    "is kept and reported.")
+    run.add_argument("--plant", choices=PLANTS, default=rig_defaults.plant, help="the plant (default %(default)s)")
+    run.add_argument("--clock", choices=CLOCKS, default=rig_defaults.clock, help="default %(default)s")
+    run.add_argument("--cycles", type=int, default=rig_defaults.cycles,
+                     help="engine cycles to run (default: the reference's length, or the replayed bag's)")
+    run.add_argument("--agents", nargs="+", default=list(rig_defaults.agents),
+                     help="agents, in cascade order (default: %(default)s)")
+    run.add_argument("--remote-agents", nargs="+", default=list(rig_defaults.remote_agents), metavar="AGENT",
+                     help="agents whose agent_node runs on another computer (docs/graph.md): no process here")
+    run.add_argument("--force", default=rig_defaults.force,
+                     help=f"force one agent or {FALLBACK} (default: the cascade chooses)")
+    run.add_argument("--reference", default=rig_defaults.reference,
+                     help=f"generated (the default; with --plant replay: the replayed bag's), a CSV load cycle "
+                          f"(column imep_ref_bar), a recorded bag, or {BENCH} (the bench's request through the "
+                          "bridge; --plant mabx)")
+    run.add_argument("--bag", type=pathlib.Path, help="the bag to replay (--plant replay); also its reference "
+                                                      "unless --reference is given")
+    run.add_argument("--mabx-address", default=rig_defaults.mabx_address,
+                     help="a real MABX's IPv4 address (--plant mabx; default: a virtual MABX on this machine)")
+    run.add_argument("--params-file", type=pathlib.Path, help="parameter YAML (default: config/rig.yaml)")
+    run.add_argument("--set", dest="overrides", action="append", default=[], metavar="NODE.PARAM=VALUE",
+                     help="set a node's parameter, e.g. --set selector.deadline_s=0.03 (repeatable)")
+    run.add_argument("--out", type=pathlib.Path, help="run directory to create (default: runs/rig-PLANT-TIME)")
+    run.set_defaults(func=run_command)
+
+    compare = commands.add_parser(
+        "compare", help="one table of several reported runs (IMEP RMSE, limits, missing cycles, sources, latency)",
+        description="Print a table with one row per run directory, from its metrics.json (`h2df rig run` and "
+                    "`h2df report` write it): cycles, missing cycles, cycles above a hard limit, IMEP RMSE, mean "
+                    "NOx, the share of each source and the p99 turnarounds.")
+    compare.add_argument("runs", nargs="+", type=pathlib.Path, metavar="RUN_DIR", help="reported run directories")
+    compare.set_defaults(func=compare_command)
+
     sysid = commands.add_parser(
         "sysid", help="system identification: excite the rig with pseudo-random holds and record every cycle",
         description="Drive the rig through the MABX bridge with amplitude-modulated pseudo-random holds inside the "
@@ -42,4 +88,77 @@ def sysid_command(args: argparse.Namespace) -> int:
     print(f"recorded {summary['cycles']} cycles from the {summary['rig']} in {summary['seconds']} s "
           f"({summary['cycles'] / max(summary['seconds'], 1e-9):.0f} cycles/s) into {args.out}")
     print(f"cycle gaps: {summary['gaps']}, range stops: {summary['range_stops']}")
+    return 0
+
+
+def run_command(args: argparse.Namespace) -> int:
+    """Run the graph, report it and print where the run lies and a summary; 1 if an agent died on the way."""
+    from h2df_training.report import format_summary, report_run
+
+    out = args.out or pathlib.Path("runs") / f"rig-{args.plant}-{time.strftime('%Y%m%d-%H%M%S')}"
+    config = RigConfig(plant=args.plant, clock=args.clock, cycles=args.cycles, agents=tuple(args.agents),
+                       remote_agents=tuple(args.remote_agents),
+                       force=args.force, reference=args.reference,
+                       replay_bag=str(args.bag or ""), mabx_address=args.mabx_address,
+                       params_file=str(args.params_file or ""), overrides=tuple(args.overrides))
+    try:
+        plan = plan_graph(config, out)
+    except (ValueError, FileNotFoundError) as error:
+        raise UserError(str(error)) from None
+    print(f"rig: {plan.source} ({config.clock}), agents {' '.join(config.agents)}"
+          f"{f', forced {config.force}' if config.force else ''}, {plan.cycles or 'unlimited'} cycles -> {out}")
+    interrupted = False
+    try:
+        with RigRun(plan) as run:
+            try:
+                run.wait()
+            except KeyboardInterrupt:
+                interrupted = True
+    except (NodeDied, TimeoutError, ValueError, FileExistsError) as error:
+        keeps = f"\n{out} keeps what was recorded: `h2df report {out}`" if (out / BAG_DIR).is_dir() else ""
+        raise UserError(f"{error}{keeps}") from None
+    try:
+        metrics = report_run(out)
+    except ValueError as error:   # interrupted before the first cycle, say
+        raise UserError(str(error)) from None
+    print(f"\nthe run is in {out} (bag/, config.json, logs/, metrics.json, report.png); "
+          f"{run.watch.cycles_seen} cycles in {run.seconds:.1f} s")
+    print(format_summary(metrics))
+    for name, cycle in run.deaths.items():
+        print(f"warning: {name} exited at cycle {cycle}; its log: {run.nodes[name].log}")
+    if interrupted:
+        print("interrupted: the run ended early")
+        return 130
+    return 1 if run.deaths else 0
+
+
+COMPARE_COLUMNS = ("run", "cycles", "missing", "above hard limit", "IMEP RMSE [bar]", "NOx mean [ppm]", "sources",
+                   "agent p99 [us]", "selector p99 [us]")
+
+
+def compare_row(name: str, metrics: dict) -> list[str]:
+    """One row of ``h2df rig compare`` for a run's report metrics."""
+    latency = metrics["latency"]
+    agents = latency["agents"] or {}
+    selector = latency["selector_turnaround_us"]
+    rmse = metrics["imep_rmse_bar"]
+    return [name, str(metrics["engine_cycles"]), str(metrics["missing_cycles"]),
+            str(metrics["cycles_above_any_hard_limit"]), "n/a" if rmse is None else f"{rmse:.3f}",
+            f"{metrics['nox_ppm_mean']:.0f}",
+            " ".join(f"{source} {figures['share']:.0%}" for source, figures in metrics["sources"].items()),
+            " ".join(f"{agent} {figures['turnaround_us']['p99']:.0f}" for agent, figures in agents.items()) or "-",
+            "-" if selector is None else f"{selector['p99']:.0f}"]
+
+
+def compare_command(args: argparse.Namespace) -> int:
+    """Print the table of the runs' metrics."""
+    rows = [list(COMPARE_COLUMNS)]
+    for run_dir in args.runs:
+        path = run_dir / "metrics.json"
+        if not path.is_file():
+            raise UserError(f"{path} does not exist; report the run first: h2df report {run_dir}")
+        rows.append(compare_row(run_dir.name, json.loads(path.read_text())))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(COMPARE_COLUMNS))]
+    for row in rows:
+        print("  ".join(cell.ljust(width) for cell, width in zip(row, widths)).rstrip())
     return 0

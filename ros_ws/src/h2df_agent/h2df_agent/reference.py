@@ -1,4 +1,4 @@
-"""Load references (IMEP requests) per engine cycle: generated steps and ramps, or a user's CSV load cycle.
+"""Load references (IMEP requests) per engine cycle: generated steps and ramps, a user's CSV load cycle, or a bag.
 
 The same generator makes the training episodes of the Gymnasium env, the
 validation cycle and the reference node's default, so that all three draw from
@@ -13,6 +13,8 @@ import pathlib
 from dataclasses import dataclass
 
 import numpy as np
+from h2df_plant.bag import read_messages
+from h2df_plant.topics import ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
 
 CSV_COLUMN = "imep_ref_bar"
 """The one column a load-cycle CSV must have: requested IMEP per cycle, bar."""
@@ -86,3 +88,35 @@ def read_load_cycle_csv(path: str | pathlib.Path) -> np.ndarray:
     if not values:
         raise ValueError(f"{path}: no rows under {CSV_COLUMN!r}")
     return np.array(values)
+
+
+def read_bag_reference(path: str | pathlib.Path) -> np.ndarray:
+    """The load request per cycle of a recorded bag, in bar, indexed by cycle number.
+
+    The bag's ``LoadReference`` stream on ``/h2df/reference`` (a cycle with
+    several keeps the last); if it has none, the bench's requests in its
+    ``EngineCycle`` stream, where the request sent with cycle k applies to
+    cycle k+1, as the MABX bridge forwards it. Cycles before the first request
+    take the first one; a cycle without one keeps the one before it.
+
+    Raises ``FileNotFoundError`` if ``path`` is no bag and ``ValueError`` naming
+    the cycle when a request is not a finite IMEP above 0 bar or the bag has none.
+    """
+    requests: dict[int, float] = {}
+    for _, _, message in read_messages(path, [REFERENCE_TOPIC]):
+        requests[int(message.cycle)] = float(message.imep_ref_bar)
+    if not requests:
+        for _, _, message in read_messages(path, [ENGINE_CYCLE_TOPIC]):
+            if message.load_request_valid:
+                requests[int(message.cycle) + 1] = float(message.load_request_imep_bar)
+    if not requests:
+        raise ValueError(f"{path}: no LoadReference on {REFERENCE_TOPIC} and no bench load request in its engine "
+                         "cycles; record the run with the recorder node or use a generated or CSV reference")
+    for cycle, value in requests.items():
+        if not math.isfinite(value) or value <= 0.0:
+            raise ValueError(f"{path}: the request for cycle {cycle} is {value} bar; it must be a finite IMEP above 0")
+    cycles = np.array(sorted(requests))
+    values = np.array([requests[c] for c in cycles])
+    # For each cycle 0..last, the latest request at or before it (the first one before any).
+    latest = np.searchsorted(cycles, np.arange(cycles[-1] + 1), side="right") - 1
+    return values[np.maximum(latest, 0)]

@@ -2,12 +2,22 @@
 
 ``ros2 run h2df_bringup reference_node`` with parameters:
 
-- ``source``: ``generated`` (random steps and ramps, seeded) or ``csv`` (a load cycle file).
+- ``source``: ``generated`` (random steps and ramps, seeded), ``csv`` (a load cycle file) or
+  ``bag`` (the load requests of a recorded run, by cycle).
 - ``csv_path``: the CSV file for ``source:=csv`` (one column ``imep_ref_bar``, one row per cycle).
+- ``bag``: the bag directory for ``source:=bag``: its ``LoadReference`` stream on
+  ``/h2df/reference`` or, if it has none, the bench's request in its ``EngineCycle`` stream
+  (:func:`h2df_agent.reference.read_bag_reference`).
 - ``n_cycles``, ``seed``: length and seed of the generated reference.
 - ``period_s``: 0 (default) answers each ``EngineCycle`` k with the reference for
   cycle k+1, so it follows the plant in real time and in lockstep; a positive
   period publishes cycles 0, 1, 2, ... on a timer of its own.
+- ``lead_cycles``: with ``period_s:=0``, engine cycle k is answered with every
+  request up to cycle k + ``lead_cycles`` not sent yet, each once. 1 (default)
+  sends the one for k+1; 2 sends the one for k+2, so that the request for k+1
+  is out before engine cycle k arrives and the agents and the selector need not
+  wait for this node each cycle (the first engine cycle gets k+1 and k+2 at once;
+  a counter that jumps or goes back starts again from k+1).
 
 After the last cycle of the reference it keeps requesting the last value.
 """
@@ -15,13 +25,14 @@ After the last cycle of the reference it keeps requesting the last value.
 from __future__ import annotations
 
 import numpy as np
-from h2df_agent.reference import generate_load_reference, read_load_cycle_csv
+from h2df_agent.reference import generate_load_reference, read_bag_reference, read_load_cycle_csv
 from h2df_msgs.msg import EngineCycle, LoadReference
 from h2df_plant.graph import CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, run_node
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.node import Node
 
-SOURCES = {"generated": LoadReference.ORIGIN_GENERATED, "csv": LoadReference.ORIGIN_CSV}
+SOURCES = {"generated": LoadReference.ORIGIN_GENERATED, "csv": LoadReference.ORIGIN_CSV,
+           "bag": LoadReference.ORIGIN_BAG}
 
 
 class ReferenceNode(Node):
@@ -30,9 +41,11 @@ class ReferenceNode(Node):
     def __init__(self) -> None:
         super().__init__("reference")
         source = self.declare_parameter(
-            "source", "generated", ParameterDescriptor(description="generated | csv")).value
+            "source", "generated", ParameterDescriptor(description="generated | csv | bag")).value
         csv_path = self.declare_parameter(
             "csv_path", "", ParameterDescriptor(description="load cycle CSV (column imep_ref_bar) for source:=csv")).value
+        bag_path = self.declare_parameter(
+            "bag", "", ParameterDescriptor(description="recorded bag directory for source:=bag")).value
         n_cycles = self.declare_parameter(
             "n_cycles", 5000, ParameterDescriptor(description="cycles of the generated reference")).value
         seed = self.declare_parameter(
@@ -40,6 +53,11 @@ class ReferenceNode(Node):
         period_s = self.declare_parameter(
             "period_s", 0.0, ParameterDescriptor(
                 description="0: answer each engine cycle k with cycle k+1; >0: publish on a timer")).value
+        self._lead_cycles = self.declare_parameter(
+            "lead_cycles", 1, ParameterDescriptor(
+                description="answer engine cycle k with the requests up to cycle k + lead_cycles")).value
+        if self._lead_cycles < 1:
+            raise ValueError(f"parameter lead_cycles={self._lead_cycles} must be at least 1 (1: cycle k+1 only)")
 
         if source not in SOURCES:
             raise ValueError(f"parameter source={source!r}; use one of {', '.join(SOURCES)}")
@@ -47,11 +65,16 @@ class ReferenceNode(Node):
             if not csv_path:
                 raise ValueError("source:=csv needs csv_path:=<file with column imep_ref_bar>")
             self._reference = read_load_cycle_csv(csv_path)
+        elif source == "bag":
+            if not bag_path:
+                raise ValueError("source:=bag needs bag:=<bag directory with /h2df/reference or bench requests>")
+            self._reference = read_bag_reference(bag_path)
         else:
             self._reference = generate_load_reference(n_cycles, np.random.default_rng(seed))
         self._origin = SOURCES[source]
         self._publisher = self.create_publisher(LoadReference, REFERENCE_TOPIC, CYCLE_QOS)
-        self._next_timer_cycle = 0
+        self._next_cycle: int | None = 0 if period_s > 0.0 else None
+        """The next cycle whose request is not out yet (None: before the first engine cycle)."""
         if period_s > 0.0:
             self.create_timer(period_s, self._on_timer)
         else:
@@ -69,11 +92,16 @@ class ReferenceNode(Node):
         self._publisher.publish(message)
 
     def _on_engine_cycle(self, cycle: EngineCycle) -> None:
-        self._publish(cycle.cycle + 1)
+        last = cycle.cycle + self._lead_cycles
+        if self._next_cycle is None or not cycle.cycle + 1 <= self._next_cycle <= last + 1:
+            self._next_cycle = cycle.cycle + 1   # the first cycle, or a counter that jumped or went back
+        for k in range(self._next_cycle, last + 1):
+            self._publish(k)
+        self._next_cycle = last + 1
 
     def _on_timer(self) -> None:
-        self._publish(self._next_timer_cycle)
-        self._next_timer_cycle += 1
+        self._publish(self._next_cycle)
+        self._next_cycle += 1
 
 
 def main(args: list[str] | None = None) -> None:

@@ -1,0 +1,344 @@
+"""The node graph end to end: every node a real process, started by the runner (`h2df rig run`, h2df_bringup.rig).
+
+Lockstep runs of a few hundred cycles, each shared by the tests that read it
+(module-scoped fixtures): the cascade and the fallback alone on the GRU plant,
+the cascade through the bridge and the virtual MABX over UDP, the cascade's
+recorded run replayed, and a run in which one agent's policy turns to NaN and
+the other agent is killed. Before them, the runner's plan (pure) and its
+refusals; after them, the bag read back with rosbags and with the mcap library.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pathlib
+
+import numpy as np
+import pytest
+import rclpy
+from h2df_agent.reference import read_bag_reference
+from h2df_agent.selector import FALLBACK, OPERATING_STATES
+from h2df_bringup.rig import (CONFIG_FILE, RigConfig, RigRun, parse_overrides, plan_graph, read_params_file,
+                              shipped_params_file)
+from h2df_msgs.msg import EngineCycle, LoadReference
+from h2df_plant import signals
+from h2df_plant.bag import BagWriter, message_class, read_messages
+from h2df_plant.graph import CYCLE_QOS
+from h2df_plant.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC,
+                               SELECTOR_STATUS_TOPIC)
+from h2df_training import cli
+from h2df_training.report import report_run
+from h2df_training.validation import ValidationConfig
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+
+from ros_processes import ros_run, wait_until
+
+CYCLES = 300
+"""Cycles of each run: enough for several steps and ramps of the generated reference."""
+FAULT_FROM_CYCLE = 100
+"""In the fault run, ppo's candidates are NaN from this cycle on."""
+KILL_AT_CYCLE = 200
+"""In the fault run, td3 is killed once this engine cycle has passed."""
+
+BagEngineCycle = message_class(MESSAGE_TYPES[ENGINE_CYCLE_TOPIC])
+BagLoadReference = message_class(MESSAGE_TYPES[REFERENCE_TOPIC])
+"""The rosbags classes, for writing test bags (h2df_msgs.msg has the rclpy ones)."""
+
+
+def rig_run(run_dir: pathlib.Path, *options: str) -> dict:
+    """``h2df rig run --cycles CYCLES --out run_dir OPTIONS``; the metrics it reported."""
+    status = cli.main(["rig", "run", "--cycles", str(CYCLES), "--out", str(run_dir), *options])
+    assert status == 0, f"h2df rig run exited with {status}; logs in {run_dir / 'logs'}"
+    return json.loads((run_dir / "metrics.json").read_text())
+
+
+def messages(run_dir: pathlib.Path, topic: str) -> list:
+    """Every message of ``topic`` in the run's bag, in log-time order."""
+    return [m for _, _, m in read_messages(run_dir / "bag", [topic])]
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> pathlib.Path:
+    return tmp_path_factory.mktemp("rig")
+
+
+@pytest.fixture(scope="module")
+def cascade(runs):
+    """The cascade of PPO and TD3 on the GRU plant: (run dir, metrics)."""
+    return runs / "cascade", rig_run(runs / "cascade", "--plant", "gru")
+
+
+@pytest.fixture(scope="module")
+def fallback(runs):
+    """The fallback map alone (forced) on the GRU plant with the same reference."""
+    return runs / "fallback", rig_run(runs / "fallback", "--plant", "gru", "--force", FALLBACK)
+
+
+@pytest.fixture(scope="module")
+def virtual_mabx(runs):
+    """The cascade through the MABX bridge and the virtual MABX over UDP."""
+    return runs / "virtual_mabx", rig_run(runs / "virtual_mabx", "--plant", "mabx")
+
+
+@pytest.fixture(scope="module")
+def replay(runs, cascade):
+    """The cascade's bag replayed (its engine cycles and its reference)."""
+    return runs / "replay", rig_run(runs / "replay", "--plant", "replay", "--bag", str(cascade[0] / "bag"))
+
+
+@pytest.fixture(scope="module")
+def faults(runs):
+    """ppo's policy emits NaN from FAULT_FROM_CYCLE; td3 is killed at KILL_AT_CYCLE: (run dir, metrics, kill cycle)."""
+    run_dir = runs / "faults"
+    config = RigConfig(plant="gru", cycles=CYCLES, overrides=(
+        "agent_ppo.fault=nan", f"agent_ppo.fault_start_cycle={FAULT_FROM_CYCLE}"))
+    with RigRun(plan_graph(config, run_dir)) as run:
+        run.wait(until_cycle=KILL_AT_CYCLE, progress=False)
+        run.process("agent_td3").kill()
+        killed_after = run.watch.last_cycle
+        run.wait(progress=False)
+    assert list(run.deaths) == ["agent_td3"]
+    return run_dir, report_run(run_dir), killed_after
+
+
+# The plan: which nodes, in which order, with what; refused before anything starts.
+
+@pytest.mark.parametrize("plant, options, source_nodes", [
+    ("gru", {}, ["plant"]),
+    ("replay", {"replay_bag": "BAG"}, ["plant"]),
+    ("mabx", {}, ["mabx_bridge", "virtual_mabx"]),
+    ("mabx", {"mabx_address": "192.168.140.2", "reference": "bench"}, ["mabx_bridge"]),
+])
+def test_plan_starts_recorder_first_and_source_last(plant, options, source_nodes, tmp_path):
+    if plant == "replay":
+        options["replay_bag"] = str(write_bag(tmp_path / "bag", references={k: 6.0 for k in range(5)}))
+    plan = plan_graph(RigConfig(plant=plant, **options), tmp_path / "run")
+    names = [[node.name for node in stage] for stage in plan.stages]
+    loop = ["agent_ppo", "agent_td3", "selector"] + ([] if options.get("reference") == "bench" else ["reference"])
+    assert names == [["recorder"], loop, *([name] for name in source_nodes)]
+    assert plan.source == source_nodes[-1]
+
+
+def test_remote_agents_are_cascaded_but_not_started(tmp_path):
+    plan = plan_graph(RigConfig(agents=("ppo", "td3"), remote_agents=("ppo",)), tmp_path / "run")
+    assert [node.name for node in plan.stages[1]] == ["agent_td3", "selector", "reference"]
+    (selector,) = [node for node in plan.nodes if node.name == "selector"]
+    assert selector.parameters["agents"] == ["ppo", "td3"]
+
+
+def test_shipped_yaml_is_the_validation_reference_and_names_only_graph_nodes(tmp_path):
+    sections = read_params_file(shipped_params_file())
+    validation = ValidationConfig()
+    assert sections["reference"]["seed"] == validation.reference_seed
+    assert sections["reference"]["n_cycles"] == validation.n_cycles
+    every_node = {node.name for plant in ("gru", "mabx") for node in plan_graph(RigConfig(plant=plant), tmp_path).nodes}
+    assert set(sections) <= every_node
+    assert plan_graph(RigConfig(), tmp_path).cycles == validation.n_cycles
+
+
+@pytest.mark.parametrize("config, message", [
+    (RigConfig(plant="hil"), "plant 'hil'"),
+    (RigConfig(force="mpc"), "force one of the agents"),
+    (RigConfig(agents=()), "at least one agent"),
+    (RigConfig(remote_agents=("sac",)), "remote agents"),
+    (RigConfig(reference="bench"), "needs --plant mabx"),
+    (RigConfig(plant="mabx", reference="bench"), "virtual_mabx.load_request_bar"),
+    (RigConfig(reference="no/such/file.csv"), "neither"),
+    (RigConfig(plant="replay"), "--bag"),
+    (RigConfig(overrides=("planet.mode=gru",)), "no node 'planet'"),
+    (RigConfig(overrides=("selector.deadline_s",)), "NODE.PARAM=VALUE"),
+])
+def test_plan_refuses_what_cannot_run(config, message, tmp_path):
+    with pytest.raises((ValueError, FileNotFoundError), match=message):
+        plan_graph(config, tmp_path / "run")
+
+
+def test_overrides_are_yaml_values():
+    assert parse_overrides(("selector.deadline_s=0.05", "agent_ppo.fault=nan", "selector.agents=[ppo]")) == {
+        "selector": {"deadline_s": 0.05, "agents": ["ppo"]}, "agent_ppo": {"fault": "nan"}}
+
+
+def write_bag(path: pathlib.Path, references: dict[int, float] | None = None,
+              bench_requests: dict[int, float] | None = None) -> pathlib.Path:
+    """A bag with LoadReference messages for ``references`` and engine cycles 0..N carrying ``bench_requests``."""
+    header = message_class("std_msgs/msg/Header")(stamp=message_class("builtin_interfaces/msg/Time")(sec=0, nanosec=0),
+                                                  frame_id="")
+    bench_requests = bench_requests or {}
+    with BagWriter(path) as writer:
+        writer.add_topic(ENGINE_CYCLE_TOPIC, MESSAGE_TYPES[ENGINE_CYCLE_TOPIC])
+        writer.add_topic(REFERENCE_TOPIC, MESSAGE_TYPES[REFERENCE_TOPIC])
+        for k in range(max([*bench_requests, *(references or {}), 0]) + 1):
+            request = bench_requests.get(k, math.nan)
+            writer.write(ENGINE_CYCLE_TOPIC, k, BagEngineCycle(
+                header=header, cycle=k, source=EngineCycle.SOURCE_MABX, imep_bar=6.0, nox_ppm=100.0, soot_mg_m3=0.1,
+                mprr_bar_per_deg=2.0, **dict(zip(signals.ACTUATOR_FIELDS, signals.BASE_CALIBRATION.tolist())),
+                engine_speed_rpm=1500.0, h2_energy_share_pct=math.nan, ca50_deg=math.nan,
+                load_request_valid=not math.isnan(request), load_request_imep_bar=request, status_flags=0,
+                safety_stop_flags=0))
+        for k, value in (references or {}).items():
+            writer.write(REFERENCE_TOPIC, k, BagLoadReference(header=header, cycle=k, origin=LoadReference.ORIGIN_CSV,
+                                                              imep_ref_bar=value))
+    return path
+
+
+@pytest.mark.parametrize("references, bench_requests, expected", [
+    ({2: 5.0, 3: 6.0, 5: 7.0}, {}, [5.0, 5.0, 5.0, 6.0, 6.0, 7.0]),   # before the first: the first; gaps: held
+    (None, {0: 5.5, 1: 6.5}, [5.5, 5.5, 6.5]),                        # the request sent with k is for k+1
+    ({1: 5.0}, {0: 9.0}, [5.0, 5.0]),                                 # the reference stream wins
+])
+def test_bag_reference_by_cycle(references, bench_requests, expected, tmp_path):
+    bag = write_bag(tmp_path / "bag", references, bench_requests)
+    np.testing.assert_array_equal(read_bag_reference(bag), expected)
+
+
+@pytest.mark.parametrize("references, message", [
+    (None, "no LoadReference"),
+    ({1: math.nan}, "cycle 1 is nan bar"),
+])
+def test_bag_reference_refuses_a_bag_without_valid_requests(references, message, tmp_path):
+    with pytest.raises(ValueError, match=message):
+        read_bag_reference(write_bag(tmp_path / "bag", references))
+
+
+def test_reference_node_with_a_lead_sends_each_request_once_ahead(tmp_path):
+    """lead_cycles:=2: engine cycle k brings the request for k+2; a jump or a restart of the counter starts again."""
+    rclpy.init()
+    node = rclpy.create_node("test_reference_lead")
+    received: list[int] = []
+    node.create_subscription(LoadReference, REFERENCE_TOPIC, lambda m: received.append(m.cycle), CYCLE_QOS)
+    cycles = node.create_publisher(EngineCycle, ENGINE_CYCLE_TOPIC, CYCLE_QOS)
+    spin = lambda: rclpy.spin_once(node, timeout_sec=0.05)  # noqa: E731
+    try:
+        with ros_run("h2df_bringup", "reference_node", {"lead_cycles": 2}, log_dir=tmp_path):
+            assert wait_until(lambda: cycles.publish(EngineCycle(cycle=0)) or received, 30.0, spin)
+            assert wait_until(lambda: len(received) >= 2, 5.0, spin)
+            del received[:]   # the probes' answer: the first cycle brings k+1 and k+2, its repeats nothing
+            for k in (1, 2, 3, 3, 10, 11, 0):
+                cycles.publish(EngineCycle(cycle=k))
+            assert wait_until(lambda: len(received) >= 8, 10.0, spin)
+            for _ in range(10):
+                spin()
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    assert received == [3, 4, 5,     # one each, two ahead; the repeated 3 brings nothing
+                        11, 12, 13,  # the jump to 10: again from 11
+                        1, 2]        # the counter back at 0: again from 1
+
+
+# The runner's refusals once nodes run: the failing node named, its log kept, nothing left running.
+
+@pytest.mark.parametrize("setting, message", [
+    ("recorder.flush_period=0.5", "recorder has no parameter flush_period"),
+    ("reference.source=wave", "reference exited with status 2 while starting"),
+])
+def test_run_stops_at_a_bad_node_and_names_it(setting, message, tmp_path, capsys):
+    run_dir = tmp_path / "run"
+    assert cli.main(["rig", "run", "--cycles", "10", "--out", str(run_dir), "--set", setting]) == 2
+    error = capsys.readouterr().err
+    assert message in error
+    node = setting.split(".")[0]
+    assert (run_dir / "logs" / f"{node}.log").is_file()
+    config = json.loads((run_dir / CONFIG_FILE).read_text())
+    assert "plant" not in config["nodes"]   # the source never started
+    assert all(node["exit_status"] is not None for node in config["nodes"].values())
+
+
+# The closed loop.
+
+@pytest.mark.parametrize("run", ["cascade", "fallback", "virtual_mabx", "replay", "faults"])
+def test_every_cycle_is_in_the_bag_and_answered(run, request):
+    run_dir, metrics = request.getfixturevalue(run)[:2]
+    cycles = [m.cycle for m in messages(run_dir, ENGINE_CYCLE_TOPIC)]
+    assert cycles == list(range(CYCLES)), "engine cycles missing, repeated or out of order"
+    assert metrics["missing_cycles"] == 0 and metrics["engine_cycles"] == CYCLES
+    for topic in (ACTUATION_TOPIC, SELECTOR_STATUS_TOPIC):
+        answers = sorted(m.answers_cycle for m in messages(run_dir, topic))
+        unanswered = sorted(set(cycles) - set(answers))
+        assert answers == cycles, f"{topic}: no answer to engine cycles {unanswered[:10]}, {len(answers)} answers"
+    assert metrics["cycles_above_any_hard_limit"] == 0
+    config = json.loads((run_dir / CONFIG_FILE).read_text())
+    assert config["nodes"]["selector"]["parameters"]["agents"] == ["ppo", "td3"]
+    assert all(node["exit_status"] == 0 for name, node in config["nodes"].items() if name != "agent_td3")
+
+
+@pytest.mark.parametrize("run", ["cascade", "virtual_mabx", "faults"])
+def test_every_selector_status_explains_the_choice(run, request):
+    run_dir = request.getfixturevalue(run)[0]
+    statuses = messages(run_dir, SELECTOR_STATUS_TOPIC)
+    for status in statuses:
+        assert status.reason and status.operating_state in OPERATING_STATES
+        assert sorted(status.candidates) == ["ppo", "td3"] and len(status.rejections) == len(status.candidates)
+        assert status.chosen in (*status.candidates, FALLBACK, "hold")
+        if status.chosen in status.candidates:   # an agent's candidate is applied only if it passed
+            assert status.rejections[list(status.candidates).index(status.chosen)] == ""
+    assert {s.chosen for s in statuses} & {"ppo", "td3"}, "no agent ever drove"
+
+
+def test_cascade_tracks_better_than_the_fallback_alone(cascade, fallback):
+    assert cascade[1]["imep_rmse_bar"] < fallback[1]["imep_rmse_bar"]
+    assert set(fallback[1]["sources"]) == {FALLBACK}
+    assert set(cascade[1]["sources"]) <= {"ppo", "td3", FALLBACK}
+
+
+def test_commands_reach_the_virtual_mabx_over_udp(virtual_mabx):
+    run_dir, metrics = virtual_mabx
+    cycles = {m.cycle: m for m in messages(run_dir, ENGINE_CYCLE_TOPIC)}
+    assert {m.source for m in cycles.values()} == {EngineCycle.SOURCE_MABX}
+    commands = {m.cycle: m for m in messages(run_dir, ACTUATION_TOPIC)}
+    for k in range(1, CYCLES):   # the engine applied the selector's command in every cycle after the first
+        assert cycles[k].status_flags & EngineCycle.STATUS_RL_ACTIVE, f"cycle {k} ran the base calibration"
+        np.testing.assert_allclose([getattr(cycles[k], f) for f in signals.ACTUATOR_FIELDS],
+                                   [getattr(commands[k], f) for f in signals.ACTUATOR_FIELDS], rtol=1e-6)
+    assert metrics["plant_fallback_cycles"] == 0
+
+
+def test_replay_plays_the_recorded_cycles_and_reference(cascade, replay):
+    recorded, replayed = (messages(run[0], ENGINE_CYCLE_TOPIC) for run in (cascade, replay))
+    for field in signals.OUTPUT_FIELDS + signals.ACTUATOR_FIELDS:
+        assert [getattr(m, field) for m in replayed] == [getattr(m, field) for m in recorded]
+    assert {m.source for m in replayed} == {EngineCycle.SOURCE_REPLAY}
+    references = {m.cycle: m for m in messages(replay[0], REFERENCE_TOPIC)}
+    recorded_references = {m.cycle: m.imep_ref_bar for m in messages(cascade[0], REFERENCE_TOPIC)}
+    assert {k: m.imep_ref_bar for k, m in references.items()} == recorded_references
+    assert {m.origin for m in references.values()} == {LoadReference.ORIGIN_BAG}
+
+
+def test_nan_policy_and_killed_agent_leave_the_loop_within_one_cycle(faults):
+    run_dir, metrics, killed_after = faults
+    statuses = {s.cycle: s for s in messages(run_dir, SELECTOR_STATUS_TOPIC)}
+    assert statuses[FAULT_FROM_CYCLE - 1].chosen in ("ppo", "td3")
+    assert all(s.chosen != "ppo" for k, s in statuses.items() if k >= FAULT_FROM_CYCLE), \
+        "ppo drove with a NaN candidate"
+    assert any("finite" in s.rejections[list(s.candidates).index("ppo")] for s in statuses.values())
+    last_td3 = max(c.cycle for c in messages(run_dir, CANDIDATE_TOPIC) if c.agent == "td3")
+    assert KILL_AT_CYCLE <= killed_after and KILL_AT_CYCLE <= last_td3 < CYCLES - 20
+    for k in range(last_td3 + 1, CYCLES + 1):   # from the first cycle without td3 on: the fallback, every cycle
+        assert k in statuses, f"no decision for cycle {k}"
+        assert statuses[k].chosen == FALLBACK, f"cycle {k}: {statuses[k].chosen} ({statuses[k].reason})"
+    for command in messages(run_dir, ACTUATION_TOPIC):   # nothing non-finite or out of bounds reached the plant
+        u = np.array([getattr(command, f) for f in signals.ACTUATOR_FIELDS])
+        assert np.all(np.isfinite(u))
+        assert np.all(u >= signals.ACTUATOR_LOWER) and np.all(u <= signals.ACTUATOR_UPPER)
+    nan_candidates = [c for c in messages(run_dir, CANDIDATE_TOPIC) if c.agent == "ppo" and c.cycle >= FAULT_FROM_CYCLE]
+    assert nan_candidates and all(math.isnan(c.doi_main_ms) for c in nan_candidates)
+    assert metrics["sources"]["td3"]["cycles"] > 0 and metrics["sources"][FALLBACK]["cycles"] > 0
+
+
+def test_bag_reads_back_with_rosbags_and_mcap(cascade):
+    bag = cascade[0] / "bag"
+    by_rosbags: dict[str, list] = {}
+    for topic, _, message in read_messages(bag):
+        by_rosbags.setdefault(topic, []).append(message)
+    (mcap_file,) = bag.glob("*.mcap")
+    by_mcap: dict[str, list] = {}
+    with mcap_file.open("rb") as stream:
+        reader = make_reader(stream, decoder_factories=[DecoderFactory()])
+        for _, channel, _, message in reader.iter_decoded_messages():
+            by_mcap.setdefault(channel.topic, []).append(message)
+    assert set(by_rosbags) == set(by_mcap) == set(MESSAGE_TYPES)
+    assert {t: len(m) for t, m in by_rosbags.items()} == {t: len(m) for t, m in by_mcap.items()}
+    for a, b in zip(by_rosbags[ENGINE_CYCLE_TOPIC], by_mcap[ENGINE_CYCLE_TOPIC]):
+        assert (a.cycle, a.imep_bar, a.doi_h2_ms) == (b.cycle, b.imep_bar, b.doi_h2_ms)
