@@ -29,6 +29,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from h2df_msgs.msg import Actuation, EngineCycle
 from rcl_interfaces.msg import ParameterDescriptor
+from rclpy.duration import Duration
 from rclpy.node import Node
 
 from h2df_plant import signals
@@ -38,6 +39,8 @@ from h2df_plant.plant_core import BagReplay, CycleRecord, GruPlantSimulation
 
 MODES = {"gru": EngineCycle.SOURCE_GRU_PLANT, "replay": EngineCycle.SOURCE_REPLAY}
 CLOCKS = ("realtime", "lockstep")
+FINISH_ACK_TIMEOUT_S = 2.0
+"""Longest wait at the end of a run for the subscribers to acknowledge the last cycle, s."""
 
 
 def engine_cycle_message(record: CycleRecord, source: int, frame_id: str, stamp) -> EngineCycle:
@@ -164,6 +167,8 @@ class PlantNode(Node):
 
     def _finish(self) -> None:
         self._publish_diagnostics()
+        # Reliable QoS: let every subscriber acknowledge the last cycle before the process goes.
+        self._publisher.wait_for_all_acked(Duration(seconds=FINISH_ACK_TIMEOUT_S))
         if self._tick_timer is not None:
             self._tick_timer.cancel()
         rclpy.shutdown()
