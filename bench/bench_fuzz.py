@@ -24,19 +24,24 @@ with the counter it must land in (``KINDS``):
     actuation_command  a valid command (host -> MABX: the other direction)  unexpected
     heartbeat          a valid heartbeat of the MABX                        heartbeats
     old_cycle          a valid report of a cycle below the newest           duplicates or reorders (link rule)
+    far_jump           a valid report of a cycle more than max_jump from the newest, never the next of
+                       a new numbering (1..max_jump above the far one before)   implausible_jumps
     late               a valid report of a new cycle, sent 0.5 s before it arrives   late
     extreme            a valid report of a new cycle with extreme values    accepted
                        (largest and smallest doubles, signed zeros, NaN where allowed, every flag bit)
     fresh              a valid report of a new cycle (sometimes after a gap)   accepted
 
-and, last, a report of the last cycle number (2^64 - 1) with a load request:
-accepted, and published without a next cycle's reference.
+and, last, a new numbering: ``resync_after`` reports in a row up to the last
+cycle number (2^64 - 1), with a load request: the first ones land in
+implausible_jumps, the last is accepted (the link's one resync) and published
+without a next cycle's reference.
 
 A crash is any exception on the path (the codec's ``CodecError`` never
 leaves the link). Goals: zero crashes and zero misfiled inputs (counted
 anywhere but where their kind belongs), so that the rejection counters add up
 to the invalid inputs and every valid report is accepted or counted as the
-duplicate, reorder or late one it is. ``bench_mabx.py`` runs the same fuzz.
+duplicate, reorder, implausible jump or late one it is, and one resync (the
+last numbering's). ``bench_mabx.py`` runs the same fuzz.
 
     python bench/bench_fuzz.py [--inputs N] [--seed S] [--json OUT.json]
 """
@@ -70,7 +75,8 @@ from timing import machine, write_result
 
 GOALS = {"crashes": 0, "misfiled": 0}
 CODEC_REASONS = tuple(reason.value for reason in Reason)
-DATAGRAM_COUNTERS = ("accepted", "heartbeats", *CODEC_REASONS, "unexpected", "duplicates", "reorders", "late")
+DATAGRAM_COUNTERS = ("accepted", "heartbeats", *CODEC_REASONS, "unexpected", "duplicates", "reorders",
+                     "implausible_jumps", "late")
 """The link's counters of which every datagram lands in exactly one."""
 ANY_REASON = "any codec reason"
 """Where a random datagram must land: one of ``CODEC_REASONS``."""
@@ -78,6 +84,8 @@ LATE_BY_S = 0.5
 """How much longer than the others a late report was under way (the bridge's deadline is 0.04 s)."""
 FIRST_CYCLE = 100
 """The first cycle number, far enough from 0 that a late report's timestamp stays positive."""
+LINK = LinkConfig()
+"""The bridge's receive settings (its defaults): the link the datagrams go through."""
 EXTREMES = (0.0, -0.0, 5e-324, -5e-324, 2.2250738585072014e-308, 1e-300, -1e300, 1.7976931348623157e308,
             -1.7976931348623157e308)
 """Finite doubles at the edges: subnormal, smallest normal, largest, signed zero."""
@@ -97,6 +105,10 @@ class FuzzConfig:
     """Datagrams through the receive path."""
     seed: int = 0
     """Seed of the generator."""
+
+    def __post_init__(self) -> None:
+        if self.inputs <= LINK.resync_after:
+            raise ValueError(f"inputs={self.inputs}: must be above {LINK.resync_after}, the last numbering's reports")
 
 
 def resign(datagram: bytearray) -> bytes:
@@ -157,10 +169,12 @@ class Stream:
         self.seen = set()                # cycles sent, within the link's window below the newest
         self.now_s = self.newest * signals.CYCLE_TIME_S
         self.template = report(self.newest, 0, ordinary_values(rng))   # a valid report to mutate
+        self.far = None                  # the far_jump cycle sent since the last cycle of the followed numbering
 
     def _new_cycle(self, values: dict, late: bool = False) -> bytes:
         """A report of a cycle above the newest (one in five after a gap of 1-2), arriving now."""
         self.newest += 1 if self.rng.random() < 0.8 else int(self.rng.integers(2, 4))
+        self.far = None
         self.seen = {c for c in self.seen if self.newest - c < SEEN_WINDOW}
         self.seen.add(self.newest)
         self.now_s = self.newest * signals.CYCLE_TIME_S
@@ -172,9 +186,22 @@ class Stream:
         """A report of a cycle below the newest: a duplicate if it arrived within the window, else a reorder."""
         cycle = self.newest - int(self.rng.integers(1, SEEN_WINDOW + 20))
         counter = "duplicates" if cycle in self.seen else "reorders"
+        self.far = None
         if self.newest - cycle < SEEN_WINDOW:
             self.seen.add(cycle)
         return report(cycle, int(cycle * signals.CYCLE_TIME_S * 1e6), ordinary_values(self.rng)), counter
+
+    def _far_cycle(self) -> bytes:
+        """A report of a cycle more than max_jump from the newest (behind it where there is room, else ahead),
+        arriving now; never 1..max_jump above the far cycle before it, so that no new numbering begins."""
+        if self.newest > LINK.max_jump and self.rng.random() < 0.5:
+            cycle = int(self.rng.integers(0, self.newest - LINK.max_jump))
+        else:
+            cycle = self.newest + LINK.max_jump + 1 + int(self.rng.integers(0, 1 << 32))
+        if self.far is not None and 0 < cycle - self.far <= LINK.max_jump:
+            cycle = self.far   # the same again: not the next of a numbering
+        self.far = cycle
+        return report(cycle, int(self.now_s * 1e6), ordinary_values(self.rng))
 
     def _mutated(self, offset: int, value: bytes, sign: bool) -> bytes:
         data = bytearray(self.template)
@@ -243,6 +270,8 @@ class Stream:
             return encode(Heartbeat(cycle=self.newest, timestamp_us=int(self.now_s * 1e6), role=Role.MABX)), expected
         if kind == "old_cycle":
             return self._old_cycle()
+        if kind == "far_jump":
+            return self._far_cycle(), expected
         if kind == "late":
             return self._new_cycle(ordinary_values(rng), late=True), expected
         if kind == "extreme":
@@ -251,11 +280,10 @@ class Stream:
             return self._new_cycle(ordinary_values(rng)), expected
         raise ValueError(f"unknown kind {kind!r}")
 
-    def last_cycle(self) -> bytes:
-        """A report of the last cycle number, with a load request, arriving now."""
-        self.newest = LAST_CYCLE
-        return report(LAST_CYCLE, int(self.now_s * 1e6), {**ordinary_values(self.rng), "load_request_valid": 1,
-                                                            "load_request_imep_bar": 6.0})
+    def renumbered(self, cycle: int) -> bytes:
+        """A report of ``cycle`` of the last numbering (up to the last cycle number), with a load request."""
+        return report(cycle, int(self.now_s * 1e6), {**ordinary_values(self.rng), "load_request_valid": 1,
+                                                      "load_request_imep_bar": 6.0})
 
 
 KINDS: dict[str, str | None] = {
@@ -263,7 +291,8 @@ KINDS: dict[str, str | None] = {
     "bad_magic": "bad_magic", "bad_version": "bad_version", "unknown_type": "unknown_type",
     "bad_length_field": "bad_length", "bad_crc": "bad_crc", "non_finite": "bad_value", "bad_flags": "bad_value",
     "bad_boolean": "bad_value", "bad_role": "bad_value", "host_heartbeat": "unexpected",
-    "actuation_command": "unexpected", "heartbeat": "heartbeats", "old_cycle": None, "late": "late",
+    "actuation_command": "unexpected", "heartbeat": "heartbeats", "old_cycle": None,
+    "far_jump": "implausible_jumps", "late": "late",
     "extreme": "accepted", "fresh": "accepted",
 }
 """Each kind of input and the counter it must land in (``None``: the link's duplicate/reorder rule decides)."""
@@ -273,7 +302,7 @@ class ReceivePath:
     """The bridge's receive path, instrumented: which counter each datagram landed in, and any exception."""
 
     def __init__(self) -> None:
-        self.link = ReceiveLink(CycleReport, Role.MABX, LinkConfig(), now_s=0.0)   # the bridge's defaults
+        self.link = ReceiveLink(CycleReport, Role.MABX, LINK, now_s=0.0)
         self._counters: Callable[[object], tuple[int, ...]] = operator.attrgetter(*DATAGRAM_COUNTERS)
 
     def feed(self, datagram: bytes, now_s: float) -> tuple[str, BaseException | None]:
@@ -303,14 +332,15 @@ def fuzz_receive_path(config: FuzzConfig, progress: bool = True) -> dict:
     stream, path = Stream(rng), ReceivePath()
     kinds = list(KINDS)
     made: Counter[str] = Counter()
-    landed_by_kind: dict[str, Counter[str]] = {kind: Counter() for kind in [*kinds, "last_cycle"]}
+    landed_by_kind: dict[str, Counter[str]] = {kind: Counter() for kind in [*kinds, "renumbered"]}
     misfiled: Counter[str] = Counter()
     crashes: Counter[str] = Counter()
     examples: list[dict] = []
     started = time.perf_counter()
     for i in tqdm(range(config.inputs), desc="fuzz", unit="datagram", mininterval=1.0, disable=not progress):
-        if i == config.inputs - 1:
-            kind, datagram, expected = "last_cycle", stream.last_cycle(), "accepted"
+        if (left := config.inputs - 1 - i) < LINK.resync_after:   # the last numbering, up to the last cycle
+            kind, datagram = "renumbered", stream.renumbered(LAST_CYCLE - left)
+            expected = "implausible_jumps" if left else "accepted"
         else:   # the first is a fresh report: the link's baseline for lateness
             kind = "fresh" if i == 0 else kinds[rng.integers(len(kinds))]
             datagram, expected = stream.make(kind)
@@ -335,6 +365,7 @@ def fuzz_receive_path(config: FuzzConfig, progress: bool = True) -> dict:
         "invalid": invalid, "rejected": counters["rejected"],
         "every_input_counted": (counters["received"] == config.inputs
                                 == sum(counters[name] for name in DATAGRAM_COUNTERS)),
+        "newest_cycle": path.link.newest_cycle,
         "counters": counters,
         "landed_by_kind": {kind: dict(landed) for kind, landed in landed_by_kind.items()},
         "seconds": seconds, "inputs_per_s": config.inputs / seconds,
@@ -351,9 +382,12 @@ def main() -> None:
     fuzz = fuzz_receive_path(config)
     result = {"config": asdict(config), "goals": GOALS, "machine": machine(), "fuzz": fuzz,
               "goals_met": fuzz["crashes"] == GOALS["crashes"] and fuzz["misfiled"] == GOALS["misfiled"]
-              and fuzz["every_input_counted"] and fuzz["rejected"] == fuzz["invalid"]}
+              and fuzz["every_input_counted"] and fuzz["rejected"] == fuzz["invalid"]
+              and (fuzz["counters"]["resyncs"], fuzz["newest_cycle"]) == (1, LAST_CYCLE)}
     print(json.dumps({key: fuzz[key] for key in ("inputs", "crashes", "misfiled", "invalid", "rejected",
                                                  "every_input_counted", "inputs_per_s")}
+                     | {"implausible_jumps": fuzz["counters"]["implausible_jumps"],
+                        "resyncs": fuzz["counters"]["resyncs"]}
                      | {"goals_met": result["goals_met"]}, indent=2))
     write_result(result, args.json)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import re
 
 import numpy as np
 import pytest
@@ -88,6 +89,36 @@ def test_bad_settings_are_refused_before_training(plant_dir, tmp_path, capsys, a
     status = cli.main(["agent", "train", "--algo", "ppo", "--plant", str(plant_dir), "--out",
                        str(tmp_path / "run"), *arguments])
     assert status == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize(("text", "message"), [
+    ("ppo: {n_steps: -1}\n", r"ppo: n_steps must be at least 1 \(a whole number\), got -1"),
+    ("ppo: {batch_size: 1}\n", r"ppo: batch_size must be at least 2"),
+    ("ppo: {n_epochs: 2.5}\n", r"ppo: n_epochs must be at least 1 \(a whole number\), got 2\.5"),
+    ("td3: {tau: 0.0}\n", r"td3: tau must be a number in \(0, 1\], got 0\.0"),   # checked whichever algorithm runs
+    ("learning_rate: .nan\n", r"learning_rate must be a finite number above 0, got nan"),
+    ("learning_rate: nan\n", r"learning_rate must be a finite number above 0, got 'nan'"),   # YAML: a string
+    ("gamma: 1.5\n", r"gamma must be a number in \(0, 1\], got 1\.5"),
+    ("seed: -1\n", r"seed must be at least 0 \(a whole number\), got -1"),
+    ("net_arch: [64, 0]\n", r"net_arch must be a list of layer sizes, each at least 1, got \[64, 0\]"),
+    ("env: {augment: maybe}\n", r"env: augment must be true or false, got 'maybe'"),
+    ("env: {augment: 1}\n", r"env: augment must be true or false, got 1"),
+])
+def test_a_bad_config_value_is_named_and_leaves_no_run_dir(text, message, plant_dir, tmp_path, capsys):
+    config = tmp_path / "config.yaml"
+    config.write_text(text)
+    status = cli.main(["agent", "train", "--algo", "ppo", "--plant", str(plant_dir), "--config", str(config),
+                       "--timesteps", "64", "--out", str(tmp_path / "run")])
+    error = capsys.readouterr().err
+    assert status == 2 and re.search(f"config.yaml: {message}", error), error
+    assert not (tmp_path / "run").exists()
+
+
+def test_seed_on_the_command_line_is_checked_too(plant_dir, tmp_path, capsys):
+    status = cli.main(["agent", "train", "--algo", "ppo", "--plant", str(plant_dir), "--seed", "-1",
+                       "--out", str(tmp_path / "run")])
+    assert status == 2 and "command line: seed must be at least 0" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
 
 

@@ -12,11 +12,14 @@ Covered in the modules' own tests and not repeated here:
   another observation layout or plant at the agent core (test_agent_core.py) and in validation
   (test_validation.py);
 - node parameters: test_plant_node.py, test_agent_node.py (unknown agent names), test_selector_node.py (``force``
-  switched at run time), test_bridge_virtual_mabx.py, test_recorder.py (an existing bag),
-  test_dds_exchange.py (the reference node's source);
+  switched at run time, a cascade order naming an agent not configured), test_bridge_virtual_mabx.py,
+  test_recorder.py (an existing bag, no topics, a run_dir that is a file), test_dds_exchange.py (the reference
+  node's source);
 - data and settings files: test_data_import.py, test_engine_data.py, test_dataset.py, test_matlab_import.py,
-  test_plant_fit.py, test_agent_train.py, test_fallback_map.py, test_engine_fit.py; ``h2df rig run``:
-  test_rig_graph.py; datagram sequences and mutated reports: test_mabx_codec.py, test_mabx_link.py.
+  test_plant_fit.py, test_agent_train.py (every bad training setting), test_fallback_map.py, test_engine_fit.py;
+  bags with bits flipped at random and where it hurts: test_bag_roundtrip.py; ``h2df rig run``:
+  test_rig_graph.py; datagram sequences (far jumps and resyncs too) and mutated reports: test_mabx_codec.py,
+  test_mabx_link.py.
 """
 
 from __future__ import annotations
@@ -27,6 +30,7 @@ import math
 import pathlib
 import re
 import shutil
+import struct
 import tempfile
 import zlib
 from collections.abc import Callable
@@ -155,6 +159,23 @@ def mcap_cut(bag: pathlib.Path) -> None:
     mcap.write_bytes(mcap.read_bytes()[:mcap.stat().st_size // 2])
 
 
+def mcap_string_damaged(bag: pathlib.Path) -> None:
+    """Cycle 10's frame id given a string length of 2^24, as flipped bits leave it: the bag opens, but its 11th
+    message cannot be decoded."""
+    mcap = next(bag.glob("*.mcap"))
+    data = bytearray(mcap.read_bytes())
+    at = -1
+    for _ in range(11):
+        at = data.index(b"rig\x00", at + 1)
+    struct.pack_into("<I", data, at - 4, 1 << 24)
+    mcap.write_bytes(data)
+
+
+DAMAGED_ON_THE_WAY = (r"is damaged: reading stopped after 10 messages \(the last one reached: /h2df/engine_cycle at "
+                      r"log time 880000000 ns; SerdeError.*recover_bag.*record it again or import it again")
+"""What reading :func:`mcap_string_damaged`'s bag says."""
+
+
 @dataclasses.dataclass(frozen=True)
 class Bag:
     """A bag of engine cycles with ``damage`` done to it (none: a good one)."""
@@ -242,6 +263,12 @@ VALIDATE = ["agent", "validate", "--plant", PLANT, "--out", OUT]
     pytest.param(["agent", "fit-fallback", "--data", Bag(mcap_cut), "--out", OUT],
                  r"cannot be read", id="data: bag cut short (fit-fallback)"),
     pytest.param(["data", "info", Bag(mcap_cut)], r"cannot be read", id="data: bag cut short (data info)"),
+    *(pytest.param(command, DAMAGED_ON_THE_WAY, id=f"data: bag damaged inside ({command[0]} {command[1]})")
+      for command in (["plant", "fit", "--data", Bag(mcap_string_damaged), "--out", OUT],
+                      ["plant", "eval", "--model", PLANT, "--data", Bag(mcap_string_damaged)],
+                      ["engine", "eval", "--data", Bag(mcap_string_damaged), "--json", OUT],
+                      ["agent", "fit-fallback", "--data", Bag(mcap_string_damaged), "--out", OUT],
+                      ["data", "info", Bag(mcap_string_damaged)])),
 ])
 def test_a_command_refuses_bad_input_in_one_line_and_leaves_nothing(command, message, tmp_path, capsys):
     out = tmp_path / "out"
@@ -302,6 +329,26 @@ def test_an_existing_output_is_never_overwritten(command, tmp_path, capsys):
     assert snapshot(out) == before
 
 
+ENGINE_EVAL = ["engine", "eval", "--data", Bag(), "--json", OUT]
+
+
+@pytest.mark.parametrize(("command", "existing"), [
+    pytest.param(ENGINE_EVAL, "metrics.json", id="engine eval"),
+    pytest.param(ENGINE_EVAL, "metrics.png", id="engine eval: the plot it writes beside"),
+    pytest.param(["plant", "eval", "--model", PLANT, "--data", Bag(), "--json", OUT], "metrics.json", id="plant eval"),
+    pytest.param(["agent", "validate", "--policy", PPO, "--plant", PLANT, "--json", OUT, "--out", File("run", None)],
+                 "metrics.json", id="agent validate"),
+])
+def test_an_existing_json_output_is_refused_before_anything_runs(command, existing, tmp_path, capsys):
+    (tmp_path / existing).write_text("from an earlier run\n")
+    arguments = made(command, tmp_path, tmp_path / "metrics.json")
+    before = set(tmp_path.iterdir())
+    status, error = run_h2df(arguments, capsys)
+    assert status == 2 and re.search(rf"{existing} exists; choose another --json or remove it", error), error
+    assert (tmp_path / existing).read_text() == "from an earlier run\n"
+    assert set(tmp_path.iterdir()) == before   # no run directory, no plot
+
+
 # -- the nodes --------------------------------------------------------------------------------------------------
 
 @pytest.mark.parametrize(("package", "executable", "parameters", "message"), [
@@ -331,6 +378,10 @@ def test_an_existing_output_is_never_overwritten(command, tmp_path, capsys):
                  r"port=70000: must be a UDP port, 1\.\.65535", id="virtual_mabx: no port"),
     pytest.param("h2df_mabx_bridge", "virtual_mabx", {"port": 0, "seed": -1}, r"seed=-1: must be at least 0",
                  id="virtual_mabx: negative seed"),
+    pytest.param("h2df_plant", "plant_node", {"mode": "replay", "bag": Bag(mcap_string_damaged)}, DAMAGED_ON_THE_WAY,
+                 id="plant_node: replay of a bag damaged inside"),
+    pytest.param("h2df_bringup", "reference_node", {"source": "bag", "bag": Bag(mcap_string_damaged)},
+                 DAMAGED_ON_THE_WAY, id="reference_node: a bag damaged inside"),
     pytest.param("h2df_bringup", "reference_node", {"source": "csv", "csv_path": File(CSV, "imep_ref_bar\n6\nnan\n")},
                  r"load_cycle\.csv:3: imep_ref_bar='nan' must be a finite IMEP above 0 bar",
                  id="reference_node: a load cycle with a bad row"),
@@ -464,10 +515,22 @@ def wire_input(draw) -> tuple[str, Callable[[int], bytes]]:
 def test_every_datagram_lands_in_its_counter_and_none_breaks_the_receive_path(inputs, last_values):
     """Decode, link and the messages the bridge publishes, as bench/bench_fuzz.py runs them a million times.
 
-    Last comes a report of the last cycle number: there is no next cycle for the bench's request.
+    A valid report comes first (the numbering the link follows). Last come reports up to the last cycle number,
+    which has no next cycle for the bench's request: a numbering far from the first, so the link takes it up at
+    its ``resync_after``-th report (implausible jumps before).
     """
-    inputs.append(("accepted", lambda cycle: encode(CycleReport(cycle=LAST_CYCLE, timestamp_us=0, **last_values))))
-    link = ReceiveLink(CycleReport, Role.MABX, LinkConfig(deadline_s=math.inf), now_s=0.0)
+    config = LinkConfig(deadline_s=math.inf)
+
+    def numbered(number: int | None = None) -> Callable[[int], bytes]:
+        """A report of ``number`` (None: the next new cycle)."""
+        return lambda cycle: encode(CycleReport(cycle=cycle if number is None else number, timestamp_us=0,
+                                                **last_values))
+
+    inputs.insert(0, ("accepted", numbered()))
+    inputs += [("implausible_jumps", numbered(LAST_CYCLE - config.resync_after + 1 + i))
+               for i in range(config.resync_after - 1)]
+    inputs.append(("accepted", numbered(LAST_CYCLE)))
+    link = ReceiveLink(CycleReport, Role.MABX, config, now_s=0.0)
     cycle = 0   # the next new cycle number
     for expected, datagram in inputs:
         before = link.counters.as_dict()[expected]
@@ -479,4 +542,6 @@ def test_every_datagram_lands_in_its_counter_and_none_breaks_the_receive_path(in
                 if published is not None:
                     serialize_message(published)   # what publishing does
     counters = link.counters.as_dict()
-    assert counters["received"] == len(inputs) == counters["accepted"] + counters["rejected"]
+    assert counters["received"] == len(inputs) == (counters["accepted"] + counters["rejected"]
+                                                   + counters["implausible_jumps"])
+    assert (counters["resyncs"], link.newest_cycle) == (1, LAST_CYCLE)

@@ -1,9 +1,13 @@
 """A bag of h2df_msgs written with rosbags (rosbag2 layout, MCAP, metadata version 9) reads back equal
-with rosbags and with the mcap library's ROS 2 decoder."""
+with rosbags and with the mcap library's ROS 2 decoder; a damaged one fails with one ValueError that names it."""
 
 from __future__ import annotations
 
 import math
+import random
+import re
+import shutil
+import struct
 
 import pytest
 import yaml
@@ -105,3 +109,88 @@ def test_mcap_reader_decodes_the_same_messages(bag):
 def test_writer_never_overwrites_a_bag(bag):
     with pytest.raises(Exception, match="exists already"):
         BagWriter(bag)
+
+
+def test_topics_that_the_bag_does_not_have_read_nothing(bag):
+    assert list(read_messages(bag, ["/h2df/actuation"])) == []
+
+
+# -- damaged bags: the MCAP file's bytes changed after writing ---------------------------------------------------
+
+DAMAGED = (r"(cannot be read|is damaged: reading stopped after \d+ messages).*h2df_plant\.bag\.recover_bag.*"
+           r"record it again or import it again with `h2df data import`")
+"""What a damaged bag's error says: where reading stopped, and what to do for a cut file and for a corrupt one."""
+
+
+def damaged_copy(bag, folder, damage):
+    """A copy of ``bag`` in ``folder`` whose MCAP file's bytes ``damage`` changed in place."""
+    copy = shutil.copytree(bag, folder / "damaged")
+    mcap = next(copy.glob("*.mcap"))
+    data = bytearray(mcap.read_bytes())
+    damage(data)
+    mcap.write_bytes(data)
+    return copy
+
+
+def flipped_bits(seed: int):
+    """1 to 3 bits flipped anywhere, drawn from ``seed``."""
+    def damage(data: bytearray) -> None:
+        rng = random.Random(seed)
+        for bit in rng.sample(range(len(data) * 8), rng.randint(1, 3)):
+            data[bit // 8] ^= 1 << bit % 8
+    return damage
+
+
+def test_a_bag_with_flipped_bits_reads_or_fails_with_a_value_error_naming_it(bag, tmp_path):
+    """Each of 150 seeded copies reads (a flipped value goes unnoticed: rosbags writes chunks without a CRC) or
+    raises ValueError naming the bag and what to do; any other exception fails the test."""
+    refused = 0
+    for seed in range(150):
+        copy = damaged_copy(bag, tmp_path / str(seed), flipped_bits(seed))
+        try:
+            list(read_messages(copy))
+        except ValueError as error:
+            assert str(error).startswith(str(copy)) and re.search(DAMAGED, str(error)), error
+            refused += 1
+    assert refused >= 10   # the flips hit lengths, strings and the index, not only values
+
+
+def header_length_huge(data: bytearray) -> None:
+    """The length of the file's first record (the header) made 2^62: opening it asks for that many bytes."""
+    struct.pack_into("<Q", data, 9, 2**62)
+
+
+def chunk_size_huge(data: bytearray) -> None:
+    """The compressed size in the summary's chunk index made 2^62: reading the chunk asks for that many bytes."""
+    (at,) = struct.unpack_from("<Q", data, len(data) - 28)   # the footer's summary start
+    while data[at] != 0x08:   # to the chunk index record: opcode (1 byte), length (8), body
+        at += 9 + struct.unpack_from("<Q", data, at + 1)[0]
+    at += 9 + 32   # message start and end time, chunk start offset, chunk length
+    at += 4 + struct.unpack_from("<I", data, at)[0] + 8   # message index offsets, message index length
+    at += 4 + struct.unpack_from("<I", data, at)[0]   # compression
+    struct.pack_into("<Q", data, at, 2**62)
+
+
+def frame_id_length_huge(data: bytearray) -> None:
+    """The string length of engine cycle 10's header frame id made 2^24: the 21st message cannot be decoded."""
+    at = -1
+    for _ in range(11):
+        at = data.index(b"virtual_rig\x00", at + 1)
+    struct.pack_into("<I", data, at - 4, 1 << 24)
+
+
+@pytest.mark.parametrize(("damage", "where"), [
+    pytest.param(header_length_huge, r"cannot be read \(MemoryError\)", id="a record length beyond memory"),
+    pytest.param(chunk_size_huge, r"reading stopped after 0 messages \(the last one reached: none; MemoryError\)",
+                 id="a chunk size beyond memory"),
+    pytest.param(frame_id_length_huge, r"reading stopped after 20 messages \(the last one reached: /h2df/engine_cycle "
+                 r"at log time 800001000 ns; SerdeError: Invalid string length",
+                 id="a string length beyond the message"),
+    pytest.param(lambda data: data.__delitem__(slice(len(data) // 2, None)), r"cannot be read \(File end magic",
+                 id="cut in half"),
+])
+def test_a_damaged_bag_names_where_reading_stopped(damage, where, bag, tmp_path):
+    copy = damaged_copy(bag, tmp_path, damage)
+    with pytest.raises(ValueError, match=where) as refused:
+        list(read_messages(copy))
+    assert str(refused.value).startswith(str(copy)) and re.search(DAMAGED, str(refused.value))

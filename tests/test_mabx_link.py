@@ -17,7 +17,7 @@ CONFIG = LinkConfig(timeout_s=1.0, deadline_s=0.04)
 CYCLE_S = signals.CYCLE_TIME_S
 CLOCK_OFFSET_S = 1234.5  # the MABX clock starts elsewhere; only differences matter
 
-DATAGRAM_COUNTERS = ("accepted", "heartbeats", "rejected", "duplicates", "reorders", "late")
+DATAGRAM_COUNTERS = ("accepted", "heartbeats", "rejected", "duplicates", "reorders", "implausible_jumps", "late")
 
 
 def report(cycle: int, sent_s: float | None = None) -> bytes:
@@ -72,6 +72,36 @@ def test_only_fresh_cycles_pass_and_sequence_faults_are_counted(sequence, fresh,
     assert {name: getattr(host.link.counters, name) for name in expected} == expected
     assert host.link.counters.received == len(sequence) == host.datagram_total()
     assert host.link.newest_cycle == max(sequence)
+
+
+FAR = 10**12
+"""A cycle number far beyond the default ``max_jump`` (1000) of any other in these sequences."""
+
+
+@pytest.mark.parametrize("sequence, fresh, counts", [
+    pytest.param([0, 1, FAR, 2, 3], [0, 1, 2, 3], {"implausible_jumps": 1}, id="one stray far ahead"),
+    pytest.param([0, 1, 1001, 1002], [0, 1, 1001, 1002], {"gaps": 999}, id="a jump of max_jump is taken"),
+    pytest.param([0, 1, 1002, 2], [0, 1, 2], {"implausible_jumps": 1}, id="one more is not"),
+    pytest.param([0, 1, FAR, FAR + 1, FAR + 3, FAR + 4], [0, 1, FAR + 3, FAR + 4],
+                 {"implausible_jumps": 2, "resyncs": 1}, id="a new numbering: followed at its third report"),
+    pytest.param([0, 1, FAR, 2, FAR + 1, FAR + 2, 3], [0, 1, 2, 3], {"implausible_jumps": 3},
+                 id="the old numbering between: not in a row"),
+    pytest.param([0, 1, FAR, FAR - 5, 3 * FAR, 2], [0, 1, 2], {"implausible_jumps": 3},
+                 id="stray ones that are no numbering"),
+    pytest.param([FAR, 0, 1, 2, 3], [FAR, 2, 3], {"implausible_jumps": 2, "resyncs": 1}, id="a stray first datagram"),
+    pytest.param([5000, 5001, 0, 1, 2, 3], [5000, 5001, 2, 3], {"implausible_jumps": 2, "resyncs": 1},
+                 id="a MABX restarted after more than max_jump cycles"),
+    pytest.param([500, 501, 0, 1, 502], [500, 501, 502], {"reorders": 2},
+                 id="a MABX restarted within max_jump: reorders until it passes the newest"),
+])
+def test_a_cycle_number_far_off_the_numbering_is_not_followed_unless_it_continues(sequence, fresh, counts):
+    host = Host()
+    host.cycles(sequence)
+    assert host.fresh == fresh
+    expected = {"accepted": len(fresh), "reorders": 0, "implausible_jumps": 0, "resyncs": 0, "gaps": 0, **counts}
+    assert {name: getattr(host.link.counters, name) for name in expected} == expected
+    assert host.link.counters.received == len(sequence) == host.datagram_total()
+    assert host.link.newest_cycle == fresh[-1]
 
 
 def test_a_cycle_older_than_the_remembered_window_counts_as_reordered():
@@ -165,24 +195,27 @@ def test_a_mutated_report_is_rejected_and_counted_under_its_reason(datagram, cou
 
 arrivals = st.lists(st.one_of(
     st.integers(0, 200).map(report),
+    st.integers(0, 10**14).map(report),   # far off, and still a timestamp in microseconds that fits
     st.binary(max_size=140),
     st.just(heartbeat()),
 ), max_size=60)
 
 
 @given(arrivals)
-def test_every_datagram_lands_in_exactly_one_counter_and_fresh_cycles_rise(datagrams):
+def test_every_datagram_lands_in_exactly_one_counter_and_fresh_cycles_rise_but_at_a_resync(datagrams):
     host = Host(dataclasses.replace(CONFIG, deadline_s=1e9))
     for i, datagram in enumerate(datagrams):
         host.arrive(datagram, 0.01 * i)
     assert host.link.counters.received == len(datagrams) == host.datagram_total()
-    assert host.fresh == sorted(set(host.fresh))
+    assert sum(b <= a for a, b in zip(host.fresh, host.fresh[1:])) <= host.link.counters.resyncs
 
 
 @pytest.mark.parametrize("field, value, match", [
     ("timeout_s", 0.0, "timeout_s=0.0: must be above 0 s"),
     ("deadline_s", -1.0, "deadline_s=-1.0"),
     ("baseline_window", 0, "baseline_window=0"),
+    ("max_jump", 0, "max_jump=0: must be at least 1"),
+    ("resync_after", 1, r"resync_after=1: must be at least 2 \(1 would follow every stray datagram\)"),
 ])
 def test_link_config_refuses_nonsense(field, value, match):
     with pytest.raises(ValueError, match=match):

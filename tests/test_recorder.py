@@ -93,12 +93,24 @@ def test_existing_bag_is_refused_and_left_untouched(tmp_path):
     ({"run_dir": ""}, "parameter run_dir is required"),
     ({"topics": ["/h2df/engine_cycle", "/h2df/enigne_cycle"]}, "unknown /h2df/enigne_cycle; known: /h2df/engine_cycle"),
     ({"flush_period_s": 2.0}, r"flush_period_s=2.0 must be in \(0, 1.0\]"),
+    ({"topics": []}, r"parameter topics is empty: give the topics to record, e.g. .*or leave it out"),
 ])
 def test_bad_parameters_exit_2_with_what_to_do(parameters, message, tmp_path):
     with ros_run("h2df_bringup", "recorder_node", {"run_dir": str(tmp_path), **parameters}, tmp_path) as recorder:
         assert recorder.wait(30.0) == 2
     assert re.search(message, (tmp_path / "recorder_node.log").read_text())
     assert not (tmp_path / "bag").exists()
+
+
+@pytest.mark.parametrize("run_dir", ["run", "run/inside"], ids=["a file", "below a file"])
+def test_a_run_dir_that_cannot_hold_a_bag_exits_2_and_leaves_the_file_untouched(run_dir, tmp_path):
+    (tmp_path / "run").write_text("not a directory")
+    with ros_run("h2df_bringup", "recorder_node", {"run_dir": str(tmp_path / run_dir)}, tmp_path) as recorder:
+        assert recorder.wait(30.0) == 2
+    log = (tmp_path / "recorder_node.log").read_text()
+    assert re.search(r"cannot create the bag .*run.*/bag \(Not a directory\): give a run_dir that is a directory",
+                     log) and "Traceback" not in log, log
+    assert (tmp_path / "run").read_text() == "not a directory"
 
 
 # The writer alone: what a SIGKILL leaves is what is on disk while the writer is open, so copying the open bag's

@@ -73,17 +73,31 @@ def test_operating_state_rule(outputs, held, reference_next, reference_now, stat
 
 
 def test_each_state_orders_its_agents_then_the_rest():
-    config = SelectorConfig(agents=("ppo", "td3", "mpc"), steady_order=("mpc",), transient_order=("td3", "other"),
+    config = SelectorConfig(agents=("ppo", "td3", "mpc"), steady_order=("mpc",), transient_order=("td3",),
                             near_limit_order=("ppo", "td3", "mpc"))
     assert config.order(STEADY) == ("mpc", "ppo", "td3")
-    assert config.order(TRANSIENT) == ("td3", "ppo", "mpc")   # names not configured are skipped
+    assert config.order(TRANSIENT) == ("td3", "ppo", "mpc")
     assert config.order(NEAR_LIMIT) == ("ppo", "td3", "mpc")
+
+
+@pytest.mark.parametrize(("agents", "orders"), [
+    (("ppo", "td3"), {STEADY: ("ppo", "td3"), TRANSIENT: ("td3", "ppo"), NEAR_LIMIT: ("ppo", "td3")}),
+    (("td3",), {STEADY: ("td3",), TRANSIENT: ("td3",), NEAR_LIMIT: ("td3",)}),
+    (("mpc", "ppo"), {STEADY: ("ppo", "mpc"), TRANSIENT: ("ppo", "mpc"), NEAR_LIMIT: ("ppo", "mpc")}),
+    ((), {STEADY: (), TRANSIENT: (), NEAR_LIMIT: ()}),
+])
+def test_orders_not_given_are_the_measured_ones_cut_to_the_agents(agents, orders):
+    config = SelectorConfig(agents=agents)
+    assert {state: config.order(state) for state in orders} == orders
 
 
 @pytest.mark.parametrize(("change", "message"), [
     ({"agents": ("ppo", "ppo")}, "names an agent twice"),
     ({"agents": ("ppo", "fallback")}, "may not be called fallback"),
     ({"steady_order": "ppo"}, "must be a list of agent names"),
+    ({"steady_order": ("ppo", "tdd3")}, r"steady_order names tdd3, which is not among the agents \[ppo, td3\]: "
+                                        r"name configured agents only, or add it to agents"),
+    ({"agents": ("ppo",)}, r"steady_order names td3, which is not among the agents \[ppo\]"),   # given orders stay
     ({"margin": 1.0}, r"margin must be in \[0, 1\)"),
     ({"transient_error_bar": 0.0}, "transient_error_bar must be a positive number"),
     ({"near_limit_fraction": float("nan")}, "near_limit_fraction must be a positive number"),
@@ -167,7 +181,7 @@ def test_the_fallback_is_applied_even_when_predicted_to_violate(plant, fallback,
 
 
 def test_without_agents_the_fallback_drives(plant, fallback, engine):
-    selector = Selector(dataclasses.replace(CONFIG, agents=()), plant, fallback)
+    selector = Selector(SelectorConfig(agents=()), plant, fallback)
     decision = selector.decide(engine, steady_request(engine), {"ppo": engine.applied})
     assert (decision.chosen, decision.leader, decision.candidates) == (FALLBACK, FALLBACK, ())
     assert decision.reason == "no agents configured: fallback"

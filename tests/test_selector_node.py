@@ -183,6 +183,8 @@ def test_candidates_are_chosen_or_rejected_with_the_reason_and_force_switches_at
     ({"force": "mpc"}, "force='mpc' is neither a configured agent"),
     ({"deadline_s": 0.0}, "deadline_s=0.0 must be a positive number"),
     ({"agents": ["ppo", "fallback"]}, "may not be called fallback"),
+    ({"transient_order": ["tdd3", "ppo"]}, "transient_order names tdd3, which is not among the agents [ppo, td3]"),
+    ({"agents": [], "steady_order": ["ppo"]}, "steady_order names ppo, which is not among the agents []"),
     ({"fallback_map": "/nonexistent/map"}, "no fallback map artifact there"),
     ({"margin": "tight"}, "give margin as a float"),
 ])

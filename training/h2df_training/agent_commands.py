@@ -6,7 +6,7 @@ import argparse
 import dataclasses
 import pathlib
 
-from h2df_training.cli import UserError
+from h2df_training.cli import UserError, refuse_existing
 from h2df_training.config import load_config as read_config
 from h2df_training.config import overridden
 
@@ -107,7 +107,7 @@ def add_validate(commands: argparse._SubParsersAction) -> None:
                         help="with --controller mpc: YAML or JSON file overriding settings of NmpcConfig "
                              "(h2df_agent.nmpc; default: the public H2DF NMPC's formulation)")
     parser.add_argument("--json", type=pathlib.Path, default=None, metavar="OUT.json",
-                        help="also write the metrics here")
+                        help="also write the metrics here (must not exist)")
     parser.add_argument("--out", type=pathlib.Path, required=True, metavar="RUN_DIR",
                         help="run directory to create (must not exist)")
     parser.set_defaults(func=validate_command)
@@ -125,6 +125,8 @@ def validate_command(args: argparse.Namespace) -> int:
         raise UserError("--nmpc-config configures the NMPC: use it with --controller mpc")
     if args.controller == "mpc" and args.policy is not None:
         raise UserError("--controller mpc validates the NMPC, not a policy: leave out --policy")
+    if args.json is not None:
+        refuse_existing("--json", args.json)
     try:
         if args.controller == "mpc":
             nmpc_config = load_config(NmpcConfig(), args.nmpc_config)

@@ -60,6 +60,7 @@ from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.noise import NormalActionNoise
 from tqdm import tqdm
 
+from h2df_training.config import finite_number, positive_number, require, whole_number
 from h2df_training.env import EnvConfig, H2dfBatch, H2dfVecEnv, make_plant_core
 from h2df_training.policy_export import export_policy
 from h2df_training.validation import (
@@ -84,6 +85,10 @@ ALGORITHMS = {"ppo": PPO, "td3": TD3}
 POLICY_DIR = "policy"
 LEARNING_CURVE_TOPIC = "/h2df/learning_curve"
 LEARNING_CURVE_TYPE = "diagnostic_msgs/msg/DiagnosticArray"
+AT_LEAST_0 = "at least 0 (a whole number)"
+AT_LEAST_1 = "at least 1 (a whole number)"
+POSITIVE = "a finite number above 0"
+"""The rules (for :func:`h2df_training.config.require`) that settings below share."""
 
 
 @dataclass(frozen=True)
@@ -108,6 +113,15 @@ class PpoConfig:
     """Initial log standard deviation of the Gaussian policy: 0.37, a third of the action range's half
     (SB3's default 0 explores across the whole actuator range, which the rate limits then cut)."""
 
+    def __post_init__(self) -> None:
+        require(self, ("timesteps", "n_steps", "n_epochs"), AT_LEAST_1, whole_number(1))
+        require(self, ("batch_size",), "at least 2 (a whole number; SB3 normalises the advantages per batch)",
+                whole_number(2))
+        require(self, ("gae_lambda",), "a number in [0, 1]", lambda v: finite_number(v) and 0.0 <= v <= 1.0)
+        require(self, ("clip_range",), POSITIVE, positive_number)
+        require(self, ("ent_coef",), "a finite number of at least 0", lambda v: finite_number(v) and v >= 0.0)
+        require(self, ("log_std_init",), "a finite number", finite_number)
+
 
 @dataclass(frozen=True)
 class Td3Config:
@@ -127,6 +141,12 @@ class Td3Config:
     """Soft update coefficient of the target networks."""
     policy_delay: int = 2
     """Critic updates per actor update."""
+
+    def __post_init__(self) -> None:
+        require(self, ("timesteps", "batch_size", "gradient_steps", "policy_delay"), AT_LEAST_1, whole_number(1))
+        require(self, ("learning_starts",), AT_LEAST_0, whole_number(0))
+        require(self, ("action_noise_std",), "a finite number of at least 0", lambda v: finite_number(v) and v >= 0.0)
+        require(self, ("tau",), "a number in (0, 1]", lambda v: finite_number(v) and 0.0 < v <= 1.0)
 
 
 @dataclass(frozen=True)
@@ -176,12 +196,20 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.algo not in ALGORITHMS:
             raise ValueError(f"algo is {self.algo!r}; choose one of {', '.join(ALGORITHMS)}")
-        object.__setattr__(self, "net_arch", tuple(int(n) for n in self.net_arch))
-        for name in ("n_envs", "eval_every", "eval_episodes", "checkpoint_every", "threads"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        if self.total_timesteps < 1:
-            raise ValueError(f"timesteps must be at least 1, got {self.total_timesteps}")
+        if isinstance(self.net_arch, (str, int)) or not all(whole_number(1)(n) for n in self.net_arch):
+            raise ValueError(f"net_arch must be a list of layer sizes, each at least 1, got {self.net_arch!r}")
+        object.__setattr__(self, "net_arch", tuple(self.net_arch))
+        require(self, ("n_envs", "eval_every", "eval_episodes", "checkpoint_every", "threads", "buffer_size"),
+                AT_LEAST_1, whole_number(1))
+        require(self, ("timesteps",), AT_LEAST_1 + " or empty (the algorithm's)",
+                lambda v: v is None or whole_number(1)(v))
+        require(self, ("seed", "eval_seed"), AT_LEAST_0, whole_number(0))
+        require(self, ("learning_rate", "max_grad_norm"), POSITIVE, positive_number)
+        require(self, ("gamma",), "a number in (0, 1]", lambda v: finite_number(v) and 0.0 < v <= 1.0)
+        require(self, ("time_limit_s",), POSITIVE + " or empty (no limit)",
+                lambda v: v is None or positive_number(v))
+        require(self, ("stop_mean_return",), "a finite number or empty (never)",
+                lambda v: v is None or finite_number(v))
 
     @property
     def total_timesteps(self) -> int:
@@ -313,7 +341,8 @@ def train_agent(plant: str | pathlib.Path, config: TrainConfig, run_dir: str | p
     """Train ``config.algo`` on the GRU plant artifact ``plant`` and write the run directory; return its metrics.
 
     Raises ``FileExistsError`` if ``run_dir`` exists and ``ModuleNotFoundError``
-    for ``tensorboard`` without the package, before training.
+    for ``tensorboard`` without the package, before training. The env and the
+    SB3 model are made before ``run_dir``: a setting they refuse leaves no run directory.
     """
     run_dir = pathlib.Path(run_dir)
     if run_dir.exists():
@@ -322,13 +351,13 @@ def train_agent(plant: str | pathlib.Path, config: TrainConfig, run_dir: str | p
         check_tensorboard()
     plant_dir = pathlib.Path(plant).resolve()
     model_plant = load_plant(plant_dir)
-    run_dir.mkdir(parents=True)
     torch.set_num_threads(config.threads)
 
-    env = H2dfVecEnv(config.n_envs, model_plant, config.env)
+    env = H2dfVecEnv(config.n_envs, model_plant, config.env)   # all of it made before the run directory
     env.seed(config.seed)
     evaluator = Evaluator(model_plant, config)
     model = make_model(config, env, run_dir / "tensorboard" if tensorboard else None)
+    run_dir.mkdir(parents=True)
     monitor = TrainingMonitor(evaluator, config, run_dir / "best_model.zip")
     checkpoints = CheckpointCallback(max(config.checkpoint_every // config.n_envs, 1), str(run_dir / "checkpoints"),
                                      name_prefix=config.algo)

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import pathlib
 import sys
 
 GROUPS = {
@@ -27,6 +28,13 @@ GROUPS = {
 
 class UserError(Exception):
     """A problem the user can fix; its message says what to do."""
+
+
+def refuse_existing(option: str, *paths: pathlib.Path) -> None:
+    """``UserError`` if one of ``paths``, the files that ``option`` names, exists: an output is never overwritten."""
+    for path in paths:
+        if path.exists():
+            raise UserError(f"{path} exists; choose another {option} or remove it (an output is never overwritten)")
 
 
 def build_parser() -> argparse.ArgumentParser:

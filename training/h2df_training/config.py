@@ -3,25 +3,53 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 import pathlib
+from collections.abc import Callable
 
 import yaml
+
+
+def whole_number(low: int) -> Callable[[object], bool]:
+    """A test for :func:`require`: an integer (not a bool) of at least ``low``."""
+    return lambda value: isinstance(value, int) and not isinstance(value, bool) and value >= low
+
+
+def finite_number(value: object) -> bool:
+    """A test for :func:`require`: a finite int or float (not a bool)."""
+    return isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+
+
+def positive_number(value: object) -> bool:
+    """A test for :func:`require`: a finite number above 0."""
+    return finite_number(value) and value > 0
+
+
+def require(config, names: tuple[str, ...], rule: str, test: Callable[[object], bool]) -> None:
+    """``ValueError`` "NAME must be RULE, got VALUE" for the first field of ``config`` in ``names`` failing ``test``."""
+    for name in names:
+        value = getattr(config, name)
+        if not test(value):
+            raise ValueError(f"{name} must be {rule}, got {value!r}")
 
 
 def overridden(config, overrides: dict, where: str):
     """``config`` (a dataclass) with the keys of ``overrides`` replaced; nested dataclasses take nested mappings.
 
-    Raises ``ValueError`` naming ``where`` and the key for an unknown key or a bad value.
+    Raises ``ValueError`` naming ``where`` and the key for an unknown key or a
+    bad value, a value other than true or false for a ``bool`` field included.
     """
     if not isinstance(overrides, dict):
         raise ValueError(f"{where}: expected a mapping of setting: value, found {type(overrides).__name__}")
-    known = [f.name for f in dataclasses.fields(config)]
-    unknown = sorted(set(overrides) - set(known))
+    types = {f.name: f.type for f in dataclasses.fields(config)}
+    unknown = sorted(set(overrides) - set(types))
     if unknown:
-        raise ValueError(f"{where}: unknown setting(s) {', '.join(unknown)}; known: {', '.join(known)}")
+        raise ValueError(f"{where}: unknown setting(s) {', '.join(unknown)}; known: {', '.join(types)}")
     changes = {}
     for key, value in overrides.items():
         current = getattr(config, key)
+        if types[key] in (bool, "bool") and not isinstance(value, bool):
+            raise ValueError(f"{where}: {key} must be true or false, got {value!r}")
         changes[key] = (overridden(current, value, f"{where}: {key}") if dataclasses.is_dataclass(current)
                         else value)
     try:

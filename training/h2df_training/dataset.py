@@ -19,10 +19,9 @@ import pathlib
 from dataclasses import dataclass
 
 import numpy as np
-from h2df_plant.bag import read_messages
+from h2df_plant.bag import bag_topic_types, read_messages
 from h2df_plant.graph import ENGINE_CYCLE_TOPIC
 from h2df_plant.signals import ACTUATOR_FIELDS, OUTPUT_FIELDS
-from rosbags.rosbag2 import Reader, ReaderError
 
 SPLIT_FRACTIONS = (0.80, 0.15, 0.05)
 """Train, validation and test shares of a bag's samples, in this order in time (the paper's split)."""
@@ -155,18 +154,16 @@ def read_cycles(bag: str | pathlib.Path, topic: str = ENGINE_CYCLE_TOPIC) -> Cyc
     bag = pathlib.Path(bag)
     if not (bag / "metadata.yaml").is_file():
         raise FileNotFoundError(f"{bag} is not a rosbag2 bag (no metadata.yaml); import data with `h2df data import`")
-    try:
-        with Reader(bag) as reader:
-            types = {c.topic: c.msgtype for c in reader.connections}
-    except ReaderError as error:
-        raise ValueError(f"{bag} cannot be read ({error}); import the data again with `h2df data import`, or "
-                         "repair a bag whose recorder was killed with h2df_plant.bag.recover_bag") from None
+    types = bag_topic_types(bag)
     if types.get(topic) != "h2df_msgs/msg/EngineCycle":
         found = ", ".join(f"{t} ({m})" for t, m in sorted(types.items())) or "none"
         raise ValueError(f"{bag} has no h2df_msgs/msg/EngineCycle topic {topic}; its topics: {found}")
 
     fields = ("cycle", "imep_bar", *ACTUATOR_FIELDS, *OUTPUT_FIELDS)
     rows = np.array([[getattr(m, f) for f in fields] for _, _, m in read_messages(bag, [topic])], dtype=float)
+    if not len(rows):
+        raise ValueError(f"{bag} has no messages on {topic}; record the engine cycles or import them with "
+                         "`h2df data import`")
     rows = rows[np.argsort(rows[:, 0], kind="stable")]
     cycle = rows[:, 0].astype(np.int64)
     if np.any(np.diff(cycle) == 0):

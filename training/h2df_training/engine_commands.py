@@ -11,7 +11,7 @@ import numpy as np
 from h2df_plant.artifact import file_sha256, provenance
 from h2df_plant.virtual_engine import DEFAULT_PARAMS_FILE, VirtualEngineParams
 
-from h2df_training.cli import UserError
+from h2df_training.cli import UserError, refuse_existing
 from h2df_training.dataset import SPLITS, Cycles, load_dataset, split_chronological
 from h2df_training.engine_data import TEST_502, default_data_dir, read_test_file
 from h2df_training.engine_fit import (
@@ -47,7 +47,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
         description="Run the virtual engine open loop over the recorded actuation of a split, once with the "
                     "variability off (the deterministic mean response) and once with it on (seeded), and report "
                     "RMSE, RMSPE (relative to the range of the training part's targets) and R^2 of each. "
-                    "Writes OUT.json and a plot OUT.png beside it.")
+                    "Writes OUT.json and a plot OUT.png beside it (neither may exist).")
     source = evaluate.add_mutually_exclusive_group(required=True)
     source.add_argument("--data", type=pathlib.Path, metavar="BAG_DIR", help="bag of EngineCycle messages")
     source.add_argument("--data-file", type=pathlib.Path, metavar="MAT", help="logged test, e.g. Test_502_NoPress.mat")
@@ -55,7 +55,8 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
                           help="parameter file (default: the parameters fitted to Test_502, shipped)")
     evaluate.add_argument("--split", choices=SPLITS, default="test",
                           help="chronological part (80/15/5 %%) to score on (default: test)")
-    evaluate.add_argument("--json", type=pathlib.Path, required=True, metavar="OUT.json", help="metrics file to write")
+    evaluate.add_argument("--json", type=pathlib.Path, required=True, metavar="OUT.json",
+                          help="metrics file to write (must not exist)")
     evaluate.add_argument("--seed", type=int, default=0, help="seed of the run with variability (default 0)")
     evaluate.add_argument("--warmup", type=int, default=200,
                           help="unscored cycles run before the split, so that its start is not a cold start")
@@ -64,8 +65,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
 
 def fit_command(args: argparse.Namespace) -> int:
     """Fit, write the parameter file, print the test metrics."""
-    if args.out.exists():
-        raise UserError(f"{args.out} exists; choose another --out (a parameter file is never overwritten)")
+    refuse_existing("--out", args.out)
     data_file = args.data_file or default_data_dir() / TEST_502
     config = FitConfig(max_evaluations=args.max_evaluations, joint_refinement=not args.no_joint)
     try:
@@ -132,6 +132,8 @@ def _recording(args: argparse.Namespace) -> _Recording:
 
 def eval_command(args: argparse.Namespace) -> int:
     """Run open loop over the split, print and write the metrics, plot."""
+    plot = args.json.with_suffix(".png")
+    refuse_existing("--json", args.json, plot)
     try:
         params = VirtualEngineParams.load(args.params)
     except ValueError as error:
@@ -151,7 +153,6 @@ def eval_command(args: argparse.Namespace) -> int:
         simulated = getattr(evaluation, name)
         valid = np.isfinite(logged)
         result[f"{name}_rmse"] = float(np.sqrt(np.mean((simulated[valid] - logged[valid]) ** 2)))
-    plot = args.json.with_suffix(".png")
     result["plot"] = plot.name
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(result, indent=2) + "\n")

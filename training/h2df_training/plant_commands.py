@@ -8,7 +8,7 @@ import pathlib
 
 from h2df_plant.gru import GruPlant, load_plant, save_plant
 
-from h2df_training.cli import UserError
+from h2df_training.cli import UserError, refuse_existing
 from h2df_training.dataset import SPLITS, load_dataset
 from h2df_training.engine_data import TEST_502, default_data_dir
 from h2df_training.matlab_model import evaluate_on_test_file, import_matlab_model
@@ -101,7 +101,7 @@ def add_eval(commands: argparse._SubParsersAction) -> None:
     parser.add_argument("--split", choices=SPLITS, default="test",
                         help="chronological part of the bag (80/15/5 %%) to score on (default: test)")
     parser.add_argument("--json", type=pathlib.Path, default=None, metavar="OUT.json",
-                        help="also write the metrics here")
+                        help="also write the metrics here (must not exist)")
     parser.set_defaults(func=eval_command)
 
 
@@ -109,6 +109,8 @@ def eval_command(args: argparse.Namespace) -> int:
     """Score, print, and write the JSON."""
     from h2df_training.plant_fit import EVALUATION_METHOD, evaluate  # torch loads only for fit and eval
 
+    if args.json is not None:
+        refuse_existing("--json", args.json)
     try:
         plant = load_plant(args.model)
         data = load_dataset(args.data)

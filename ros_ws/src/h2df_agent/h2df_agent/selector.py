@@ -88,6 +88,9 @@ Actuation = message_class("h2df_msgs/msg/Actuation")
 STEADY, TRANSIENT, NEAR_LIMIT = "steady", "transient", "near_limit"
 OPERATING_STATES = (STEADY, TRANSIENT, NEAR_LIMIT)
 """The operating states, each with its order of agents."""
+MEASURED_ORDERS = {STEADY: ("ppo", "td3"), TRANSIENT: ("td3", "ppo"), NEAR_LIMIT: ("ppo", "td3")}
+"""Each state's order of the shipped agents, as measured (above); an order not configured is this one cut to the
+configured agents."""
 FALLBACK, HOLD = "fallback", "hold"
 """The ``chosen`` names of the two sources that are not agents; no agent may be called so."""
 
@@ -106,13 +109,16 @@ class SelectorConfig:
 
     agents: tuple[str, ...] = ("ppo", "td3")
     """The agents whose candidates are expected every cycle (the order of those no state order names)."""
-    steady_order: tuple[str, ...] = ("ppo", "td3")
-    """Order of the agents in steady state (PPO tracks better there); agents it does not name follow in
-    ``agents`` order, names that are not in ``agents`` are skipped."""
-    transient_order: tuple[str, ...] = ("td3", "ppo")
-    """Order of the agents while the request moves or is not met (TD3 answers large steps better)."""
-    near_limit_order: tuple[str, ...] = ("ppo", "td3")
-    """Order of the agents near an output limit (PPO tracks better and keeps more margin there)."""
+    steady_order: tuple[str, ...] | None = None
+    """Order of the agents in steady state; ``None``: PPO, TD3 (PPO tracks better there), cut to ``agents``.
+    Agents it does not name follow in ``agents`` order; a name that is not in ``agents`` is refused. So for
+    the other orders."""
+    transient_order: tuple[str, ...] | None = None
+    """Order of the agents while the request moves or is not met; ``None``: TD3 (it answers large steps
+    better), PPO."""
+    near_limit_order: tuple[str, ...] | None = None
+    """Order of the agents near an output limit; ``None``: PPO (it tracks better and keeps more margin there),
+    TD3."""
     margin: float = DEFAULT_MARGIN
     """A candidate passes only if every output of the GRU's one-step prediction is at most
     ``(1 - margin)`` x its hard limit."""
@@ -125,6 +131,10 @@ class SelectorConfig:
     above this fraction of its soft limit."""
 
     def __post_init__(self) -> None:
+        for state in OPERATING_STATES:
+            if getattr(self, f"{state}_order") is None:   # the measured order, cut to the agents
+                measured = tuple(a for a in MEASURED_ORDERS[state] if a in self.agents)
+                object.__setattr__(self, f"{state}_order", measured)
         for name in ("agents", *(f"{state}_order" for state in OPERATING_STATES)):
             value = getattr(self, name)
             if isinstance(value, str) or not all(isinstance(a, str) and a for a in value):
@@ -136,6 +146,10 @@ class SelectorConfig:
         if reserved:
             raise ValueError(f"agents may not be called {', '.join(reserved)}: those names mean the selector's "
                              "own sources")
+        for state in OPERATING_STATES:
+            if unknown := [a for a in getattr(self, f"{state}_order") if a not in self.agents]:
+                raise ValueError(f"{state}_order names {', '.join(unknown)}, which is not among the agents "
+                                 f"[{', '.join(self.agents)}]: name configured agents only, or add it to agents")
         if not (math.isfinite(self.margin) and 0.0 <= self.margin < 1.0):
             raise ValueError(f"margin must be in [0, 1), got {self.margin}")
         for name in ("transient_step_bar", "transient_error_bar", "near_limit_fraction"):
@@ -145,7 +159,7 @@ class SelectorConfig:
 
     def order(self, state: str) -> tuple[str, ...]:
         """The agents in cascade order for operating ``state``."""
-        named = [a for a in getattr(self, f"{state}_order") if a in self.agents]
+        named = getattr(self, f"{state}_order")
         return (*named, *(a for a in self.agents if a not in named))
 
 

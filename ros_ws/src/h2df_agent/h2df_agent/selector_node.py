@@ -14,7 +14,8 @@
 - ``margin``, ``steady_order``, ``transient_order``, ``near_limit_order``, ``transient_step_bar``,
   ``transient_error_bar``, ``near_limit_fraction``: the fields of
   :class:`h2df_agent.selector.SelectorConfig`, where the cascade, the operating-state rule and their
-  measured defaults are described.
+  measured defaults are described. An order left out is the measured one cut to ``agents``; an order
+  naming an agent that is not in ``agents`` (a typo) is refused.
 
 Per engine cycle k (``/h2df/engine_cycle``) it takes the load request for k+1 (``/h2df/reference``) and the
 ``PolicyAction`` candidates for k+1 (``/h2df/candidates``), decides with :class:`h2df_agent.selector.Selector`
@@ -46,6 +47,7 @@ from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 
 from h2df_agent.fallback_map import DEFAULT_FALLBACK_MAP_DIR, load_fallback_map
 from h2df_agent.policy import plant_sha256
@@ -81,8 +83,9 @@ class SelectorNode(Node):
 
     def __init__(self) -> None:
         super().__init__("selector")
-        defaults = SelectorConfig()
-        agents = self._parameter("agents", list(defaults.agents), "agents whose candidates are awaited; [] for none")
+        agents = self._parameter("agents", list(SelectorConfig().agents),
+                                 "agents whose candidates are awaited; [] for none")
+        defaults = SelectorConfig(agents=tuple(agents or ()))   # [] arrives as None; the orders cut to the agents
         deadline_s = self._parameter("deadline_s", DEFAULT_DEADLINE_S,
                                      "longest wait after an engine cycle for the request and the candidates, s")
         force = self._parameter("force", "", "'' (the cascade decides) | an agent's name | fallback; "
@@ -97,7 +100,7 @@ class SelectorNode(Node):
         if not (math.isfinite(deadline_s) and deadline_s > 0.0):
             raise ValueError(f"parameter deadline_s={deadline_s} must be a positive number of seconds")
         orders = {name: tuple(value or ()) for name, value in settings.items() if name.endswith("_order")}
-        config = SelectorConfig(agents=tuple(agents or ()), **{**settings, **orders})   # [] arrives as None
+        config = SelectorConfig(agents=defaults.agents, **{**settings, **orders})
         observer_dir = pathlib.Path(observer) if observer else DEFAULT_PLANT_DIR
         fallback_map = load_fallback_map(fallback_path or DEFAULT_FALLBACK_MAP_DIR)
         self._selector = Selector(config, load_plant(observer_dir), fallback_map)
@@ -136,7 +139,8 @@ class SelectorNode(Node):
             return self.declare_parameter(
                 name, default, ParameterDescriptor(description=description, read_only=read_only)).value
         except InvalidParameterTypeException as error:
-            raise ValueError(f"{error}; give {name} as a {type(default).__name__}") from None
+            kind = "list" if default is Parameter.Type.STRING_ARRAY else type(default).__name__
+            raise ValueError(f"{error}; give {name} as a {kind}") from None
 
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         """Accept a new ``force`` if it names a configured agent, ``fallback`` or nothing; refuse it otherwise."""
@@ -267,8 +271,11 @@ class SelectorNode(Node):
 
 
 def _parameter_value(value):
-    """A SelectorConfig default as a ROS parameter value (tuples as lists)."""
-    return list(value) if isinstance(value, tuple) else value
+    """A SelectorConfig default as a ROS parameter value: tuples as lists, an empty one as a string array not
+    yet set (rclpy would type an empty list as bytes, and then refuse agent names given for it)."""
+    if isinstance(value, tuple):
+        return list(value) if value else Parameter.Type.STRING_ARRAY
+    return value
 
 
 def _keep_newest(table: dict) -> None:

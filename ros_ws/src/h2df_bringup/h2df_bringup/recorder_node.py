@@ -5,8 +5,8 @@
 - ``run_dir``: the run directory; the bag goes to ``<run_dir>/bag/``. An
   existing ``bag/`` that is not empty is refused (exit status 2): a bag is
   never overwritten.
-- ``topics``: the topics to record, each one of ``h2df_plant.topics.MESSAGE_TYPES``
-  (default: all of them).
+- ``topics``: the topics to record, at least one, each one of
+  ``h2df_plant.topics.MESSAGE_TYPES`` (default: all of them).
 - ``flush_period_s``: how often what was received is made safe in the files
   (at most 1 s, default 0.5 s).
 
@@ -73,6 +73,9 @@ class RecorderNode(Node):
 
         if not run_dir:
             raise ValueError("parameter run_dir is required: -p run_dir:=<directory> (the bag goes to <run_dir>/bag/)")
+        if not topics:   # topics:=[] arrives as None
+            raise ValueError("parameter topics is empty: give the topics to record, e.g. -p "
+                             f"\"topics:=[{next(iter(MESSAGE_TYPES))}]\", or leave it out to record all of them")
         if unknown := [t for t in topics if t not in MESSAGE_TYPES]:
             raise ValueError(f"parameter topics: unknown {', '.join(unknown)}; known: {', '.join(MESSAGE_TYPES)}")
         if not 0.0 < flush_period_s <= MAX_FLUSH_PERIOD_S:
@@ -85,7 +88,11 @@ class RecorderNode(Node):
             raise ValueError(f"{bag_dir} exists and is not empty; a bag is never overwritten: choose another run_dir")
 
         self._bag = BagWriter(bag_dir, {"recorder": json.dumps({"topics": topics, "flush_period_s": flush_period_s})})
-        self._bag.open()
+        try:
+            self._bag.open()
+        except OSError as error:   # run_dir, or a folder above it, is a file; or it may not be written
+            raise ValueError(f"cannot create the bag {bag_dir} ({error.strerror}): give a run_dir that is a "
+                             "directory this user may write, or a path where one can be made") from None
         for topic in topics:
             self._bag.add_topic(topic, MESSAGE_TYPES[topic])
         self._bag.flush()   # metadata.yaml names every topic from the start

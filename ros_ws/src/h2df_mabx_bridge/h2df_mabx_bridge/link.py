@@ -4,8 +4,9 @@ A :class:`ReceiveLink` takes every datagram that arrived, in arrival order,
 and counts each in exactly one of: ``accepted`` (a fresh cycle message, passed
 on), ``heartbeats``, one counter per :class:`~h2df_mabx_bridge.codec.Reason`
 (invalid), ``unexpected`` (valid, but not for this side), ``duplicates``,
-``reorders`` and ``late``. ``gaps`` counts the cycles that never arrived
-before a later one; ``timeouts`` the times the peer fell silent.
+``reorders``, ``implausible_jumps`` and ``late``. ``gaps`` counts the cycles
+that never arrived before a later one; ``timeouts`` the times the peer fell
+silent; ``resyncs`` the times the link took up a new cycle numbering.
 
 Freshness is decided on the cycle number of the header: only a cycle above
 every cycle seen so far is passed on, so a repeated, reordered or stale cycle
@@ -13,9 +14,19 @@ never goes out as fresh. Lateness is measured on the sender's timestamp: a
 datagram is late when its transit time (arrival minus sender timestamp)
 exceeds the shortest transit of the last ``baseline_window`` datagrams by
 more than ``deadline_s``; a constant offset between the two clocks, and a
-slow drift, cancel out. A cycle numbering that starts again (a restarted
-MABX) is not followed: its cycles count as reorders until the receiver is
-restarted too.
+slow drift, cancel out.
+
+The numbering is bounded: a cycle more than ``max_jump`` cycles from the
+newest, ahead or behind, is no step of the numbering the link follows. Such
+a message is counted as ``implausible_jumps`` and not passed on, so one stray
+datagram far ahead cannot make every later cycle look old (nor, as the first
+datagram, every later one look like a jump). ``resync_after`` of them in a
+row on one new numbering (each 1 to ``max_jump`` above the one before, no
+cycle of the followed numbering between them: a restarted MABX) make the
+link follow that numbering: the last of them is passed on as fresh and
+counted in ``resyncs``. A numbering that starts again within ``max_jump`` of
+the newest is not told from reordering: its cycles count as reorders until
+they pass the newest.
 """
 
 from __future__ import annotations
@@ -41,6 +52,11 @@ class LinkConfig:
     """A fresh cycle delayed by more than this (over the shortest recent transit) is late and not passed on."""
     baseline_window: int = 200
     """Number of recent datagrams whose shortest transit time is the reference for lateness."""
+    max_jump: int = 1000
+    """Largest step of the cycle number, ahead or behind the newest, that is taken as the same numbering:
+    80 s of engine cycles at 1500 rpm (losses, a silence or a late datagram are far shorter)."""
+    resync_after: int = 3
+    """Messages in a row on one new numbering that make the link follow it (the last is passed on)."""
 
     def __post_init__(self) -> None:
         if not self.timeout_s > 0.0:
@@ -49,6 +65,11 @@ class LinkConfig:
             raise ValueError(f"deadline_s={self.deadline_s}: must be above 0 s")
         if self.baseline_window < 1:
             raise ValueError(f"baseline_window={self.baseline_window}: must be at least 1")
+        if self.max_jump < 1:
+            raise ValueError(f"max_jump={self.max_jump}: must be at least 1")
+        if self.resync_after < 2:
+            raise ValueError(f"resync_after={self.resync_after}: must be at least 2 (1 would follow every stray "
+                             "datagram)")
 
 
 @dataclass
@@ -79,12 +100,16 @@ class LinkCounters:
     """A cycle that had arrived before."""
     reorders: int = 0
     """A cycle older than the newest one that had not arrived before (out of order): not passed on."""
+    implausible_jumps: int = 0
+    """A cycle more than ``max_jump`` from the newest, ahead or behind: not passed on (unless it resyncs)."""
     late: int = 0
     """A fresh cycle delayed past the deadline: not passed on."""
     gaps: int = 0
     """Cycles skipped by the sequence (a jump from k to k+3 counts 2); not a datagram counter."""
     timeouts: int = 0
     """Times the peer fell silent for longer than the timeout; not a datagram counter."""
+    resyncs: int = 0
+    """Times the link took up a new numbering (its message counts as accepted); not a datagram counter."""
 
     @property
     def rejected(self) -> int:
@@ -117,6 +142,7 @@ class ReceiveLink:
         self.newest_cycle: int | None = None
         """The highest cycle received so far (None before the first)."""
         self._seen = 0  # bit i: cycle newest_cycle - i has arrived
+        self._jumps: tuple[int, int] | None = None  # the last implausible cycle and how many in a row led to it
         self._transits: deque[float] = deque(maxlen=config.baseline_window)
         self._last_heard_s = now_s
         self._silent = False
@@ -165,7 +191,10 @@ class ReceiveLink:
         return message
 
     def _is_fresh(self, cycle: int) -> bool:
-        """Whether ``cycle`` is above every cycle seen so far; counts gaps, duplicates and reorders."""
+        """Whether ``cycle`` is above every cycle seen so far; counts gaps, duplicates, reorders and jumps."""
+        if self.newest_cycle is not None and abs(cycle - self.newest_cycle) > self.config.max_jump:
+            return self._jumped(cycle)
+        self._jumps = None   # a cycle of the followed numbering: a new one is no longer in a row
         if self.newest_cycle is None or cycle > self.newest_cycle:
             if self.newest_cycle is not None:
                 jump = cycle - self.newest_cycle
@@ -182,3 +211,17 @@ class ReceiveLink:
             if age < SEEN_WINDOW:
                 self._seen |= 1 << age
         return False
+
+    def _jumped(self, cycle: int) -> bool:
+        """Whether ``cycle``, off the followed numbering, completes ``resync_after`` in a row on a new one (the
+        link then follows it and counts a resync); else counts an implausible jump."""
+        previous, in_row = self._jumps or (None, 0)
+        in_row = in_row + 1 if previous is not None and 0 < cycle - previous <= self.config.max_jump else 1
+        if in_row < self.config.resync_after:
+            self._jumps = (cycle, in_row)
+            self.counters.implausible_jumps += 1
+            return False
+        self._jumps = None
+        self.counters.resyncs += 1
+        self.newest_cycle, self._seen = cycle, 1
+        return True

@@ -181,23 +181,65 @@ class BagWriter:
         os.replace(partial, writer.metapath)
 
 
-def read_messages(path: str | pathlib.Path, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, object]]:
-    """Yield ``(topic, timestamp_ns, message)`` of a bag in log-time order, optionally only ``topics``."""
-    path = pathlib.Path(path)
+WHAT_TO_DO = ("if its recorder was killed while writing, h2df_plant.bag.recover_bag (or `h2df report`) cuts off "
+              "the torn record; if the file is corrupt, record it again or import it again with `h2df data import`")
+"""What a damaged bag's error says to do."""
+
+
+def _open_reader(path: pathlib.Path) -> Reader:
+    """``path`` opened with rosbags; ``FileNotFoundError`` if it is no bag, ``ValueError`` if it is damaged."""
     if not (path / "metadata.yaml").is_file():
         raise FileNotFoundError(f"{path} is not a rosbag2 bag (no metadata.yaml)")
-    store = typestore()
     reader = Reader(path)
     try:
         reader.open()
-    except ReaderError as error:
-        raise ValueError(f"{path} cannot be read ({error}); if its recorder was killed while writing, "
-                         "h2df_plant.bag.recover_bag (or `h2df report`) cuts off the torn record") from None
+    except Exception as error:   # rosbags parses the file unchecked: a damaged one fails in any way (MemoryError too)
+        raise ValueError(f"{path} cannot be read ({_reason(error)}); {WHAT_TO_DO}") from None
+    return reader
+
+
+def _reason(error: Exception) -> str:
+    """What went wrong, in words: rosbags' own message, else the exception's type and message (MemoryError has none)."""
+    return str(error) if isinstance(error, ReaderError) else f"{type(error).__name__}: {error}".removesuffix(": ")
+
+
+def bag_topic_types(path: str | pathlib.Path) -> dict[str, str]:
+    """Topic -> message type of the bag at ``path``, as its MCAP file declares them.
+
+    ``FileNotFoundError`` if ``path`` is no bag, ``ValueError`` naming it and
+    what to do if it cannot be read.
+    """
+    reader = _open_reader(pathlib.Path(path))
+    try:
+        return {c.topic: c.msgtype for c in reader.connections}
+    finally:
+        reader.close()
+
+
+def read_messages(path: str | pathlib.Path, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, object]]:
+    """Yield ``(topic, timestamp_ns, message)`` of a bag in log-time order, optionally only ``topics``.
+
+    ``FileNotFoundError`` if ``path`` is no bag; ``ValueError`` naming the bag,
+    where reading stopped and what to do if it is damaged (cut short, bits
+    flipped), whether that shows when it is opened or only on the way through.
+    """
+    path = pathlib.Path(path)
+    store = typestore()
+    reader = _open_reader(path)
+    read, last = 0, "none"
     try:
         wanted = set(topics) if topics is not None else None
         connections = [c for c in reader.connections if wanted is None or c.topic in wanted]
+        if not connections:   # rosbags reads every topic when given none
+            return
         for connection, timestamp, raw in reader.messages(connections=connections):
-            yield connection.topic, timestamp, store.deserialize_cdr(raw, connection.msgtype)
+            last = f"{connection.topic} at log time {timestamp} ns"
+            message = store.deserialize_cdr(raw, connection.msgtype)
+            yield connection.topic, timestamp, message   # what the caller does with it is not caught below
+            read += 1
+    except Exception as error:   # as in _open_reader: any error from the file's bytes means a damaged file
+        raise ValueError(f"{path} is damaged: reading stopped after {read} messages (the last one reached: {last}; "
+                         f"{_reason(error)}); {WHAT_TO_DO}") from None
     finally:
         reader.close()
 
