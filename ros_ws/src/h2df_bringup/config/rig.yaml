@@ -60,6 +60,13 @@ agent_td3:
     policy: ""
     observer: ""
 
+# The GRU NMPC as a candidate (h2df_agent mpc_node), started for --agents ... mpc.
+agent_mpc:
+  ros__parameters:
+    agent: mpc
+    model: ""                 # "" = the shipped GRU plant
+    nmpc_config: ""           # "" = the public H2DF NMPC's formulation (h2df_agent.nmpc.NmpcConfig)
+
 # The cascaded policy selector and safety shield (h2df_agent selector_node).
 selector:
   ros__parameters:

@@ -62,6 +62,8 @@ from h2df_bringup.recorder_node import BAG_DIR
 
 PLANTS = ("gru", "replay", "mabx")
 CLOCKS = ("lockstep", "realtime")
+AGENT_EXECUTABLES = {"mpc": "mpc_node"}
+"""The h2df_agent executable of an agent name that is not a policy's (every other name runs ``agent_node``)."""
 BENCH = "bench"
 """``RigConfig.reference`` for the bench's own request, forwarded by the MABX bridge (no reference node)."""
 PARAMS_FILE_NAME = "rig.yaml"
@@ -90,7 +92,8 @@ class RigConfig:
     """Engine cycles to run; 0: as many as the reference has (the replayed bag's with ``plant="replay"``; until
     stopped with the bench's reference)."""
     agents: tuple[str, ...] = ("ppo", "td3")
-    """The agents, one ``agent_node`` each (``agent_<name>``), in the selector's cascade order."""
+    """The agents, one node each (``agent_<name>``: ``agent_node``, or ``mpc_node`` for ``mpc``), in the selector's
+    cascade order."""
     remote_agents: tuple[str, ...] = ()
     """Agents of ``agents`` whose node runs on another computer (see docs/graph.md): the selector expects their
     candidates, but no process is started for them here."""
@@ -285,7 +288,7 @@ def plan_graph(config: RigConfig, run_dir: str | pathlib.Path) -> GraphPlan:
         "topics", list(MESSAGE_TYPES))
     recorder = NodeLaunch("recorder", "h2df_bringup", "recorder_node",
                           {"run_dir": str(pathlib.Path(run_dir).resolve())}, tuple(recorder_topics))
-    loop = [NodeLaunch(f"agent_{agent}", "h2df_agent", "agent_node", {"agent": agent},
+    loop = [NodeLaunch(f"agent_{agent}", "h2df_agent", AGENT_EXECUTABLES.get(agent, "agent_node"), {"agent": agent},
                        (ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC), (CANDIDATE_TOPIC,))
             for agent in config.agents if agent not in config.remote_agents]
     loop.append(NodeLaunch("selector", "h2df_agent", "selector_node",
