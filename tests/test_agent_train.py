@@ -136,3 +136,14 @@ def test_tensorboard_without_the_package_says_what_to_do(plant_dir, tmp_path, ca
                        "--out", str(tmp_path / "run")])
     assert status == 2 and "pip install tensorboard" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_config_numbers_read_as_yaml_1_2_and_json_write_them(tmp_path):
+    """A learning rate written 1e-4 is a number (PyYAML alone would read a string), ints stay ints."""
+    from h2df_training.agent_train import TrainConfig
+    from h2df_training.config import load_config
+
+    config = tmp_path / "config.yaml"
+    config.write_text("learning_rate: 3e-4\nppo: {n_steps: 256}\n")
+    loaded = load_config(TrainConfig(), config)
+    assert loaded.learning_rate == 3e-4 and loaded.ppo.n_steps == 256 and isinstance(loaded.ppo.n_steps, int)

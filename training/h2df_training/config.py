@@ -5,9 +5,22 @@ from __future__ import annotations
 import dataclasses
 import math
 import pathlib
+import re
 from collections.abc import Callable
 
 import yaml
+
+
+class ConfigLoader(yaml.SafeLoader):
+    """PyYAML's safe loader that also reads ``1e-4`` and ``3E5`` as floats (YAML 1.2 and JSON do; YAML 1.1 wants a
+    dot, ``1.0e-4``, and would leave a learning rate written ``1e-4`` a string)."""
+
+
+ConfigLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*\.[0-9_]*|\.[0-9_]+|[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)?$|^[-+]?\.(?:inf|Inf|INF)$"
+               r"|^\.(?:nan|NaN|NAN)$"),
+    list("-+0123456789."))
 
 
 def whole_number(low: int) -> Callable[[object], bool]:
@@ -70,7 +83,7 @@ def load_config(default, path: str | pathlib.Path | None):
     if not path.is_file():
         raise FileNotFoundError(f"config file {path} does not exist")
     try:
-        overrides = yaml.safe_load(path.read_text()) or {}   # JSON is YAML too
+        overrides = yaml.load(path.read_text(), Loader=ConfigLoader) or {}   # JSON is YAML too
     except yaml.YAMLError as error:
         raise ValueError(f"{path}: not valid YAML or JSON ({error})") from None
     return overridden(default, overrides, str(path))
