@@ -133,7 +133,8 @@ def test_shipped_yaml_is_the_validation_reference_and_names_only_graph_nodes(tmp
     validation = ValidationConfig()
     assert sections["reference"]["seed"] == validation.reference_seed
     assert sections["reference"]["n_cycles"] == validation.n_cycles
-    every_node = {node.name for plant in ("gru", "mabx") for node in plan_graph(RigConfig(plant=plant), tmp_path).nodes}
+    every_node = {node.name for plant in ("gru", "mabx")
+                  for node in plan_graph(RigConfig(plant=plant, agents=("ppo", "td3", "mpc")), tmp_path).nodes}
     assert set(sections) <= every_node
     assert plan_graph(RigConfig(), tmp_path).cycles == validation.n_cycles
 
