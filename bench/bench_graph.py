@@ -8,13 +8,17 @@ by ``h2df report`` (h2df_training.report) from the stamps in its bag:
     node and with the bridge and the virtual MABX over UDP (the cycles over the
     time from the first engine cycle to the last), and that every cycle is in the bag.
 (b) Real time (``--clock realtime``, GRU plant, one cycle every 0.08 s): agent
-    turnaround (engine cycle received to candidate published) and selector
-    turnaround (engine cycle received to actuation published), median, p99 and
-    max. Goal: each at most 1 ms at p99 (the paper: 1 ms on a Raspberry Pi 400).
+    turnaround (engine cycle received to candidate published), the selector's
+    turnaround (its last awaited input received to actuation published) and the
+    loop latency (engine cycle received by the selector to actuation published),
+    median, p99, p99.9 and max. Goal: agent and selector turnaround each at most
+    1 ms at p99 (the paper: 1 ms on a Raspberry Pi 400).
 
-    python bench/bench_graph.py [--quick] [--json OUT.json]
+    python bench/bench_graph.py [--quick] [--realtime-only] [--json OUT.json]
 
-``--quick`` runs 300 lockstep and 100 real-time cycles instead of 3,000 and 500.
+``--quick`` runs 300 lockstep and 100 real-time cycles instead of 3,000 and 500;
+``--realtime-only`` skips the lockstep runs. Each run notes the load average
+(1 minute) of the computer when it started: the figures depend on what else runs.
 The runs stay in ``--runs DIR`` (default: a new folder under /tmp).
 """
 
@@ -22,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import pathlib
 import tempfile
 from dataclasses import asdict, dataclass
@@ -44,6 +49,10 @@ class BenchConfig:
     """Cycles of the real-time run (0.08 s each)."""
 
 
+QUICK = BenchConfig(lockstep_cycles=300, realtime_cycles=100)
+"""``--quick``'s sizes."""
+
+
 def graph_run(config: RigConfig, run_dir: pathlib.Path) -> tuple[RigRun, dict]:
     """Run the graph of ``config`` into ``run_dir`` and report it: the finished run and its metrics."""
     with RigRun(plan_graph(config, run_dir)) as run:
@@ -53,42 +62,53 @@ def graph_run(config: RigConfig, run_dir: pathlib.Path) -> tuple[RigRun, dict]:
 
 def lockstep(plant: str, cycles: int, runs: pathlib.Path) -> dict:
     """Cycles per second of a lockstep run on ``plant`` (gru or mabx)."""
+    load = os.getloadavg()[0]
     run, metrics = graph_run(RigConfig(plant=plant, clock="lockstep", cycles=cycles), runs / f"lockstep_{plant}")
-    return {"cycles": metrics["engine_cycles"], "missing_cycles": metrics["missing_cycles"],
+    return {"load_average_1min": load, "cycles": metrics["engine_cycles"], "missing_cycles": metrics["missing_cycles"],
             "every_cycle_recorded": metrics["engine_cycles"] == cycles and metrics["first_cycle"] == 0,
             "seconds": round(run.seconds, 3), "cycles_per_s": round((metrics["engine_cycles"] - 1) / run.seconds, 1),
             "imep_rmse_bar": metrics["imep_rmse_bar"], "run_dir": str(runs / f"lockstep_{plant}")}
 
 
 def realtime(cycles: int, runs: pathlib.Path) -> dict:
-    """Agent and selector turnaround of a real-time run on the GRU plant."""
+    """Agent and selector turnaround and the loop latency of a real-time run on the GRU plant."""
+    load = os.getloadavg()[0]
     _, metrics = graph_run(RigConfig(plant="gru", clock="realtime", cycles=cycles), runs / "realtime_gru")
     latency = metrics["latency"]
-    return {"cycles": metrics["engine_cycles"], "missing_cycles": metrics["missing_cycles"],
+    return {"load_average_1min": load, "cycles": metrics["engine_cycles"], "missing_cycles": metrics["missing_cycles"],
             "plant_fallback_cycles": metrics["plant_fallback_cycles"],
             "agent_turnaround_us": {agent: figures["turnaround_us"] for agent, figures in latency["agents"].items()},
             "agent_compute_time_us": {agent: figures["compute_time_us"]
                                       for agent, figures in latency["agents"].items()},
-            "selector_turnaround_us": latency["selector_turnaround_us"], "run_dir": str(runs / "realtime_gru")}
+            "selector_turnaround_us": latency["selector_turnaround_us"], "loop_latency_us": latency["loop_latency_us"],
+            "run_dir": str(runs / "realtime_gru")}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="300 lockstep and 100 real-time cycles")
-    parser.add_argument("--runs", type=pathlib.Path, default=None, help="folder for the runs (must not exist)")
-    parser.add_argument("--json", type=pathlib.Path, default=None, metavar="OUT.json", help="write the results here")
-    args = parser.parse_args()
-    config = BenchConfig(lockstep_cycles=300, realtime_cycles=100) if args.quick else BenchConfig()
-    runs = args.runs or pathlib.Path(tempfile.mkdtemp(prefix="bench_graph_"))
-
+def measure(config: BenchConfig, runs: pathlib.Path, lockstep_runs: bool = True) -> dict:
+    """The lockstep runs (if ``lockstep_runs``) and the real-time run into the folder ``runs``, their figures and
+    the goals."""
+    lockstep_plants = ("gru", "mabx") if lockstep_runs else ()
     result = {"config": asdict(config), "goals": GOALS, "machine": machine(),
-              "lockstep": {plant: lockstep(plant, config.lockstep_cycles, runs) for plant in ("gru", "mabx")},
+              "lockstep": {plant: lockstep(plant, config.lockstep_cycles, runs) for plant in lockstep_plants},
               "realtime": realtime(config.realtime_cycles, runs)}
     real = result["realtime"]
     result["goals_met"] = {
         "agent_turnaround_p99_us": all(figures["p99"] <= GOALS["agent_turnaround_p99_us"]
                                        for figures in real["agent_turnaround_us"].values()),
         "selector_turnaround_p99_us": real["selector_turnaround_us"]["p99"] <= GOALS["selector_turnaround_p99_us"]}
+    return result
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="300 lockstep and 100 real-time cycles")
+    parser.add_argument("--realtime-only", action="store_true", help="skip the lockstep runs")
+    parser.add_argument("--runs", type=pathlib.Path, default=None, help="folder for the runs (must not exist)")
+    parser.add_argument("--json", type=pathlib.Path, default=None, metavar="OUT.json", help="write the results here")
+    args = parser.parse_args()
+    config = QUICK if args.quick else BenchConfig()
+    result = measure(config, args.runs or pathlib.Path(tempfile.mkdtemp(prefix="bench_graph_")),
+                     lockstep_runs=not args.realtime_only)
     print(json.dumps({k: result[k] for k in ("lockstep", "realtime", "goals_met")}, indent=2))
     write_result(result, args.json)
 

@@ -47,11 +47,12 @@ def actuation(k: int, source: int, agent: str, flags: int) -> Actuation:
 
 
 def status(k: int, chosen: str, interventions: int, turnaround_us: float) -> SelectorStatus:
+    """The selector's status for cycle k; its loop latency is its turnaround + 1,000 us (the agents' part)."""
     return SelectorStatus(header=header(), cycle=k, answers_cycle=k - 1, source=0, chosen=chosen, leader="ppo",
                           reason="test", operating_state="steady", candidates=["ppo", "td3"], rejections=["", ""],
                           predicted_imep_bar=NAN, predicted_nox_ppm=NAN, predicted_soot_mg_m3=NAN,
                           predicted_mprr_bar_per_deg=NAN, shield_flags=0, interventions=interventions,
-                          turnaround_us=turnaround_us)
+                          turnaround_us=turnaround_us, loop_latency_us=turnaround_us + 1000.0)
 
 
 def candidate(k: int, agent: str, received_us: int, turnaround_us: int, compute_us: float) -> PolicyAction:
@@ -134,11 +135,16 @@ def test_metrics_of_a_synthetic_run_are_those_worked_out_by_hand(synthetic_run, 
 
     ppo, td3 = m["latency"]["agents"]["ppo"], m["latency"]["agents"]["td3"]
     assert ppo["candidates"] == 2 and td3["candidates"] == 1
-    assert ppo["turnaround_us"] == pytest.approx({"median": 400.0, "p99": 300 + 0.99 * 200, "max": 500.0})
-    assert ppo["compute_time_us"] == pytest.approx({"median": 50.0, "p99": 40 + 0.99 * 20, "max": 60.0})
-    assert td3["turnaround_us"] == pytest.approx({"median": 800.0, "p99": 800.0, "max": 800.0})
+    assert ppo["turnaround_us"] == pytest.approx({"median": 400.0, "p99": 300 + 0.99 * 200,
+                                                  "p99.9": 300 + 0.999 * 200, "max": 500.0})
+    assert ppo["compute_time_us"] == pytest.approx({"median": 50.0, "p99": 40 + 0.99 * 20, "p99.9": 40 + 0.999 * 20,
+                                                    "max": 60.0})
+    assert td3["turnaround_us"] == pytest.approx({"median": 800.0, "p99": 800.0, "p99.9": 800.0, "max": 800.0})
+    # four decisions, 500, 700, 900, 1100 us: p99 and p99.9 lie 97 % and 99.7 % of the way from 900 to 1100
     assert m["latency"]["selector_turnaround_us"] == pytest.approx({"median": 800.0, "p99": 900 + 0.97 * 200,
-                                                                    "max": 1100.0})
+                                                                    "p99.9": 900 + 0.997 * 200, "max": 1100.0})
+    assert m["latency"]["loop_latency_us"] == pytest.approx({"median": 1800.0, "p99": 1900 + 0.97 * 200,
+                                                             "p99.9": 1900 + 0.997 * 200, "max": 2100.0})
 
 
 def test_report_draws_the_run_and_its_latencies(synthetic_run):
@@ -165,7 +171,7 @@ def test_a_validation_run_reports_as_validation_measured_it_and_keeps_its_metric
         assert reported[key] == validated[key], key   # the same numbers, through the same function
     assert {k: v for k, v in reported["shield"].items() if k != "interventions"} == validated["shield"]
     assert reported["sources"] == {"ppo": {"cycles": 120, "share": 1.0}}
-    assert reported["latency"] == {"agents": None, "selector_turnaround_us": None}
+    assert reported["latency"] == {"agents": None, "selector_turnaround_us": None, "loop_latency_us": None}
     assert reported["shield"]["interventions"] is None and reported["plant_fallback_cycles"] == 0
 
 

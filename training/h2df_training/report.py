@@ -14,8 +14,10 @@ cycle k the report joins
 
 and, for the latencies, every ``PolicyAction`` (agent turnaround =
 ``header.stamp - received_stamp``, and ``compute_time_us``) and every
-``SelectorStatus.turnaround_us``: median, p99 and max, or ``null`` where the
-bag has none (a validation run).
+``SelectorStatus`` (``turnaround_us``, the selector's own from its last awaited
+input to the Actuation, and ``loop_latency_us``, engine cycle received to the
+Actuation): median, p99, p99.9 and max, or ``null`` where the bag has none (a
+validation run).
 
 The closed loop starts at the first cycle an ``Actuation`` was published for:
 the cycles before it are the plant's start (cycle 0 of a validation run), not
@@ -93,7 +95,9 @@ class RunRecord:
     agent_compute_us: dict[str, np.ndarray]
     """Agent -> ``compute_time_us`` of each of its candidates."""
     selector_turnaround_us: np.ndarray
-    """``SelectorStatus.turnaround_us`` of every decision."""
+    """``SelectorStatus.turnaround_us`` of every decision (last awaited input received to Actuation published)."""
+    loop_latency_us: np.ndarray
+    """``SelectorStatus.loop_latency_us`` of every decision (engine cycle received to Actuation published)."""
 
     @property
     def loop_start(self) -> int:
@@ -156,13 +160,23 @@ def read_run(bag: pathlib.Path) -> RunRecord:
         duplicate_cycles=duplicates,
         agent_turnaround_us={a: np.array(v) for a, v in sorted(turnaround.items())},
         agent_compute_us={a: np.array(v) for a, v in sorted(compute.items())},
-        selector_turnaround_us=np.array([s.turnaround_us for s in status.values()]))
+        selector_turnaround_us=np.array([s.turnaround_us for s in status.values()]),
+        loop_latency_us=np.array([s.loop_latency_us for s in status.values()]))
 
 
 def cycle_gaps(cycles: np.ndarray) -> list[tuple[int, int]]:
     """The runs of missing counters in sorted, distinct ``cycles``, as (first missing, last missing)."""
     jumps = np.flatnonzero(np.diff(cycles) > 1)
     return [(int(cycles[i]) + 1, int(cycles[i + 1]) - 1) for i in jumps]
+
+
+def latency_summary(values) -> dict | None:
+    """Median, p99, p99.9 and largest of latencies ``values`` (``None`` when there are none)."""
+    summary = percentile_summary(values)
+    if summary is None:
+        return None
+    return {"median": summary["median"], "p99": summary["p99"], "p99.9": float(np.percentile(values, 99.9)),
+            "max": summary["max"]}
 
 
 def run_metrics(run: RunRecord) -> dict:
@@ -185,11 +199,12 @@ def run_metrics(run: RunRecord) -> dict:
     metrics["plant_fallback_cycles"] = int(np.count_nonzero(run.status_flags[loop]
                                                             & EngineCycle.STATUS_FALLBACK_APPLIED))
     agents = {agent: {"candidates": len(run.agent_turnaround_us[agent]),
-                      "turnaround_us": percentile_summary(run.agent_turnaround_us[agent]),
-                      "compute_time_us": percentile_summary(run.agent_compute_us[agent])}
+                      "turnaround_us": latency_summary(run.agent_turnaround_us[agent]),
+                      "compute_time_us": latency_summary(run.agent_compute_us[agent])}
               for agent in run.agent_turnaround_us}
     metrics["latency"] = {"agents": agents or None,
-                          "selector_turnaround_us": percentile_summary(run.selector_turnaround_us)}
+                          "selector_turnaround_us": latency_summary(run.selector_turnaround_us),
+                          "loop_latency_us": latency_summary(run.loop_latency_us)}
     return metrics
 
 
@@ -230,10 +245,11 @@ def plot_run(path: pathlib.Path, run: RunRecord, title: str) -> None:
 
 
 def plot_latency(path: pathlib.Path, run: RunRecord) -> None:
-    """``latency.png``: histograms of each agent's turnaround and the selector's."""
+    """``latency.png``: histograms of each agent's turnaround, the selector's and the loop latency."""
     series = {f"agent {a}": v for a, v in run.agent_turnaround_us.items()}
     if run.selector_turnaround_us.size:
         series["selector"] = run.selector_turnaround_us
+        series["loop (engine cycle to actuation)"] = run.loop_latency_us
     figure, ax = plt.subplots(figsize=(8, 4))
     every = np.concatenate(list(series.values()))
     bins = np.geomspace(max(every.min(), 1.0), max(every.max(), 2.0), 60)
@@ -241,7 +257,7 @@ def plot_latency(path: pathlib.Path, run: RunRecord) -> None:
         ax.hist(np.clip(values, bins[0], bins[-1]), bins=bins, histtype="step", lw=1.2,
                 label=f"{name}: p99 {np.percentile(values, 99):.0f} us")
     ax.set_xscale("log")
-    ax.set_xlabel("turnaround [us]")
+    ax.set_xlabel("latency [us]")
     ax.set_ylabel("cycles")
     ax.legend()
     figure.tight_layout()
@@ -305,5 +321,6 @@ def format_summary(metrics: dict) -> str:
         lines.append(f"agent {agent}: turnaround p99 {figures['turnaround_us']['p99']:.0f} us, "
                      f"compute p99 {figures['compute_time_us']['p99']:.0f} us")
     if latency["selector_turnaround_us"] is not None:
-        lines.append(f"selector: turnaround p99 {latency['selector_turnaround_us']['p99']:.0f} us")
+        lines.append(f"selector: turnaround p99 {latency['selector_turnaround_us']['p99']:.0f} us, "
+                     f"loop latency p99 {latency['loop_latency_us']['p99']:.0f} us")
     return "\n".join(lines)

@@ -180,7 +180,7 @@ class AgentNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(AgentNode, args)
+    run_node(AgentNode, args, cycle_critical=True)
 
 
 if __name__ == "__main__":

@@ -20,8 +20,11 @@
 Per engine cycle k (``/h2df/engine_cycle``) it takes the load request for k+1 (``/h2df/reference``) and the
 ``PolicyAction`` candidates for k+1 (``/h2df/candidates``), decides with :class:`h2df_agent.selector.Selector`
 and publishes ``Actuation`` (cycle k+1) on ``/h2df/actuation`` and then ``SelectorStatus`` on
-``/h2df/selector_status``, both stamped when published; ``turnaround_us`` is the time from engine cycle k
-received to the Actuation published (monotonic clock). If engine cycle k+1 arrives before the decision
+``/h2df/selector_status``, both stamped when published. Two latencies go with each status (monotonic clock):
+``turnaround_us``, the selector's own, from the last input it waited for (the candidate or request that
+completed the decision, engine cycle k if that came last, or the deadline firing) received to the Actuation
+published; and ``loop_latency_us``, from engine cycle k received to the Actuation published, which adds the
+agents and their DDS hops (what the engine sees). If engine cycle k+1 arrives before the decision
 for k+1 was made, that decision is dropped (the plant has moved on) and counted. ``/diagnostics``
 (``h2df_agent: selector``) once a second and at once on a switch to the fallback: the cycles per source,
 the rejections per agent and reason, late candidates.
@@ -154,7 +157,7 @@ class SelectorNode(Node):
         return SetParametersResult(successful=True)
 
     def _on_engine_cycle(self, message: EngineCycle) -> None:
-        received = time.monotonic_ns()
+        received_ns = time.monotonic_ns()
         if self._last_engine_cycle is not None and message.cycle <= self._last_engine_cycle:
             self._counts["ignored_engine_cycles"] += 1
             return
@@ -165,19 +168,21 @@ class SelectorNode(Node):
                              outputs=np.array([getattr(message, f) for f in signals.OUTPUT_FIELDS]),
                              applied=np.array([getattr(message, f) for f in signals.ACTUATOR_FIELDS]),
                              stale=bool(message.status_flags & EngineCycle.STATUS_STALE))
-        self._pending = _Pending(engine, received)
+        self._pending = _Pending(engine, received_ns)
         self._deadline.reset()
-        self._decide_if_complete()
+        self._decide_if_complete(received_ns)
 
     def _on_reference(self, message: LoadReference) -> None:
+        received_ns = time.monotonic_ns()
         if self._decided is not None and message.cycle <= self._decided:
             self._counts["late_references"] += 1
             return
         self._references[message.cycle] = message.imep_ref_bar
         _keep_newest(self._references)
-        self._decide_if_complete()
+        self._decide_if_complete(received_ns)
 
     def _on_candidate(self, message: PolicyAction) -> None:
+        received_ns = time.monotonic_ns()
         if message.agent not in self._selector.config.agents:
             self._counts[f"candidates_from_unknown_agent_{message.agent}"] += 1
             return
@@ -187,7 +192,7 @@ class SelectorNode(Node):
         self._candidates.setdefault(message.cycle, {})[message.agent] = np.array(
             [getattr(message, f) for f in signals.ACTUATOR_FIELDS])
         _keep_newest(self._candidates)
-        self._decide_if_complete()
+        self._decide_if_complete(received_ns)
 
     def _awaited(self) -> tuple[str, ...]:
         """The agents whose candidates the pending decision waits for."""
@@ -196,21 +201,24 @@ class SelectorNode(Node):
             return ()
         return (force,) if force else self._selector.config.agents
 
-    def _decide_if_complete(self) -> None:
+    def _decide_if_complete(self, received_ns: int) -> None:
+        """Decide now if the pending decision has all it waits for; ``received_ns``: when the input just taken came."""
         if self._pending is None:
             return
         cycle = self._pending.engine.cycle + 1
         arrived = self._candidates.get(cycle, {})
         if cycle in self._references and all(agent in arrived for agent in self._awaited()):
-            self._decide()
+            self._decide(received_ns)
 
     def _on_deadline(self) -> None:
+        fired_ns = time.monotonic_ns()
         self._deadline.cancel()
         if self._pending is not None:
             self._counts["decisions_at_deadline"] += 1
-            self._decide()
+            self._decide(fired_ns)
 
-    def _decide(self) -> None:
+    def _decide(self, last_input_ns: int) -> None:
+        """Decide the pending cycle and publish it; ``last_input_ns``: when the input that let it decide came."""
         pending, self._pending = self._pending, None
         self._deadline.cancel()
         cycle = pending.engine.cycle + 1
@@ -228,13 +236,15 @@ class SelectorNode(Node):
             setattr(actuation, name, float(value))
         actuation.header.stamp = stamp
         self._actuation.publish(actuation)
-        turnaround_us = (time.monotonic_ns() - pending.received_monotonic_ns) / 1e3
+        published_ns = time.monotonic_ns()
 
         status = SelectorStatus(cycle=cycle, answers_cycle=decision.answers_cycle, source=decision.source,
                                 chosen=decision.chosen, leader=decision.leader, reason=decision.reason,
                                 operating_state=decision.operating_state, candidates=list(decision.candidates),
                                 rejections=list(decision.rejections), shield_flags=decision.shield_flags,
-                                interventions=decision.interventions, turnaround_us=turnaround_us)
+                                interventions=decision.interventions,
+                                turnaround_us=(published_ns - last_input_ns) / 1e3,
+                                loop_latency_us=(published_ns - pending.received_monotonic_ns) / 1e3)
         for name, value in zip(signals.OUTPUT_FIELDS, decision.predicted):
             setattr(status, f"predicted_{name}", float(value))
         status.header.stamp = stamp
@@ -285,7 +295,7 @@ def _keep_newest(table: dict) -> None:
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(SelectorNode, args)
+    run_node(SelectorNode, args, cycle_critical=True)
 
 
 if __name__ == "__main__":

@@ -16,6 +16,7 @@ import pathlib
 import signal
 import socket
 import subprocess
+import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
 
@@ -74,15 +75,32 @@ def stop(process: subprocess.Popen, timeout_s: float = 10.0) -> int:
 
 
 @contextmanager
-def running(command: list[str], log_path: pathlib.Path | None = None) -> Iterator[subprocess.Popen]:
+def running(command: list[str], log_path: pathlib.Path | None = None, nice: int = 0,
+            realtime_priority: int = 0) -> Iterator[subprocess.Popen]:
     """Run ``command`` for the duration of the ``with`` block, then stop it.
 
     Its stdout and stderr go to ``log_path`` when given. It inherits this
     process's environment (ROS_DOMAIN_ID, ROS_AUTOMATIC_DISCOVERY_RANGE, ...).
+    The priorities are set just after it started, before it made its threads
+    (which inherit them): ``nice`` > 0 lowers its CPU priority by that much
+    (as ``nice -n``), so that on a busy computer the processes at the usual
+    priority get the cores first; ``realtime_priority`` > 0 runs it under the
+    real-time scheduler (SCHED_FIFO, as ``chrt -f``) at that priority, ahead
+    of every ordinary process, where this process may (root or CAP_SYS_NICE;
+    else it warns and the command runs at the usual priority).
     """
     log = open(log_path, "w") if log_path else subprocess.DEVNULL
     try:
         process = subprocess.Popen(command, stdout=log, stderr=subprocess.STDOUT, env=os.environ.copy())
+        if nice:
+            os.setpriority(os.PRIO_PROCESS, process.pid, os.getpriority(os.PRIO_PROCESS, 0) + nice)
+        if realtime_priority:
+            try:
+                os.sched_setscheduler(process.pid, os.SCHED_FIFO, os.sched_param(realtime_priority))
+            except PermissionError:
+                print(f"warning: no permission for the real-time scheduler; {pathlib.Path(command[0]).name} runs "
+                      "at the usual priority (run as root or give the interpreter CAP_SYS_NICE for lower latency)",
+                      file=sys.stderr)
         try:
             yield process
         finally:
@@ -94,10 +112,10 @@ def running(command: list[str], log_path: pathlib.Path | None = None) -> Iterato
 
 def ros_run(package: str, executable: str, parameters: dict[str, object] | None = None,
             log_dir: pathlib.Path | None = None, params_file: str | pathlib.Path | None = None,
-            node_name: str | None = None):
+            node_name: str | None = None, nice: int = 0):
     """``ros2 run package executable --ros-args ...`` as a context manager (see :func:`running`, :func:`ros_args`).
 
     The log goes to ``log_dir/<node_name or executable>.log`` when ``log_dir`` is given.
     """
     command = [str(find_executable(package, executable)), *ros_args(parameters or {}, params_file, node_name)]
-    return running(command, log_dir / f"{node_name or executable}.log" if log_dir else None)
+    return running(command, log_dir / f"{node_name or executable}.log" if log_dir else None, nice)

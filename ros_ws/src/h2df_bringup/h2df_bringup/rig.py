@@ -21,6 +21,8 @@ engine cycles, decisions), ends it when the source has run its cycles, and
 stops the nodes with SIGINT in reverse order, the recorder last. A node that
 exits early stops the run (:class:`NodeDied`), except an agent: the selector
 goes on with the other candidates or the fallback, and the run goes on too.
+For the fault matrix, :meth:`RigRun.kill` kills a node mid-run on purpose (the
+run goes on without it) and :meth:`RigRun.restart` starts it again.
 """
 
 from __future__ import annotations
@@ -29,9 +31,11 @@ import contextlib
 import dataclasses
 import json
 import pathlib
+import signal
 import subprocess
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 
 import rclpy
@@ -57,7 +61,7 @@ from rclpy.parameter import parameter_value_to_python
 from rosbags.rosbag2 import ReaderError
 from tqdm import tqdm
 
-from h2df_bringup.processes import find_executable, free_udp_port, ros_args, running
+from h2df_bringup.processes import find_executable, free_udp_port, ros_args, running, stop
 from h2df_bringup.recorder_node import BAG_DIR
 
 PLANTS = ("gru", "replay", "mabx")
@@ -71,6 +75,16 @@ LOG_DIR = "logs"
 CONFIG_FILE = "config.json"
 DRAIN_TIMEOUT_S = 5.0
 """Longest wait, after the source's last cycle, for the last decision and for the recorder to write it."""
+BACKGROUND_NODES = ("recorder", "reference")
+"""With ``--clock realtime``, nodes started at a lower CPU priority (``BACKGROUND_NICE``), a deployment choice: on a
+busy computer the agents and the selector, whose turnaround counts, get the cores first; the recorder has a whole
+cycle to write and the reference answers two cycles ahead (docs/graph.md, Latency)."""
+BACKGROUND_NICE = 10
+"""How much lower (``nice -n``) the background nodes run."""
+CYCLE_CRITICAL_PRIORITY = 10
+"""With ``--clock realtime``, the agents and the selector run under the real-time scheduler (SCHED_FIFO) at this
+priority where the runner may set it (root or CAP_SYS_NICE; else at the usual priority, with a warning), another
+deployment choice: no other process of the computer preempts them within a cycle (docs/graph.md, Latency)."""
 
 
 def shipped_params_file() -> pathlib.Path:
@@ -156,6 +170,11 @@ class GraphPlan:
     def nodes(self) -> tuple[NodeLaunch, ...]:
         """Every node, in start order (the source last)."""
         return tuple(node for stage in self.stages for node in stage)
+
+    @property
+    def cycle_critical_nodes(self) -> tuple[str, ...]:
+        """Node names of the agents started here and the selector: the nodes whose turnaround is a goal."""
+        return (*self.agent_nodes, "selector")
 
     @property
     def agent_nodes(self) -> tuple[str, ...]:
@@ -335,6 +354,8 @@ class GraphWatch:
         """The newest engine cycle the selector answered (``SelectorStatus.answers_cycle``)."""
         self.statuses_seen = 0
         """Selector decisions received."""
+        self.chosen: Counter[str] = Counter()
+        """Selector decisions received per chosen source (an agent's name, ``fallback``, ``hold``)."""
         self.first_cycle_s: float | None = None
         """When the first engine cycle arrived (monotonic clock)."""
         self.last_cycle_s = 0.0
@@ -360,6 +381,7 @@ class GraphWatch:
 
     def _on_status(self, status: SelectorStatus) -> None:
         self.statuses_seen += 1
+        self.chosen[status.chosen] += 1
         self.last_answered = status.answers_cycle if self.last_answered is None else max(
             self.last_answered, status.answers_cycle)
 
@@ -367,14 +389,28 @@ class GraphWatch:
         if array.status and array.status[0].name == VIRTUAL_MABX_DIAGNOSTIC:
             self.virtual_mabx_finished = values_of(array).get("finished") == "True"
 
-    def is_up(self, launch: NodeLaunch) -> bool:
-        """Whether ``launch``'s node is in the graph with every subscription and publisher it makes."""
+    def is_up(self, launch: NodeLaunch, stale: frozenset[tuple[int, ...]] = frozenset()) -> bool:
+        """Whether ``launch``'s node is in the graph with every subscription and publisher it makes.
+
+        Endpoints whose GID is in ``stale`` (:meth:`endpoint_gids` of a killed
+        process, which DDS lists for a while after its death) do not count.
+        """
         if launch.name not in self.node.get_node_names():
             return False
-        return (all(any(info.node_name == launch.name for info in self.node.get_subscriptions_info_by_topic(t))
+        return (all(self._has_endpoint(self.node.get_subscriptions_info_by_topic(t), launch.name, stale)
                     for t in launch.subscribes)
-                and all(any(info.node_name == launch.name for info in self.node.get_publishers_info_by_topic(t))
+                and all(self._has_endpoint(self.node.get_publishers_info_by_topic(t), launch.name, stale)
                         for t in launch.publishes))
+
+    @staticmethod
+    def _has_endpoint(infos, name: str, stale: frozenset[tuple[int, ...]]) -> bool:
+        return any(info.node_name == name and tuple(info.endpoint_gid) not in stale for info in infos)
+
+    def endpoint_gids(self, launch: NodeLaunch) -> frozenset[tuple[int, ...]]:
+        """The GIDs of the endpoints that node ``launch.name`` has in the graph now on its topics."""
+        infos = [*(i for t in launch.subscribes for i in self.node.get_subscriptions_info_by_topic(t)),
+                 *(i for t in launch.publishes for i in self.node.get_publishers_info_by_topic(t))]
+        return frozenset(tuple(info.endpoint_gid) for info in infos if info.node_name == launch.name)
 
     def subscriber_count(self, topic: str) -> int:
         """Subscriptions of ``topic`` in the graph, this node's own included."""
@@ -419,6 +455,11 @@ class NodeRecord:
     """Its parameters as the node reported them once it was up."""
     died_at_cycle: int | None = None
     """The newest engine cycle when it exited early (-1: before the first; None: it did not)."""
+    killed: bool = False
+    """Whether its process was killed on purpose (:meth:`RigRun.kill`) and not restarted since."""
+    kills: list[dict] = field(default_factory=list)
+    """Each kill on purpose: the newest engine cycle then (``at_cycle``), when (``time_ns``, wall clock), the
+    ``signal``, the process's ``exit_status`` and its ``log``."""
 
 
 class RigRun:
@@ -489,21 +530,59 @@ class RigRun:
             raise
         return self
 
-    def _spawn(self, launch: NodeLaunch) -> NodeRecord:
-        """Start ``launch``'s process, its output into ``logs/<name>.log``."""
+    def kill(self, name: str, kill_signal: int = signal.SIGKILL, timeout_s: float = 10.0) -> int:
+        """Kill node ``name`` now with ``kill_signal`` (SIGKILL: a crash) and wait until it has exited; its status.
+
+        The fault matrix's hook: the run goes on without the node, which counts
+        as killed, not as died (:meth:`wait` does not stop, whichever node it
+        is); :meth:`restart` starts it again. ``config.json`` lists the kill
+        under the node's ``kills``.
+        """
+        record = self.nodes[name]
+        killed_ns = time.time_ns()
+        record.process.send_signal(kill_signal)
+        status = record.process.wait(timeout_s)
+        record.killed = True
+        record.kills.append({"at_cycle": self.watch.last_cycle, "time_ns": killed_ns,
+                             "signal": signal.Signals(kill_signal).name, "exit_status": status,
+                             "log": str(record.log)})
+        return status
+
+    def restart(self, name: str, parameters: dict[str, object] | None = None) -> None:
+        """Start node ``name`` again after :meth:`kill`, as before but with ``parameters`` changed (``{"fault": ""}``
+        clears an agent's fault); return once it is up, its output in ``logs/<name>.<kills>.log``.
+
+        Up means its own endpoints in the graph: those of the killed process,
+        which DDS lists for some 20 s after a SIGKILL, do not count.
+        """
+        record = self.nodes[name]
+        if not record.killed:
+            raise ValueError(f"{name} is running: kill it first (RigRun.kill)")
+        stale = self.watch.endpoint_gids(record.launch)
+        launch = dataclasses.replace(record.launch, parameters={**record.launch.parameters, **(parameters or {})})
+        self._wait_up([self._spawn(launch, f"{name}.{len(record.kills)}")], stale)
+
+    def _spawn(self, launch: NodeLaunch, log_name: str | None = None) -> NodeRecord:
+        """Start ``launch``'s process, its output into ``logs/<log_name or name>.log``."""
         if launch.name == "plant":
             # It starts cycling once every node before it and this runner subscribe; the runner subscribes once
             # it has the plant's parameters, so that even a short run is asked for them before it ends.
             launch = dataclasses.replace(launch, parameters={
                 "min_subscribers": self.watch.subscriber_count(ENGINE_CYCLE_TOPIC) + 1, **launch.parameters})
         command = launch.command(self.plan.params_file)
-        log = self.plan.run_dir / LOG_DIR / f"{launch.name}.log"
-        process = self._stack.enter_context(running(command, log))
-        record = self.nodes[launch.name] = NodeRecord(launch, command, process, log)
+        log = self.plan.run_dir / LOG_DIR / f"{log_name or launch.name}.log"
+        realtime = self.plan.config.clock == "realtime"   # in lockstep every node must keep pace alike
+        nice = BACKGROUND_NICE if realtime and launch.name in BACKGROUND_NODES else 0
+        critical = realtime and launch.name in self.plan.cycle_critical_nodes
+        process = self._stack.enter_context(running(command, log, nice, CYCLE_CRITICAL_PRIORITY if critical else 0))
+        earlier = self.nodes.get(launch.name)
+        record = self.nodes[launch.name] = NodeRecord(launch, command, process, log,
+                                                      kills=earlier.kills if earlier else [])
         return record
 
-    def _wait_up(self, records: list[NodeRecord]) -> None:
-        """Wait until the nodes are in the graph with their endpoints; read their parameters, check the given ones."""
+    def _wait_up(self, records: list[NodeRecord], stale: frozenset[tuple[int, ...]] = frozenset()) -> None:
+        """Wait until the nodes are in the graph with their endpoints (not those in ``stale``, see
+        :meth:`GraphWatch.is_up`); read their parameters, check the given ones."""
         deadline = time.monotonic() + self.start_timeout_s
         waiting = list(records)
         while waiting:
@@ -514,7 +593,7 @@ class RigRun:
             if time.monotonic() > deadline:
                 raise TimeoutError(f"{', '.join(r.launch.name for r in waiting)} did not come up within "
                                    f"{self.start_timeout_s} s; see {self.plan.run_dir / LOG_DIR}")
-            waiting = [record for record in waiting if not self.watch.is_up(record.launch)]
+            waiting = [record for record in waiting if not self.watch.is_up(record.launch, stale)]
             time.sleep(0.02)
         for record in records:
             record.parameters = self.watch.parameters(record.launch.name)
@@ -574,7 +653,7 @@ class RigRun:
     def _check_processes(self, bar: tqdm) -> None:
         for name, record in self.nodes.items():
             status = record.process.poll()
-            if status is None or record.died_at_cycle is not None:
+            if status is None or record.died_at_cycle is not None or record.killed:
                 continue
             if name == self.plan.source and status == 0:
                 self._finish()
@@ -608,6 +687,8 @@ class RigRun:
 
     def _recorded_all_seen(self) -> bool:
         """Whether the bag holds as many engine cycles and decisions as this runner received."""
+        if self.nodes["recorder"].killed:
+            return True   # it writes nothing more
         seen = {ENGINE_CYCLE_TOPIC: self.watch.cycles_seen, SELECTOR_STATUS_TOPIC: self.watch.statuses_seen}
         try:
             recorded = bag_message_counts(self.plan.run_dir / BAG_DIR)
@@ -617,7 +698,11 @@ class RigRun:
 
     def __exit__(self, *exc_info) -> None:
         try:
-            self._stack.close()   # SIGINT to each node, the last started first: the recorder stops last
+            with self._stack:   # then the logs (and every process, should stopping them be interrupted)
+                # SIGINT to each node, the last started first, the recorder last; a restarted node in its place
+                # (stopped first, it would still be busy with the others' messages when rclpy shuts down under it)
+                for record in reversed(self.nodes.values()):
+                    stop(record.process)
         finally:
             self._write_config()
             if self._watch is not None:
@@ -629,7 +714,8 @@ class RigRun:
                   "params_file": str(self.plan.params_file), "source": self.plan.source,
                   "nodes": {name: {"package": r.launch.package, "executable": r.launch.executable,
                                    "command": r.command, "parameters": r.parameters,
-                                   "exit_status": r.process.returncode, "died_at_cycle": r.died_at_cycle}
+                                   "exit_status": r.process.returncode, "died_at_cycle": r.died_at_cycle,
+                                   "killed": r.killed, "kills": r.kills}
                             for name, r in self.nodes.items()}}
         (self.plan.run_dir / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
 

@@ -20,4 +20,9 @@ float64 predicted_mprr_bar_per_deg
 
 uint32 shield_flags             # Actuation.SHIELD_* bits of the applied command
 uint32 interventions            # shield interventions (clips, rate limits, rejections) in this cycle
-float64 turnaround_us           # engine cycle received to Actuation published, microseconds
+# Latency on the selector's monotonic clock, microseconds
+float64 turnaround_us           # the selector's own: the last input it waited for (the last awaited candidate or
+                                # the request, engine cycle k if that came last, or the deadline firing) received
+                                # to Actuation published
+float64 loop_latency_us         # engine cycle k received to Actuation published: what the engine sees of the
+                                # graph (the agents, the selector and their DDS hops)
