@@ -15,12 +15,14 @@ BUILD_STAMP := ros_ws/install/.h2df-built
 # (the symlink install links them), so editing a module costs no rebuild.
 WORKSPACE_SOURCES := $(shell find ros_ws/src -type f -not -path 'ros_ws/src/*/h2df_*/*' -not -name '*.pyc' 2>/dev/null)
 
-.PHONY: setup demo test plant-model policies fallback-map clean help
+.PHONY: setup demo test bench plant-model policies fallback-map clean help
 
 help:
 	@echo "make setup  - create .venv, install pinned dependencies, build ros_ws (idempotent)"
 	@echo "make demo   - set up if needed, then run the main end-to-end job"
 	@echo "make test   - set up if needed, then run the whole test suite"
+	@echo "make bench  - measure every figure (bench/run_all.py) and compare the controllers on both plants (about 6 min);"
+	@echo "              keep the run in docs/bench/ and docs/comparison/ and rewrite the README's results"
 	@echo "make plant-model - re-fit the shipped GRU plant on Test_502 (about 10 minutes) and ship it"
 	@echo "make policies - re-train the shipped PPO and TD3 policies on the shipped plant (about 15 minutes) and ship them"
 	@echo "make fallback-map - re-fit the shipped fallback map on Test_502 against the shipped plant (seconds) and ship it"
@@ -59,6 +61,22 @@ test: setup
 	source env.sh && scripts/run_tests.sh $(PYTEST_ARGS)
 
 SHIPPED_PLANT := ros_ws/src/h2df_plant/h2df_plant/data/plant_test502
+
+# bench/results.{json,md} are the latest run's (not committed); docs/bench/ and docs/comparison/ keep the full
+# run's, and the README's results are written from them.
+bench: setup
+	source env.sh && run=runs/bench-$$(date +%Y%m%d-%H%M%S) && \
+	python bench/run_all.py && \
+	h2df agent compare --plant $(SHIPPED_PLANT) --reference generated --out $$run/compare-gru && \
+	h2df agent compare --plant virtual --reference generated --out $$run/compare-virtual && \
+	mkdir -p docs/bench docs/comparison/gru docs/comparison/virtual && \
+	cp bench/results.json bench/results.md docs/bench/ && \
+	for plant in gru virtual; do \
+	    cp $$run/compare-$$plant/comparison.json $$run/compare-$$plant/comparison.md \
+	       $$run/compare-$$plant/comparison_imep.png $$run/compare-$$plant/comparison_limits.png docs/comparison/$$plant/; \
+	done && \
+	python bench/readme_results.py && echo "kept the run in docs/bench/ and docs/comparison/ (runs: $$run)"
+
 plant-model: setup
 	source env.sh && run=runs/plant-model-$$(date +%Y%m%d-%H%M%S) && \
 	h2df data import "$$H2DF_DATA_DIR/Test_502_NoPress.mat" --out $$run/test502_bag && \

@@ -372,18 +372,23 @@ def fuzz_receive_path(config: FuzzConfig, progress: bool = True) -> dict:
     }
 
 
+def measure(config: FuzzConfig, progress: bool = True) -> dict:
+    """The fuzz of ``config`` with its goals: whether every input landed where it belongs, none crashed."""
+    fuzz = fuzz_receive_path(config, progress)
+    return {"config": asdict(config), "goals": GOALS, "machine": machine(), "fuzz": fuzz,
+            "goals_met": fuzz["crashes"] == GOALS["crashes"] and fuzz["misfiled"] == GOALS["misfiled"]
+            and fuzz["every_input_counted"] and fuzz["rejected"] == fuzz["invalid"]
+            and (fuzz["counters"]["resyncs"], fuzz["newest_cycle"]) == (1, LAST_CYCLE)}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--inputs", type=int, default=FuzzConfig.inputs, help="datagrams (default 1,000,000)")
     parser.add_argument("--seed", type=int, default=FuzzConfig.seed, help="seed of the generator")
     parser.add_argument("--json", type=pathlib.Path, default=None, metavar="OUT.json", help="write the results here")
     args = parser.parse_args()
-    config = FuzzConfig(inputs=args.inputs, seed=args.seed)
-    fuzz = fuzz_receive_path(config)
-    result = {"config": asdict(config), "goals": GOALS, "machine": machine(), "fuzz": fuzz,
-              "goals_met": fuzz["crashes"] == GOALS["crashes"] and fuzz["misfiled"] == GOALS["misfiled"]
-              and fuzz["every_input_counted"] and fuzz["rejected"] == fuzz["invalid"]
-              and (fuzz["counters"]["resyncs"], fuzz["newest_cycle"]) == (1, LAST_CYCLE)}
+    result = measure(FuzzConfig(inputs=args.inputs, seed=args.seed))
+    fuzz = result["fuzz"]
     print(json.dumps({key: fuzz[key] for key in ("inputs", "crashes", "misfiled", "invalid", "rejected",
                                                  "every_input_counted", "inputs_per_s")}
                      | {"implausible_jumps": fuzz["counters"]["implausible_jumps"],

@@ -180,6 +180,12 @@ def lockstep_through_bridge(config: BenchConfig, log_dir: pathlib.Path) -> dict:
             "bridge_counters": {k: int(v) for k, v in bridge_status.items() if v.lstrip("-").isdigit()}}
 
 
+def lockstep_goal_met(bridge: dict) -> bool:
+    """Whether a :func:`lockstep_through_bridge` run met the goal: the rate, every cycle in order, each commanded."""
+    return bool(bridge["cycles_per_s"] >= GOALS["lockstep_cycles_per_s"] and bridge["contiguous"]
+                and bridge["cycles_without_host_command"] == 0)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="1,000 cycles and 50,000 datagrams")
@@ -200,8 +206,7 @@ def main() -> None:
     result["fuzz"] = fuzz_receive_path(FuzzConfig(inputs=config.datagrams, seed=config.seed))
     bridge, fuzz = result["lockstep_through_bridge"], result["fuzz"]
     result["goals_met"] = {
-        "lockstep_cycles_per_s": bool(bridge["cycles_per_s"] >= GOALS["lockstep_cycles_per_s"] and bridge["contiguous"]
-                                      and bridge["cycles_without_host_command"] == 0),
+        "lockstep_cycles_per_s": lockstep_goal_met(bridge),
         "fuzz_crashes": fuzz["crashes"] == 0 and fuzz["misfiled"] == 0 and fuzz["every_input_counted"]}
     print(json.dumps({k: result[k] for k in ("lockstep_through_bridge", "lockstep_udp_only", "fuzz", "goals_met")},
                      indent=2))

@@ -50,12 +50,8 @@ def quality(metrics: dict) -> dict:
     return {key: metrics[key] for key in ("imep_rmse_bar", "cycles_above_any_hard_limit", "nox_ppm_mean")}
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cycles", type=int, default=BenchConfig.cycles, help="cycles per controller")
-    parser.add_argument("--json", type=pathlib.Path, help="write the figures here")
-    args = parser.parse_args()
-    config = BenchConfig(cycles=args.cycles)
+def measure(config: BenchConfig) -> dict:
+    """Both controllers' times per cycle, the ratios of the medians, the goal and the control figures beside them."""
     validation = ValidationConfig(n_cycles=config.cycles)
     with tempfile.TemporaryDirectory() as runs:
         nmpc = validate_mpc(DEFAULT_PLANT_DIR, "generated", validation, pathlib.Path(runs) / "mpc", NmpcConfig())
@@ -68,7 +64,7 @@ def main() -> None:
     ratios = {"nmpc_solve_over_policy_act": nmpc_solve["median"] / policy_act["median"],
               "nmpc_step_over_policy_act": nmpc_step["median"] / policy_act["median"],
               "nmpc_step_over_agent_step": nmpc_step["median"] / agent_call["median"]}
-    result = {
+    return {
         "config": asdict(config), "plant": str(DEFAULT_PLANT_DIR), "reference": "generated",
         "nmpc": {"formulation": dataclasses.asdict(NmpcConfig()), "step_us": nmpc_step, "solve_us": nmpc_solve,
                  "iterations_mean": nmpc["mpc"]["iterations_mean"], "statuses": nmpc["mpc"]["statuses"],
@@ -78,6 +74,18 @@ def main() -> None:
         "goal_met": bool(ratios["nmpc_solve_over_policy_act"] >= GOAL_RATIO),
         "machine": machine(),
     }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cycles", type=int, default=BenchConfig.cycles, help="cycles per controller")
+    parser.add_argument("--json", type=pathlib.Path, help="write the figures here")
+    args = parser.parse_args()
+    config = BenchConfig(cycles=args.cycles)
+    result = measure(config)
+    nmpc_step, nmpc_solve = result["nmpc"]["step_us"], result["nmpc"]["solve_us"]
+    policy_act, agent_call = result[config.agent]["act_us"], result[config.agent]["agent_step_us"]
+    ratios = result["ratios_of_medians"]
     for name, figures in (("NMPC step (observer + solve)", nmpc_step), ("NMPC solve", nmpc_solve),
                           (f"{config.agent} act", policy_act), (f"{config.agent} agent step", agent_call)):
         print(f"{name}: median {figures['median']:.1f} us, p99 {figures['p99']:.1f} us, max {figures['max']:.1f} us")

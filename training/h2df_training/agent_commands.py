@@ -15,6 +15,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     """Add the ``agent`` subcommands."""
     add_train(commands)
     add_validate(commands)
+    add_compare(commands)
     add_curves(commands)
     add_fit_fallback(commands)
 
@@ -80,17 +81,20 @@ def train_command(args: argparse.Namespace) -> int:
 
 
 def add_validate(commands: argparse._SubParsersAction) -> None:
-    """``h2df agent validate [--controller policy|mpc] --policy POLICY --plant PLANT|virtual --reference ...``."""
+    """``h2df agent validate [--controller policy|mpc|cascade] --policy POLICY --plant PLANT|virtual ...``."""
     parser = commands.add_parser(
-        "validate", help="run a policy or the GRU NMPC closed loop over a long load cycle on the GRU plant or the "
-                         "virtual engine",
-        description="Run the NumPy policy (observation builder, GRU observer, shield as in training) or the GRU "
-                    "NMPC (h2df_agent.nmpc, through the same shield) closed loop over a load cycle: the generated "
-                    "5,000-cycle validation cycle or a CSV (one column imep_ref_bar, one row per cycle). Writes "
-                    "the run directory: bag/ (MCAP, cycle by cycle), metrics.json (with the compute time per "
-                    "cycle), config.json and validation.png.")
-    parser.add_argument("--controller", choices=("policy", "mpc"), default="policy",
-                        help="what drives the loop: the policy artifact of --policy (default) or the GRU NMPC")
+        "validate", help="run a policy, the GRU NMPC or the cascade closed loop over a long load cycle on the GRU "
+                         "plant or the virtual engine",
+        description="Run the NumPy policy (observation builder, GRU observer, shield as in training), the GRU "
+                    "NMPC (h2df_agent.nmpc, through the same shield) or the cascade (the shipped PPO and TD3 "
+                    "through their agent cores and the selector core with its default configuration and the "
+                    "shipped fallback map, as the node graph runs them) closed loop over a load cycle: the "
+                    "generated 5,000-cycle validation cycle or a CSV (one column imep_ref_bar, one row per cycle). "
+                    "Writes the run directory: bag/ (MCAP, cycle by cycle), metrics.json (with the compute time "
+                    "per cycle; for the cascade the share of cycles per source), config.json and validation.png.")
+    parser.add_argument("--controller", choices=("policy", "mpc", "cascade"), default="policy",
+                        help="what drives the loop: the policy artifact of --policy (default), the GRU NMPC or the "
+                             "cascade over the shipped policies")
     parser.add_argument("--policy", type=pathlib.Path, default=None, metavar="POLICY",
                         help="policy artifact (with --controller policy)")
     parser.add_argument("--plant", required=True, metavar="PLANT|virtual",
@@ -99,8 +103,8 @@ def add_validate(commands: argparse._SubParsersAction) -> None:
                         help="load cycle: 'generated' (default) or a CSV file")
     parser.add_argument("--observer", type=pathlib.Path, default=None, metavar="PLANT",
                         help="the plant artifact the policy was trained on, if it no longer lies where its spec says; "
-                             "with --controller mpc the GRU artifact the NMPC predicts with (default: the shipped "
-                             "plant)")
+                             "with --controller mpc the GRU artifact the NMPC predicts with, with --controller cascade "
+                             "the one the selector predicts with (default: the shipped plant)")
     parser.add_argument("--config", type=pathlib.Path, default=None, metavar="FILE",
                         help="YAML or JSON file overriding settings of ValidationConfig (h2df_training.validation)")
     parser.add_argument("--nmpc-config", type=pathlib.Path, default=None, metavar="FILE",
@@ -116,21 +120,25 @@ def add_validate(commands: argparse._SubParsersAction) -> None:
 def validate_command(args: argparse.Namespace) -> int:
     """Validate, write the run directory, print the main figures."""
     from h2df_agent.nmpc import NmpcConfig
-    from h2df_training.validation import ValidationConfig, validate, validate_mpc, write_json
+    from h2df_training.validation import ValidationConfig, validate, validate_cascade, validate_mpc, write_json
 
     config = load_config(ValidationConfig(), args.config)
     if args.controller == "policy" and args.policy is None:
-        raise UserError("--policy POLICY is needed to validate a policy (or choose --controller mpc)")
-    if args.controller == "policy" and args.nmpc_config is not None:
+        raise UserError("--policy POLICY is needed to validate a policy (or choose --controller mpc or cascade)")
+    if args.controller != "mpc" and args.nmpc_config is not None:
         raise UserError("--nmpc-config configures the NMPC: use it with --controller mpc")
-    if args.controller == "mpc" and args.policy is not None:
-        raise UserError("--controller mpc validates the NMPC, not a policy: leave out --policy")
+    if args.controller != "policy" and args.policy is not None:
+        raise UserError(f"--controller {args.controller} validates "
+                        f"{'the NMPC' if args.controller == 'mpc' else 'the cascade over the shipped policies'}, "
+                        "not a policy: leave out --policy")
     if args.json is not None:
         refuse_existing("--json", args.json)
     try:
         if args.controller == "mpc":
             nmpc_config = load_config(NmpcConfig(), args.nmpc_config)
             metrics = validate_mpc(args.plant, args.reference, config, args.out, nmpc_config, model=args.observer)
+        elif args.controller == "cascade":
+            metrics = validate_cascade(args.plant, args.reference, config, args.out, model=args.observer)
         else:
             metrics = validate(args.policy, args.plant, args.reference, config, args.out, observer=args.observer)
     except (ValueError, FileExistsError) as error:
@@ -143,6 +151,49 @@ def validate_command(args: argparse.Namespace) -> int:
           f"(largest error {metrics['imep_max_abs_error_bar']:.2f} bar); cycles above the hard limits: {limits}; "
           f"compute time per cycle {metrics['compute_time_us']['median']:.0f} us median, "
           f"{metrics['compute_time_us']['p99']:.0f} us p99")
+    if args.controller == "cascade":
+        print("sources: " + ", ".join(f"{source} {share:.1%}"
+                                      for source, share in metrics["cascade"]["share_per_source"].items()))
+    return 0
+
+
+def add_compare(commands: argparse._SubParsersAction) -> None:
+    """``h2df agent compare --plant PLANT|virtual [--reference generated|REF.csv] [--config FILE] --out RUN_DIR``."""
+    parser = commands.add_parser(
+        "compare", help="validate PPO, TD3, the cascade and the GRU NMPC on the same load cycle and plant, and "
+                        "tabulate and plot them side by side",
+        description="Run `h2df agent validate` for the shipped PPO and TD3 policies, the cascade over them and the "
+                    "GRU NMPC (default formulation) on the same plant and load cycle, then write the run directory: "
+                    "one validation run per controller (ppo/, td3/, cascade/, mpc/), comparison.json and "
+                    "comparison.md (IMEP RMSE, cycles above the hard and soft limits, NOx, soot and MPRR means, "
+                    "hydrogen share, fuel, compute time per cycle median and p99), comparison_imep.png and "
+                    "comparison_limits.png.")
+    parser.add_argument("--plant", required=True, metavar="PLANT|virtual",
+                        help="GRU plant artifact directory, or 'virtual' for the virtual engine")
+    parser.add_argument("--reference", default="generated", metavar="REF.csv|generated",
+                        help="load cycle: 'generated' (default) or a CSV file")
+    parser.add_argument("--config", type=pathlib.Path, default=None, metavar="FILE",
+                        help="YAML or JSON file overriding settings of ValidationConfig (h2df_training.validation)")
+    parser.add_argument("--out", type=pathlib.Path, required=True, metavar="RUN_DIR",
+                        help="run directory to create (must not exist)")
+    parser.set_defaults(func=compare_command)
+
+
+def compare_command(args: argparse.Namespace) -> int:
+    """Validate each controller, write the comparison, print its table."""
+    from h2df_training.comparison import compare
+    from h2df_training.validation import ValidationConfig
+
+    config = load_config(ValidationConfig(), args.config)
+    try:
+        comparison = compare(args.plant, args.reference, config, args.out)
+    except (ValueError, FileExistsError) as error:
+        raise UserError(str(error)) from None
+    print((args.out / "comparison.md").read_text(), end="")
+    goals = ", ".join(f"{goal.replace('_', ' ')}: {'yes' if met else 'no'}"
+                      for goal, met in comparison["cascade_goals"].items())
+    print(f"the cascade against the NMPC: {goals}")
+    print(f"wrote {args.out}")
     return 0
 
 

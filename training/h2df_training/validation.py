@@ -1,6 +1,6 @@
-"""Closed-loop validation of a policy or the NMPC: the NumPy runtime (or ``h2df_agent.nmpc.GruNmpc``) driving the
-GRU plant or the virtual engine over a long load cycle, with the env's observation builder, GRU observer, shield and
-objective.
+"""Closed-loop validation of a policy, the NMPC or the cascade: the NumPy runtime (or ``h2df_agent.nmpc.GruNmpc``,
+or the selector over the shipped policies) driving the GRU plant or the virtual engine over a long load cycle, with
+the env's observation builder, GRU observer, shield and objective.
 
 The loop is the env's own (:class:`h2df_training.env.H2dfBatch`), so that what
 is validated is what was trained and what the agent node runs: each cycle the
@@ -13,7 +13,11 @@ engine has its own cycle-to-cycle variability). The NMPC runs in the same
 loop (:class:`NmpcActor`): it reads the measured outputs, the applied
 actuation and the load request of each cycle instead of the observation, as
 it gets them from ``EngineCycle`` and ``LoadReference`` in the node graph.
-Each controller call is timed (``compute_time_us`` in the metrics).
+So does the cascade (:class:`CascadeActor`): each cycle every shipped policy
+answers through its agent core, as the agent node runs it, and the selector
+core decides what is applied, as the selector node does. Each controller call
+is timed (``compute_time_us`` in the metrics; the cascade's is its agents'
+and its decision's together, one after the other).
 
 A validation run is a directory: ``bag/`` (a rosbag2 MCAP bag of the run cycle
 by cycle: ``LoadReference`` on ``/h2df/reference``, ``EngineCycle`` on
@@ -33,11 +37,14 @@ from dataclasses import dataclass, field
 
 import matplotlib
 import numpy as np
+from h2df_agent.agent_core import AgentCore, PolicyController, shipped_policy
+from h2df_agent.fallback_map import load_fallback_map
 from h2df_agent.nmpc import GruNmpc, NmpcConfig
 from h2df_agent.objective import RewardTerms
 from h2df_agent.observation import observation_scaling
 from h2df_agent.policy import load_policy, observer_model, plant_sha256
 from h2df_agent.reference import ReferenceConfig, generate_load_reference, read_load_cycle_csv
+from h2df_agent.selector import FALLBACK, HOLD, OPERATING_STATES, Decision, EngineInput, Selector, SelectorConfig
 from h2df_agent.shield import actuation_to_action
 from h2df_plant import signals
 from h2df_plant.bag import BagWriter, message_class
@@ -185,14 +192,17 @@ def declare_episode_topics(bag: BagWriter) -> None:
 
 
 def write_episode(bag: BagWriter, rollout: Rollout, index: int, agent: str, frame_id: str,
-                  reference_origin: int, source: int, first_cycle: int = 0) -> int:
+                  reference_origin: int, source: int, first_cycle: int = 0,
+                  decisions: Sequence[Decision] | None = None) -> int:
     """Write episode ``index`` cycle by cycle into ``bag`` (topics declared); return the next free cycle number.
 
     Cycle ``first_cycle`` is the settled start; cycle ``first_cycle + t + 1``
     is index t of the rollout. Per cycle k: its ``LoadReference`` and the
     ``Actuation`` for it (answering k - 1), stamped at the start of k, and the
     ``EngineCycle`` (measured outputs, applied actuation), stamped at its end,
-    as the node graph publishes them.
+    as the node graph publishes them. The actuation's source is ``agent``,
+    or with ``decisions`` (the selector's, one per index) each decision's
+    source and agent, as the selector node publishes them.
     """
     share = rollout.h2_energy_share_pct
     reference = np.concatenate([rollout.reference[index, :1], rollout.reference[index]])
@@ -205,9 +215,11 @@ def write_episode(bag: BagWriter, rollout: Rollout, index: int, agent: str, fram
             header=Header(stamp=_stamp(start_ns), frame_id=frame_id), cycle=cycle, origin=reference_origin,
             imep_ref_bar=float(reference[t])))
         if t > 0:
+            decision = decisions[t - 1] if decisions is not None else None
             bag.write(ACTUATION_TOPIC, start_ns, Actuation(
                 header=Header(stamp=_stamp(start_ns), frame_id=frame_id), cycle=cycle, answers_cycle=cycle - 1,
-                source=Actuation.SOURCE_AGENT, agent=agent,
+                source=Actuation.SOURCE_AGENT if decision is None else decision.source,
+                agent=agent if decision is None else decision.agent,
                 **{f: float(v) for f, v in zip(signals.ACTUATOR_FIELDS, applied[t])},
                 shield_flags=int(rollout.shield_flags[index, t - 1])))
         bag.write(ENGINE_CYCLE_TOPIC, end_ns, EngineCycle(
@@ -353,6 +365,95 @@ def validate_mpc(plant: str | pathlib.Path, reference: str | pathlib.Path, confi
                            extra=actor.summary)
 
 
+class CascadeActor:
+    """The cascade as the closed loop's ``act`` for one engine: every agent's candidate, then the selector's decision.
+
+    Each call is one cycle of the node graph without ROS: the outputs measured
+    in the cycle just run, the actuation applied in it and the load request of
+    the next go to each agent's core (``h2df_agent.agent_core.AgentCore``, as
+    the agent node runs it) and, with the candidates, to the selector core
+    (``h2df_agent.selector.Selector``, as the selector node runs it); the
+    decision's actuation is returned as an action. Every decision is kept.
+    """
+
+    def __init__(self, agents: dict[str, AgentCore], selector: Selector, batch: H2dfBatch) -> None:
+        if batch.n != 1:
+            raise ValueError(f"the cascade controls one engine, the batch runs {batch.n}")
+        self.agents, self.selector, self.batch = agents, selector, batch
+        self.decisions: list[Decision] = []
+        self.candidate_us: dict[str, list[float]] = {name: [] for name in agents}
+        self.decide_s: list[float] = []
+
+    def __call__(self, observation: np.ndarray) -> np.ndarray:
+        batch, k = self.batch, self.batch.t
+        measured, applied, request = batch.measured[0], batch.applied[0], float(batch.reference[0, k])
+        candidates = {}
+        for name, agent in self.agents.items():
+            agent.on_engine_cycle(k, measured, applied)
+            candidate = agent.on_reference(k + 1, request)
+            if candidate is not None:
+                candidates[name] = candidate.actuation
+                self.candidate_us[name].append(candidate.compute_time_us)
+        start = time.perf_counter()
+        decision = self.selector.decide(EngineInput(k, measured, applied), request, candidates)
+        self.decide_s.append(time.perf_counter() - start)
+        self.decisions.append(decision)
+        return actuation_to_action(decision.actuation)[None]
+
+    def summary(self) -> dict:
+        """The cascade over the calls so far: the share of cycles per source and per operating state, the
+        candidates each agent had rejected, each agent's compute time and the decision's time [us]."""
+        cycles = len(self.decisions)
+        chosen = [d.chosen for d in self.decisions]
+        states = [d.operating_state for d in self.decisions]
+        rejected = {name: 0 for name in self.agents}
+        for decision in self.decisions:
+            for name, why in zip(decision.candidates, decision.rejections):
+                rejected[name] += bool(why)
+        return {"config": dataclasses.asdict(self.selector.config),
+                "share_per_source": {source: chosen.count(source) / cycles
+                                     for source in (*self.agents, FALLBACK, HOLD) if source in chosen},
+                "share_per_operating_state": {state: states.count(state) / cycles for state in OPERATING_STATES},
+                "candidates_rejected": rejected,
+                "candidate_compute_time_us": {name: percentile_summary(values)
+                                              for name, values in self.candidate_us.items()},
+                "decide_time_us": percentile_summary(1e6 * np.array(self.decide_s))}
+
+
+def validate_cascade(plant: str | pathlib.Path, reference: str | pathlib.Path, config: ValidationConfig,
+                     run_dir: str | pathlib.Path, selector_config: SelectorConfig = SelectorConfig(),
+                     model: str | pathlib.Path | None = None, progress: bool = True) -> dict:
+    """Validate the cascade over the shipped policies on ``plant`` (a GRU artifact or ``"virtual"``) as
+    :func:`validate` does a policy.
+
+    The agents are ``selector_config.agents`` with their shipped policies
+    (``h2df_agent.agent_core.shipped_policy``), each observing with the plant it
+    was trained on; the selector predicts with the GRU artifact ``model``
+    (default: the shipped plant) and falls back to the shipped fallback map.
+    The metrics add :meth:`CascadeActor.summary` under ``"cascade"``, and the
+    bag's ``Actuation`` carries each cycle's source, agent and the selector's
+    shield flags.
+    """
+    run_dir = _new_run_dir(run_dir)
+    load_cycle, origin = validation_reference(reference, config)
+    model = pathlib.Path(model) if model is not None else DEFAULT_PLANT_DIR
+    policies = {name: shipped_policy(name) for name in selector_config.agents}
+    agents = {name: AgentCore(PolicyController(load_policy(path))) for name, path in policies.items()}
+    selector = Selector(selector_config, load_plant(model), load_fallback_map())
+    env_config = EnvConfig(episode_cycles=len(load_cycle), augment=False, noise_std=config.noise_std)
+    core, _ = make_plant_core("virtual" if str(plant) == "virtual" else load_plant(plant), 1, augment=False)
+    batch = H2dfBatch(core, env_config, None)
+    actor = CascadeActor(agents, selector, batch)
+
+    head = {"controller": "cascade", "agents": {name: str(path) for name, path in policies.items()},
+            "model": str(model), "plant": str(plant), "reference": str(reference)}
+    resolved = {"validation": dataclasses.asdict(config), "selector": dataclasses.asdict(selector_config),
+                "agents": head["agents"], "model": str(model), "plant": str(plant), "reference": str(reference),
+                "env": dataclasses.asdict(env_config)}
+    return _run_validation(actor, batch, load_cycle, origin, config, run_dir, "cascade", head, resolved, progress,
+                           extra=actor.summary, decisions=actor.decisions)
+
+
 def _new_run_dir(run_dir: str | pathlib.Path) -> pathlib.Path:
     """``run_dir`` as a path, if it does not exist yet (``FileExistsError`` otherwise)."""
     run_dir = pathlib.Path(run_dir)
@@ -363,15 +464,20 @@ def _new_run_dir(run_dir: str | pathlib.Path) -> pathlib.Path:
 
 def _run_validation(act: Callable[[np.ndarray], np.ndarray], batch: H2dfBatch, load_cycle: np.ndarray, origin: int,
                     config: ValidationConfig, run_dir: pathlib.Path, agent: str, head: dict, resolved: dict,
-                    progress: bool, extra: Callable[[], dict] | None = None) -> dict:
+                    progress: bool, extra: Callable[[], dict] | None = None,
+                    decisions: Sequence[Decision] | None = None) -> dict:
     """Run ``act`` on ``batch`` over ``load_cycle`` and write ``run_dir``; return the metrics.
 
     The metrics are ``head`` (what was validated), the episode's metrics, the
     controller's ``compute_time_us`` per cycle and, after the run,
     ``extra()`` under ``agent``; ``resolved`` becomes ``config.json``.
+    ``decisions``, filled by ``act`` one per cycle (the cascade's), add their
+    shield flags to the loop's own and their sources to the bag.
     """
     rollout = run_closed_loop(act, batch, [np.random.default_rng(config.plant_seed)],
                               reference=np.append(load_cycle, load_cycle[-1])[None], progress=progress)
+    if decisions is not None:
+        rollout.shield_flags[0] |= np.array([d.shield_flags for d in decisions], np.uint32)
     core = batch.core
     virtual = isinstance(core, VirtualEngineCore)
     metrics = {**head, **episode_metrics(rollout, 0, core.engine.params if virtual else None),
@@ -385,7 +491,7 @@ def _run_validation(act: Callable[[np.ndarray], np.ndarray], batch: H2dfBatch, l
     with BagWriter(run_dir / BAG_DIR, custom) as bag:
         declare_episode_topics(bag)
         write_episode(bag, rollout, 0, agent, "virtual_engine" if virtual else "gru_plant", origin,
-                      EngineCycle.SOURCE_UNKNOWN if virtual else EngineCycle.SOURCE_GRU_PLANT)
+                      EngineCycle.SOURCE_UNKNOWN if virtual else EngineCycle.SOURCE_GRU_PLANT, decisions=decisions)
     write_json(run_dir / "config.json", resolved)
     write_json(run_dir / "metrics.json", metrics)
     plot_episode(run_dir / "validation.png", rollout, 0,

@@ -1,0 +1,103 @@
+"""``bench/run_all.py --quick`` produces every figure of the benchmark suite: each key, a finite value, its goal,
+machine and command, in results.json and in the Markdown table; and ``bench/readme_results.py`` writes a full run's
+figures and the comparisons between the README's markers, leaving the rest alone. The values are not checked."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import pathlib
+import subprocess
+import sys
+
+import pytest
+
+BENCH = pathlib.Path(__file__).resolve().parent.parent / "bench"
+FIGURES = ("policy_vs_nmpc", "agent_step_vs_nmpc_step", "policy_runtime", "agent_turnaround", "selector_turnaround",
+           "loop_latency", "lockstep_gru", "lockstep_mabx", "lockstep_bridge", "env_single", "env_batched",
+           "gru_core_single", "gru_core_batched", "plant_fit_time", "plant_fit_accuracy", "sysid", "codec_fuzz")
+"""The figures the suite promises (README, issue 7)."""
+
+
+@pytest.fixture(scope="module")
+def quick_results(tmp_path_factory):
+    """One quick run of the suite: its results.json and results.md."""
+    out = tmp_path_factory.mktemp("bench")
+    completed = subprocess.run([sys.executable, str(BENCH / "run_all.py"), "--quick", "--out", str(out)],
+                               capture_output=True, text=True, timeout=600, env=os.environ)
+    assert completed.returncode == 0, completed.stderr[-3000:]
+    return json.loads((out / "results.json").read_text()), (out / "results.md").read_text()
+
+
+@pytest.mark.timeout(600)
+def test_quick_run_produces_every_figure(quick_results):
+    results, table = quick_results
+    assert results["quick"] is True
+    assert tuple(results["figures"]) == FIGURES
+    for key, figure in results["figures"].items():
+        assert math.isfinite(figure["value"]), key
+        assert figure["met"] in (True, False, None) and figure["command"] and figure["how"], key
+        if figure["how"].startswith("recorded"):
+            assert figure["machine"] is None, key
+        else:
+            assert figure["machine"]["cpus"] >= 1, key
+    rows = [line for line in table.splitlines() if line.startswith("| ")][1:]
+    assert len(rows) == len(FIGURES)
+    assert all(len(row.split(" | ")) == 7 for row in rows)
+
+
+@pytest.fixture
+def readme(tmp_path):
+    """A README with hand-written text around the markers."""
+    path = tmp_path / "README.md"
+    path.write_text("# h2df\n\n## Results\n\nhand-written before\n\n<!-- results:begin -->\nold figures\n"
+                    "<!-- results:end -->\n\nhand-written after\n")
+    return path
+
+
+def comparison_dir(tmp_path: pathlib.Path) -> pathlib.Path:
+    """docs/comparison/ with a made-up comparison of each plant (the figures' values do not matter here)."""
+    row = {"imep_rmse_bar": 0.2, "cycles_above_hard": 0, "cycles_above_soft": 1, "nox_ppm_mean": 300.0,
+           "soot_mg_m3_mean": 0.3, "mprr_bar_per_deg_mean": 2.7, "h2_energy_share_pct_mean": None,
+           "doi_main_ms_mean": 0.39, "doi_h2_ms_mean": 2.4, "diesel_mg_per_cycle": None, "h2_mg_per_cycle": None,
+           "compute_us_median": 10.0, "compute_us_p99": 20.0}
+    folder = tmp_path / "comparison"
+    for plant in ("gru", "virtual"):
+        (folder / plant).mkdir(parents=True)
+        comparison = {"plant": plant, "reference": "generated", "cycles": 5000,
+                      "controllers": {name: dict(row) for name in ("ppo", "td3", "cascade", "mpc")},
+                      "cascade_share_per_source": {"ppo": 0.9, "td3": 0.1},
+                      "cascade_goals": {"imep_rmse_at_most_the_nmpcs": True, "zero_cycles_above_a_hard_limit": True,
+                                        "lower_mean_nox_than_the_nmpc": False}}
+        (folder / plant / "comparison.json").write_text(json.dumps(comparison))
+    return folder
+
+
+def test_readme_results_rewrites_only_between_the_markers(quick_results, readme, tmp_path):
+    results, _ = quick_results
+    full = tmp_path / "results.json"
+    full.write_text(json.dumps({**results, "quick": False}))
+    comparison = comparison_dir(pathlib.Path(tmp_path))
+    for _ in range(2):   # a second run replaces the first's part
+        subprocess.run([sys.executable, str(BENCH / "readme_results.py"), "--results", str(full), "--comparison",
+                        str(comparison), "--readme", str(readme)], check=True, capture_output=True, env=os.environ)
+    text = readme.read_text()
+    assert text.startswith("# h2df\n\n## Results\n\nhand-written before\n\n<!-- results:begin -->")
+    assert text.endswith("<!-- results:end -->\n\nhand-written after\n")
+    assert "old figures" not in text and text.count("<!-- results:begin -->") == 1
+    for figure in results["figures"].values():
+        assert figure["figure"] in text
+    assert text.count("| cascade (PPO, TD3) |") == 2 and "mean NOx 300 against 300 ppm: **not met**" in text
+
+
+def test_readme_results_refuses_a_quick_run(quick_results, readme, tmp_path):
+    results, _ = quick_results
+    quick = tmp_path / "results.json"
+    quick.write_text(json.dumps(results))
+    before = readme.read_text()
+    completed = subprocess.run([sys.executable, str(BENCH / "readme_results.py"), "--results", str(quick),
+                                "--comparison", str(comparison_dir(tmp_path)), "--readme", str(readme)],
+                               capture_output=True, text=True, env=os.environ)
+    assert completed.returncode != 0 and "--quick run" in completed.stderr
+    assert readme.read_text() == before
