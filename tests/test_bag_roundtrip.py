@@ -41,7 +41,7 @@ def selector_status(k: int):
         chosen="ppo", leader="ppo", reason="ppo passed", operating_state="steady",
         candidates=["ppo", "td3"], rejections=["", ""],
         predicted_imep_bar=6.1, predicted_nox_ppm=610.0, predicted_soot_mg_m3=0.3, predicted_mprr_bar_per_deg=4.4,
-        shield_flags=0, interventions=0, turnaround_us=250.0)
+        shield_flags=0, interventions=0, turnaround_us=250.0, loop_latency_us=900.0)
 
 
 @pytest.fixture

@@ -6,7 +6,8 @@ on), ``heartbeats``, one counter per :class:`~h2df_mabx_bridge.codec.Reason`
 (invalid), ``unexpected`` (valid, but not for this side), ``duplicates``,
 ``reorders``, ``implausible_jumps`` and ``late``. ``gaps`` counts the cycles
 that never arrived before a later one; ``timeouts`` the times the peer fell
-silent; ``resyncs`` the times the link took up a new cycle numbering.
+silent; ``resyncs`` the times the link took up a new cycle numbering;
+``clock_restarts`` the times the peer's clock started again.
 
 Freshness is decided on the cycle number of the header: only a cycle above
 every cycle seen so far is passed on, so a repeated, reordered or stale cycle
@@ -14,7 +15,11 @@ never goes out as fresh. Lateness is measured on the sender's timestamp: a
 datagram is late when its transit time (arrival minus sender timestamp)
 exceeds the shortest transit of the last ``baseline_window`` datagrams by
 more than ``deadline_s``; a constant offset between the two clocks, and a
-slow drift, cancel out.
+slow drift, cancel out. A sender timestamp more than ``timeout_s`` behind the
+one before cannot come from the same clock (no datagram of it is that late
+and still valid): the peer restarted, its clock with it, and the baseline
+starts again from this datagram (``clock_restarts``). Without that, every
+datagram of a restarted peer would look late for ``baseline_window`` datagrams.
 
 The numbering is bounded: a cycle more than ``max_jump`` cycles from the
 newest, ahead or behind, is no step of the numbering the link follows. Such
@@ -110,6 +115,9 @@ class LinkCounters:
     """Times the peer fell silent for longer than the timeout; not a datagram counter."""
     resyncs: int = 0
     """Times the link took up a new numbering (its message counts as accepted); not a datagram counter."""
+    clock_restarts: int = 0
+    """Times the peer's timestamp went back by more than the timeout (a restarted peer): the lateness baseline
+    started again; not a datagram counter."""
 
     @property
     def rejected(self) -> int:
@@ -144,6 +152,7 @@ class ReceiveLink:
         self._seen = 0  # bit i: cycle newest_cycle - i has arrived
         self._jumps: tuple[int, int] | None = None  # the last implausible cycle and how many in a row led to it
         self._transits: deque[float] = deque(maxlen=config.baseline_window)
+        self._last_timestamp_us: int | None = None   # the sender timestamp of the last valid datagram
         self._last_heard_s = now_s
         self._silent = False
 
@@ -178,17 +187,32 @@ class ReceiveLink:
         self.state(now_s)
         self._last_heard_s = now_s
         self._silent = False
-        self._transits.append(now_s - message.timestamp_us * 1e-6)
         if is_heartbeat:
+            self._time(message, now_s)
             self.counters.heartbeats += 1
             return message
         if not self._is_fresh(message.cycle):
             return None
+        self._time(message, now_s)
         if self._transits[-1] - min(self._transits) > self.config.deadline_s:
             self.counters.late += 1
             return None
         self.counters.accepted += 1
         return message
+
+    def _time(self, message: Message, now_s: float) -> None:
+        """Take the transit time of a heartbeat or a fresh cycle into the lateness baseline.
+
+        Only those: a stale or implausible datagram's timestamp must not move the
+        baseline. A sender timestamp more than ``timeout_s`` behind the last one
+        is a restarted peer: the baseline starts again (``clock_restarts``).
+        """
+        if (self._last_timestamp_us is not None
+                and self._last_timestamp_us - message.timestamp_us > self.config.timeout_s * 1e6):
+            self._transits.clear()
+            self.counters.clock_restarts += 1
+        self._last_timestamp_us = message.timestamp_us
+        self._transits.append(now_s - message.timestamp_us * 1e-6)
 
     def _is_fresh(self, cycle: int) -> bool:
         """Whether ``cycle`` is above every cycle seen so far; counts gaps, duplicates, reorders and jumps."""
