@@ -67,6 +67,10 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
         print(f"error: {error}; give the value in the parameter's type (a float with a decimal point, 1.0; "
               "a string that reads as a number quoted, 'name:=\"nan\"')", file=sys.stderr)
         status = 2
+    except RuntimeError:
+        if rclpy.ok():
+            raise
+        # Ctrl-C or SIGTERM landed while rclpy was taking a message: the context is already shut down, a clean stop.
     finally:
         if node is not None:
             node.destroy_node()
