@@ -33,7 +33,8 @@ import pathlib
 from collections.abc import Mapping
 
 import numpy as np
-from h2df_plant.artifact import SPEC_FILE, WEIGHTS_FILE, check_weights, read_artifact, write_artifact
+from h2df_plant.artifact import (SPEC_FILE, WEIGHTS_FILE, check_spec_header, check_weights, read_artifact,
+                                 write_artifact)
 from h2df_plant.signals import ACTUATORS, clip_to_bounds
 
 FORMAT = "h2df-fallback-map"
@@ -82,12 +83,7 @@ def _check_spec(spec, where: str) -> int:
     def fail(problem: str):
         raise FallbackMapError(f"{where}: {problem}; {REMEDY}")
 
-    if not isinstance(spec, dict):
-        fail(f"expected a JSON object, found {type(spec).__name__}")
-    if spec.get("format") != FORMAT:
-        fail(f"'format' is {spec.get('format')!r}, expected {FORMAT!r} (is this an h2df fallback map?)")
-    if spec.get("version") != FORMAT_VERSION:
-        fail(f"'version' is {spec.get('version')!r}; this h2df reads version {FORMAT_VERSION}")
+    check_spec_header(spec, FORMAT, FORMAT_VERSION, "an h2df fallback map", fail)
     knots = spec.get("knots")
     if not (isinstance(knots, int) and not isinstance(knots, bool) and knots >= 1):
         fail(f"'knots' is {knots!r}, expected a positive integer")

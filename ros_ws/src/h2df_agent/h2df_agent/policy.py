@@ -43,7 +43,8 @@ import pathlib
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-from h2df_plant.artifact import SPEC_FILE, WEIGHTS_FILE, check_weights, read_artifact, write_artifact
+from h2df_plant.artifact import (SPEC_FILE, WEIGHTS_FILE, check_spec_header, check_weights, read_artifact,
+                                 write_artifact)
 from h2df_plant.gru import DEFAULT_PLANT_DIR, GruPlant, load_plant
 from h2df_plant.signals import ACTUATORS
 
@@ -123,12 +124,7 @@ def _check_spec(spec, where: str) -> None:
         return (isinstance(value, list) and len(value) == length
                 and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value))
 
-    if not isinstance(spec, dict):
-        fail(f"expected a JSON object, found {type(spec).__name__}")
-    if spec.get("format") != FORMAT:
-        fail(f"'format' is {spec.get('format')!r}, expected {FORMAT!r} (is this an h2df policy artifact?)")
-    if spec.get("version") != FORMAT_VERSION:
-        fail(f"'version' is {spec.get('version')!r}; this h2df reads version {FORMAT_VERSION}")
+    check_spec_header(spec, FORMAT, FORMAT_VERSION, "an h2df policy artifact", fail)
     if spec.get("algorithm") not in ALGORITHMS:
         fail(f"'algorithm' is {spec.get('algorithm')!r}, expected one of {', '.join(ALGORITHMS)}")
 

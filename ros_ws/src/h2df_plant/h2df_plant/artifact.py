@@ -108,6 +108,20 @@ def read_artifact(path: str | pathlib.Path, kind: str, remedy: str,
     return weights, spec
 
 
+def check_spec_header(spec, expected_format: str, version: int, what: str, fail) -> None:
+    """Nothing if ``spec`` is a JSON object with ``format`` ``expected_format`` and ``version``; else ``fail(problem)``.
+
+    ``what`` names the artifact kind in the hint ("an h2df policy artifact");
+    ``fail`` raises the caller's error with its file and remedy.
+    """
+    if not isinstance(spec, dict):
+        fail(f"expected a JSON object, found {type(spec).__name__}")
+    if spec.get("format") != expected_format:
+        fail(f"'format' is {spec.get('format')!r}, expected {expected_format!r} (is this {what}?)")
+    if spec.get("version") != version:
+        fail(f"'version' is {spec.get('version')!r}; this h2df reads version {version}")
+
+
 def check_weights(weights: Mapping, expected: Mapping[str, tuple[int, ...]], where: str, layout: str,
                   error: type[Exception], remedy: str) -> dict[str, np.ndarray]:
     """float64 copies of ``weights`` if they have exactly the keys and shapes of ``expected``, all finite numbers.

@@ -36,7 +36,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from h2df_plant.artifact import SPEC_FILE, WEIGHTS_FILE, check_weights, read_artifact, write_artifact
+from h2df_plant.artifact import (SPEC_FILE, WEIGHTS_FILE, check_spec_header, check_weights, read_artifact,
+                                 write_artifact)
 from h2df_plant.signals import ACTUATORS, OUTPUTS, output
 
 FORMAT = "h2df-gru-plant"
@@ -117,12 +118,7 @@ def _check_spec(spec, where: str) -> dict:
     def fail(problem: str):
         raise PlantArtifactError(f"{where}: {problem}; {REMEDY}")
 
-    if not isinstance(spec, dict):
-        fail(f"expected a JSON object, found {type(spec).__name__}")
-    if spec.get("format") != FORMAT:
-        fail(f"'format' is {spec.get('format')!r}, expected {FORMAT!r} (is this an h2df GRU plant artifact?)")
-    if spec.get("version") != FORMAT_VERSION:
-        fail(f"'version' is {spec.get('version')!r}; this h2df reads version {FORMAT_VERSION}")
+    check_spec_header(spec, FORMAT, FORMAT_VERSION, "an h2df GRU plant artifact", fail)
 
     architecture = spec.get("architecture")
     if not isinstance(architecture, dict) or set(architecture) != set(DEFAULT_ARCHITECTURE):
