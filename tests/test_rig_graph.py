@@ -92,8 +92,11 @@ def replay(runs, cascade):
 def faults(runs):
     """ppo's policy emits NaN from FAULT_FROM_CYCLE; td3 is killed at KILL_AT_CYCLE: (run dir, metrics, kill cycle)."""
     run_dir = runs / "faults"
+    # The plant's lockstep deadline is 1 s, not 0.2 s: right after td3's SIGKILL the graph stalled past 0.2 s in
+    # about one run of five (DDS dropping the dead participant), and the plant then held its actuation for a cycle.
+    # What is asserted is counted in cycles, not seconds.
     config = RigConfig(plant="gru", cycles=CYCLES, overrides=(
-        "agent_ppo.fault=nan", f"agent_ppo.fault_start_cycle={FAULT_FROM_CYCLE}"))
+        "agent_ppo.fault=nan", f"agent_ppo.fault_start_cycle={FAULT_FROM_CYCLE}", "plant.deadline_s=1.0"))
     with RigRun(plan_graph(config, run_dir)) as run:
         run.wait(until_cycle=KILL_AT_CYCLE, progress=False)
         run.process("agent_td3").kill()
