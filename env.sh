@@ -45,5 +45,6 @@ fi
 
 # DDS discovery stays on loopback: no packet leaves this machine.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
-# The engine data of ../shared, unless the user points elsewhere.
-export H2DF_DATA_DIR="${H2DF_DATA_DIR:-$(cd "$H2DF_ROOT/.." && pwd)/shared/data/h2df_engine}"
+# The engine data folder, unless the user points elsewhere: the user folder that `h2df data fetch` fills if it
+# holds the data, else ../shared/data/h2df_engine beside the repository (h2df_training.data_files).
+export H2DF_DATA_DIR="${H2DF_DATA_DIR:-$(python -m h2df_training.data_files)}"

@@ -21,7 +21,7 @@ from h2df_plant.artifact import provenance
 from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, load_plant, plant_spec, weight_shapes
 from h2df_plant.signals import ACTUATOR_LOWER, ACTUATOR_UPPER
 
-from h2df_training.engine_data import default_data_dir
+from h2df_training.data_files import MATLAB_MODELS, default_data_dir
 from timing import best_seconds, machine, write_result
 
 
@@ -41,7 +41,7 @@ class BenchConfig:
 
 def default_plant() -> tuple[GruPlant, str]:
     """The published 0271 model if the engine data is there, else random weights of its architecture."""
-    model_dir = default_data_dir() / "matlab_reference_model"
+    model_dir = default_data_dir() / MATLAB_MODELS
     if model_dir.is_dir():
         from h2df_training.matlab_model import import_matlab_model
 

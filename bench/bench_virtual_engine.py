@@ -35,8 +35,9 @@ from h2df_plant.signals import (  # noqa: E402
 )
 from h2df_plant.virtual_engine import DEFAULT_PARAMS_FILE, VirtualEngine, VirtualEngineParams, open_loop  # noqa: E402
 
+from h2df_training.data_files import FETCH_COMMAND, TEST_502, default_data_dir  # noqa: E402
 from h2df_training.dataset import split_chronological  # noqa: E402
-from h2df_training.engine_data import TEST_502, default_data_dir, read_test_file  # noqa: E402
+from h2df_training.engine_data import read_test_file  # noqa: E402
 from h2df_training.engine_fit import (  # noqa: E402
     EVALUATION_METHOD,
     as_cycles,
@@ -127,7 +128,7 @@ def main() -> None:
                      for a in ACTUATOR_FIELDS]
             print(f"  {output}: " + ";  ".join(cells))
     else:
-        print(f"{data_file} not found: fidelity and sensitivities skipped (set H2DF_DATA_DIR)")
+        print(f"{data_file} not found: fidelity and sensitivities skipped (`{FETCH_COMMAND}` downloads it)")
 
     write_result(result, args.json)
 

@@ -12,15 +12,16 @@ import pytest
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
 
-from h2df_training.engine_data import TEST_502, default_data_dir  # noqa: E402
+from h2df_training.data_files import FETCH_COMMAND, TEST_502, default_data_dir, missing_files  # noqa: E402
 
 
 @pytest.fixture(scope="session")
 def engine_data_dir() -> pathlib.Path:
     """The folder of the real engine data; tests that need it skip, saying why, when it is absent."""
     data_dir = default_data_dir()
-    if not (data_dir / TEST_502).is_file():
-        pytest.skip(f"real engine data not found at {data_dir} (set H2DF_DATA_DIR to the folder with {TEST_502})")
+    if missing := missing_files(data_dir):
+        more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
+        pytest.skip(f"engine data not in {data_dir} (no {missing[0]}{more}): run `{FETCH_COMMAND}` (README, Data)")
     return data_dir
 
 

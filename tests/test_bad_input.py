@@ -58,7 +58,7 @@ from rclpy.parameter import Parameter, parameter_value_to_python
 from rclpy.serialization import serialize_message
 
 from h2df_training import cli
-from h2df_training.engine_data import TEST_502, default_data_dir
+from h2df_training.data_files import TEST_502, default_data_dir
 from ros_processes import ros_run, wait_until
 
 PPO = shipped_policy("ppo")

@@ -11,8 +11,9 @@ from h2df_plant.bag import bag_custom_data, message_class, read_messages
 from h2df_plant.signals import ACTUATOR_FIELDS, CYCLE_TIME_S, OUTPUT_FIELDS
 
 from h2df_training import cli
+from h2df_training.data_files import TEST_502
 from h2df_training.data_import import import_test_file
-from h2df_training.engine_data import ALIGNMENT, ROW_FILTER, TEST_502, p2m_from_timings_us
+from h2df_training.engine_data import ALIGNMENT, ROW_FILTER, p2m_from_timings_us
 
 SLICE = 600
 EngineCycle = message_class("h2df_msgs/msg/EngineCycle")

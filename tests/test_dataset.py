@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from h2df_plant.bag import BagWriter, message_class
 
+from h2df_training.data_files import TEST_502
 from h2df_training.data_import import import_test_file
 from h2df_training.dataset import load_dataset, read_cycles
-from h2df_training.engine_data import TEST_502
 
 ENGINE_CYCLE = "h2df_msgs/msg/EngineCycle"
 TOPIC = "/h2df/engine_cycle"

@@ -5,7 +5,8 @@ from __future__ import annotations
 import h5py
 import numpy as np
 import pytest
-from h2df_training.engine_data import TEST_502, read_test_file
+from h2df_training.data_files import TEST_502
+from h2df_training.engine_data import read_test_file
 
 
 @pytest.fixture(scope="module")

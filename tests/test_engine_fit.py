@@ -9,9 +9,10 @@ import numpy as np
 from h2df_plant.virtual_engine import DEFAULT_PARAMS_FILE, VirtualEngineParams, default_params, open_loop
 
 from h2df_training import cli
+from h2df_training.data_files import TEST_502
 from h2df_training.data_import import import_test_file
 from h2df_training.dataset import split_chronological
-from h2df_training.engine_data import TEST_502, AlignedCycles
+from h2df_training.engine_data import AlignedCycles
 from h2df_training.engine_fit import FitConfig, as_cycles, fit_engine, run_open_loop
 from h2df_training.metrics import fit_metrics
 

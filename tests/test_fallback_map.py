@@ -17,8 +17,8 @@ from h2df_plant.artifact import SPEC_FILE, WEIGHTS_FILE
 from h2df_plant.gru import load_plant
 
 from h2df_training.cli import main as h2df
+from h2df_training.data_files import TEST_502
 from h2df_training.data_import import import_test_file
-from h2df_training.engine_data import TEST_502
 from h2df_training.fallback_fit import FallbackFitConfig, FitData, settled, steady_state
 
 

@@ -9,7 +9,7 @@ from h2df_plant.gru import GruPlant, load_plant
 from h2df_plant.signals import ACTUATORS, OUTPUTS
 
 from h2df_training import cli
-from h2df_training.engine_data import TEST_502
+from h2df_training.data_files import TEST_502
 from h2df_training.matlab_model import evaluate_on_test_file, import_matlab_model, read_par
 
 PAR_0271 = "Par_2024_0008_0008_0271.mat"

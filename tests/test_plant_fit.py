@@ -10,9 +10,9 @@ import torch
 from h2df_plant.gru import load_plant
 
 from h2df_training import cli
+from h2df_training.data_files import TEST_502
 from h2df_training.data_import import import_test_file
 from h2df_training.dataset import load_dataset
-from h2df_training.engine_data import TEST_502
 from h2df_training.metrics import fit_metrics
 from h2df_training.plant_fit import FitConfig, PlantNetwork, load_config, train_network
 

@@ -18,17 +18,13 @@ Everything is converted to the units of the ROS messages (``h2df_plant.signals``
 
 from __future__ import annotations
 
-import os
 import pathlib
 from dataclasses import dataclass
 
 import h5py
 import numpy as np
 
-DATA_DIR_VARIABLE = "H2DF_DATA_DIR"
-"""Environment variable naming the folder of the engine data (default ``../shared/data/h2df_engine``)."""
-
-TEST_502 = "Test_502_NoPress.mat"
+from h2df_training.data_files import FETCH_COMMAND
 
 ROW_FILTER = "mabx_Control_Mode == 2 and mabx_DOI_H2 > 0"
 ALIGNMENT = ("inputs of row t with IMEP and MPRR of row t+1 (FPGA logs one row late) "
@@ -58,13 +54,6 @@ CONTEXT_SIGNALS = {
     "mabx_RngStop_Level2": 1.0,
 }
 FILTER_SIGNALS = ("mabx_Control_Mode",)
-
-
-def default_data_dir() -> pathlib.Path:
-    """``$H2DF_DATA_DIR``, else ``shared/data/h2df_engine`` beside the repository."""
-    if os.environ.get(DATA_DIR_VARIABLE):
-        return pathlib.Path(os.environ[DATA_DIR_VARIABLE])
-    return pathlib.Path(__file__).resolve().parents[3] / "shared" / "data" / "h2df_engine"
 
 
 @dataclass(frozen=True)
@@ -116,7 +105,7 @@ def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
     path = pathlib.Path(path)
     if not path.is_file():
         problem = "is a directory, not a logged test file" if path.is_dir() else "does not exist"
-        raise FileNotFoundError(f"{path} {problem} (the data is at the DOI in shared/data/h2df_engine/README.md)")
+        raise FileNotFoundError(f"{path} {problem} (`{FETCH_COMMAND}` downloads the public data; README, Data)")
     try:
         file = h5py.File(path, "r")
     except OSError as error:

@@ -33,6 +33,7 @@ from h2df_plant.artifact import file_sha256, provenance
 from h2df_plant.gru import DEFAULT_ARCHITECTURE, INPUT_SIGNALS, OUTPUT_SIGNALS, GruPlant, plant_spec, weight_shapes
 from h2df_plant.signals import ACTUATOR_NAMES, OUTPUT_NAMES
 
+from h2df_training.data_files import FETCH_COMMAND
 from h2df_training.dataset import Cycles, Scaling, split_chronological
 from h2df_training.engine_data import INPUT_SIGNALS as FILE_INPUTS
 from h2df_training.engine_data import OUTPUT_SIGNALS as FILE_OUTPUTS
@@ -61,7 +62,7 @@ FILE_UNIT_FACTORS = {**dict(zip(ACTUATOR_NAMES, FILE_INPUTS.values(), strict=Tru
 
 def _load_mat(path: pathlib.Path, what: str) -> dict:
     if not path.is_file():
-        raise FileNotFoundError(f"{path} does not exist ({what}; see shared/data/h2df_engine/README.md)")
+        raise FileNotFoundError(f"{path} does not exist ({what}; `{FETCH_COMMAND}` downloads the published models)")
     try:
         return scipy.io.loadmat(path, squeeze_me=True, struct_as_record=False)
     except (ValueError, TypeError, OSError, NotImplementedError) as error:   # MatReadError is a ValueError

@@ -9,8 +9,8 @@ import pathlib
 from h2df_plant.gru import GruPlant, load_plant, save_plant
 
 from h2df_training.cli import UserError, refuse_existing
+from h2df_training.data_files import TEST_502, default_data_dir
 from h2df_training.dataset import SPLITS, load_dataset
-from h2df_training.engine_data import TEST_502, default_data_dir
 from h2df_training.matlab_model import evaluate_on_test_file, import_matlab_model
 from h2df_training.metrics import format_metrics
 
