@@ -160,8 +160,8 @@ def mcap_cut(bag: pathlib.Path) -> None:
 
 
 def mcap_string_damaged(bag: pathlib.Path) -> None:
-    """Cycle 10's frame id given a string length of 2^24, as flipped bits leave it: the bag opens, but its 11th
-    message cannot be decoded."""
+    """Cycle 10's frame id given a string length of 2^24, as flipped bits leave it: the bag opens, but its chunk
+    fails its CRC when it is read."""
     mcap = next(bag.glob("*.mcap"))
     data = bytearray(mcap.read_bytes())
     at = -1
@@ -171,8 +171,8 @@ def mcap_string_damaged(bag: pathlib.Path) -> None:
     mcap.write_bytes(data)
 
 
-DAMAGED_ON_THE_WAY = (r"is damaged: reading stopped after 10 messages \(the last one reached: /h2df/engine_cycle at "
-                      r"log time 880000000 ns; SerdeError.*recover_bag.*record it again or import it again")
+DAMAGED_ON_THE_WAY = (r"is damaged: reading stopped after 0 messages \(the last one reached: none; Chunk checksum "
+                      r"mismatch.*recover_bag.*record it again or import it again")
 """What reading :func:`mcap_string_damaged`'s bag says."""
 
 

@@ -1,4 +1,4 @@
-"""A bag of h2df_msgs written with rosbags (rosbag2 layout, MCAP, metadata version 9) reads back equal
+"""A bag of h2df_msgs written by h2df_plant.bag (rosbag2 layout, MCAP, metadata version 9) reads back equal
 with rosbags and with the mcap library's ROS 2 decoder; a damaged one fails with one ValueError that names it."""
 
 from __future__ import annotations
@@ -10,10 +10,11 @@ import shutil
 import struct
 
 import pytest
-import yaml
-from h2df_plant.bag import BagWriter, bag_custom_data, message_class, read_messages
+from h2df_plant.bag import BagWriter, bag_custom_data, message_class, read_messages, typestore
+from h2df_plant.yaml12 import read_yaml, read_yaml_file
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
+from rosbags.rosbag2 import Reader
 
 ENGINE_CYCLE = "h2df_msgs/msg/EngineCycle"
 SELECTOR_STATUS = "h2df_msgs/msg/SelectorStatus"
@@ -69,13 +70,47 @@ def fields_equal(a, b) -> bool:
 
 
 def test_bag_is_rosbag2_mcap_version_9(bag):
-    metadata = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
-    assert metadata["version"] == 9
+    metadata = read_yaml_file(bag / "metadata.yaml")["rosbag2_bagfile_information"]
+    assert metadata["version"] == 9 and metadata["ros_distro"] == "jazzy"
     assert metadata["storage_identifier"] == "mcap"
     assert [f["path"] for f in metadata["files"]] == ["run_bag.mcap"]
     counts = {t["topic_metadata"]["name"]: t["message_count"] for t in metadata["topics_with_message_count"]}
     assert counts == {"/h2df/engine_cycle": 100, "/h2df/selector_status": 100}
     assert bag_custom_data(bag) == {"origin": "test"}
+    hashes = {t["topic_metadata"]["type_description_hash"] for t in metadata["topics_with_message_count"]}
+    assert hashes == {typestore().hash_rihs01(ENGINE_CYCLE), typestore().hash_rihs01(SELECTOR_STATUS)}
+
+
+RELIABLE_KEEP_LAST_50 = {
+    "history": "keep_last", "depth": 50, "reliability": "reliable", "durability": "volatile",
+    "deadline": {"sec": 9223372036, "nsec": 854775807}, "lifespan": {"sec": 9223372036, "nsec": 854775807},
+    "liveliness": "automatic", "liveliness_lease_duration": {"sec": 9223372036, "nsec": 854775807},
+    "avoid_ros_namespace_conventions": False}
+"""An offered QoS profile as the ROS 2 recorder writes it (metadata version 9: policies by name)."""
+
+
+def test_offered_qos_profiles_reach_metadata_mcap_channels_and_rosbags(tmp_path):
+    path = tmp_path / "bag"
+    with BagWriter(path) as writer:
+        writer.add_topic("/h2df/engine_cycle", ENGINE_CYCLE)
+        writer.add_topic("/h2df/selector_status", SELECTOR_STATUS)
+        writer.offer_qos("/h2df/engine_cycle", [RELIABLE_KEEP_LAST_50])
+        writer.write("/h2df/engine_cycle", 1, engine_cycle(0))
+    metadata = read_yaml_file(path / "metadata.yaml")["rosbag2_bagfile_information"]
+    offered = {t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"]
+               for t in metadata["topics_with_message_count"]}
+    assert offered == {"/h2df/engine_cycle": [RELIABLE_KEEP_LAST_50], "/h2df/selector_status": []}
+    with open(path / "bag.mcap", "rb") as f:
+        (channel,) = make_reader(f).get_summary().channels.values()
+    assert read_yaml(channel.metadata["offered_qos_profiles"], "channel") == [RELIABLE_KEEP_LAST_50]
+    reader = Reader(path)
+    reader.open()
+    try:
+        (qos,) = next(c for c in reader.connections if c.topic == "/h2df/engine_cycle").ext.offered_qos_profiles
+    finally:
+        reader.close()
+    assert (qos.history.name, qos.depth, qos.reliability.name, qos.durability.name) == (
+        "KEEP_LAST", 50, "RELIABLE", "VOLATILE")
 
 
 def test_rosbags_reads_back_every_message_equal(bag):
@@ -142,8 +177,9 @@ def flipped_bits(seed: int):
 
 
 def test_a_bag_with_flipped_bits_reads_or_fails_with_a_value_error_naming_it(bag, tmp_path):
-    """Each of 150 seeded copies reads (a flipped value goes unnoticed: rosbags writes chunks without a CRC) or
-    raises ValueError naming the bag and what to do; any other exception fails the test."""
+    """Each of 150 seeded copies reads (a flip in the summary's statistics or indexes can go unnoticed) or raises
+    ValueError naming the bag and what to do; any other exception fails the test. A flip inside the chunk, where
+    the messages are, is caught by the chunk's CRC."""
     refused = 0
     for seed in range(150):
         copy = damaged_copy(bag, tmp_path / str(seed), flipped_bits(seed))
@@ -172,7 +208,7 @@ def chunk_size_huge(data: bytearray) -> None:
 
 
 def frame_id_length_huge(data: bytearray) -> None:
-    """The string length of engine cycle 10's header frame id made 2^24: the 21st message cannot be decoded."""
+    """The string length of engine cycle 10's header frame id made 2^24, inside the chunk."""
     at = -1
     for _ in range(11):
         at = data.index(b"virtual_rig\x00", at + 1)
@@ -183,9 +219,8 @@ def frame_id_length_huge(data: bytearray) -> None:
     pytest.param(header_length_huge, r"cannot be read \(MemoryError\)", id="a record length beyond memory"),
     pytest.param(chunk_size_huge, r"reading stopped after 0 messages \(the last one reached: none; MemoryError\)",
                  id="a chunk size beyond memory"),
-    pytest.param(frame_id_length_huge, r"reading stopped after 20 messages \(the last one reached: /h2df/engine_cycle "
-                 r"at log time 800001000 ns; SerdeError: Invalid string length",
-                 id="a string length beyond the message"),
+    pytest.param(frame_id_length_huge, r"reading stopped after 0 messages \(the last one reached: none; "
+                 r"Chunk checksum mismatch", id="a string length changed inside the chunk"),
     pytest.param(lambda data: data.__delitem__(slice(len(data) // 2, None)), r"cannot be read \(File end magic",
                  id="cut in half"),
 ])
@@ -194,3 +229,20 @@ def test_a_damaged_bag_names_where_reading_stopped(damage, where, bag, tmp_path)
     with pytest.raises(ValueError, match=where) as refused:
         list(read_messages(copy))
     assert str(refused.value).startswith(str(copy)) and re.search(DAMAGED, str(refused.value))
+
+
+def test_a_message_that_does_not_decode_names_where_reading_stopped(tmp_path):
+    """A message whose bytes are not its type's CDR (written as a recorder writes what it receives): the messages
+    before it are read, then one ValueError names it."""
+    path = tmp_path / "bag"
+    with BagWriter(path) as writer:
+        writer.add_topic("/h2df/engine_cycle", ENGINE_CYCLE)
+        for k in range(20):
+            writer.write("/h2df/engine_cycle", k, engine_cycle(k))
+        writer.write_raw("/h2df/engine_cycle", 20, b"\x00\x01\x00\x00\xff\xff\xff\x00")
+    read = []
+    with pytest.raises(ValueError, match=r"reading stopped after 20 messages \(the last one reached: "
+                                         r"/h2df/engine_cycle at log time 20 ns; SerdeError") as refused:
+        read.extend(read_messages(path))
+    assert [m.cycle for _, _, m in read] == list(range(20))
+    assert str(refused.value).startswith(str(path)) and re.search(DAMAGED, str(refused.value))

@@ -1,57 +1,64 @@
-"""Reading and writing rosbag2 MCAP bags of h2df messages with rosbags (no ROS runtime needed).
+"""Reading and writing rosbag2 MCAP bags of h2df messages (no ROS runtime needed).
 
 Bags are rosbag2 directories (``metadata.yaml`` + one ``.mcap`` file, CDR,
-metadata version 9), readable by ``ros2 bag``, rosbags and the mcap tools.
-The h2df message types are registered from the ``.msg`` files that the
-``h2df_msgs`` package installs, found through the ament index.
+metadata version 9, profile ``ros2``), readable by ``ros2 bag``, rosbags and
+the mcap tools. They are written with the ``mcap`` library's writer and read
+with rosbags; the h2df message types are registered from the ``.msg`` files
+that the ``h2df_msgs`` package installs, found through the ament index.
+``metadata.yaml`` carries, as the ROS 2 recorder writes it, each topic's
+type, type hash and offered QoS profiles, and ``ros_distro: jazzy`` (the
+distribution whose message definitions the bags use).
 
 Crash safety (a recorder killed with SIGKILL keeps what it wrote up to its last
-:meth:`BagWriter.flush`). rosbags' MCAP writer keeps messages in an in-memory
-chunk until it holds 1 MiB, and writes the summary, the footer and
-``metadata.yaml`` only when the bag is closed; a killed writer would leave a
-file that neither rosbags nor the mcap library opens, and minutes of data in
-memory. :meth:`BagWriter.flush`, called at least once a second by the
+:meth:`BagWriter.flush`). The MCAP writer keeps messages in an in-memory
+chunk, and the summary, the footer and ``metadata.yaml`` come only when the bag
+is closed; a killed writer would leave a file that neither rosbags nor the mcap
+library opens. :meth:`BagWriter.flush`, called at least once a second by the
 recorder, therefore
 
-1. closes the pending chunk (the messages reach the file),
+1. ends the pending chunk and hands the file's bytes to the operating system
+   (the mcap writer's ``flush``; no fsync: a killed process loses nothing the
+   kernel has, a power cut may),
 2. ends the file provisionally with a DataEnd record and a footer without a
-   summary, which the next chunk overwrites (the final close writes the
-   indexed summary in its place),
-3. hands the bytes to the operating system (no fsync: a killed process loses
-   nothing the kernel has; a power cut may), and
-4. rewrites ``metadata.yaml`` (atomically, by rename) with the counts so far.
+   summary (:data:`OPEN_END`), which the next chunk overwrites (the final close
+   writes the indexed summary in its place), and
+3. rewrites ``metadata.yaml`` (atomically, by rename) with the counts so far.
 
 After a SIGKILL the bag is thus a complete, summary-less MCAP file that
 rosbags and the mcap library read by scanning (every message up to the last
 flush), with a ``metadata.yaml`` that lists every topic. Only a kill that lands
-inside a flush's few writes (microseconds), or, above 1 MiB of messages per
-flush period, after rosbags wrote a full chunk of its own, leaves a file
-without its end; :func:`recover_bag` cuts a torn last record off and ends the
-file as a flush does, and :func:`read_messages` names it when it meets such a
-bag. The flush uses rosbags' MCAP writer's ``chunk``, ``close_chunk`` and
-``bio`` (rosbags is pinned in ``requirements/base.txt``; the recorder's tests
-fail if they change).
+inside a flush's few writes, or after the writer ended a full chunk (1 MiB) of
+its own between flushes, leaves a file without its end; :func:`recover_bag`
+cuts a torn last record off and ends the file as a flush does, and
+:func:`read_messages` names it when it meets such a bag.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import functools
+import json
 import os
 import pathlib
 import struct
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
+from importlib.metadata import version
 
-import yaml
 from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import DataEnd, Footer
-from mcap.writer import MCAP0_MAGIC
-from rosbags.rosbag2 import Reader, ReaderError, StoragePlugin, Writer
+from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
+from rosbags.rosbag2 import Reader, ReaderError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
+from h2df_plant.yaml12 import read_yaml_file
+
 MESSAGE_PACKAGE = "h2df_msgs"
 METADATA_VERSION = 9
+ROS_DISTRO = "jazzy"
+"""The ROS 2 distribution of the bags' message definitions (the typestore's, :func:`typestore`)."""
+METADATA_FILE = "metadata.yaml"
 
 
 def _open_end() -> bytes:
@@ -98,6 +105,19 @@ def message_class(msgtype: str):
     return typestore().types[msgtype]
 
 
+@dataclasses.dataclass
+class _Topic:
+    """One declared topic of a bag being written."""
+
+    msgtype: str
+    type_hash: str
+    """Its type's RIHS01 hash, as rosidl computes it."""
+    offered_qos_profiles: list[dict]
+    count: int = 0
+    channel: int | None = None
+    """The MCAP channel's id, once its first message was written."""
+
+
 class BagWriter:
     """Writes messages (rosbags dataclasses or CDR bytes) into a new rosbag2 MCAP bag.
 
@@ -107,10 +127,19 @@ class BagWriter:
     """
 
     def __init__(self, path: str | pathlib.Path, custom_data: dict[str, str] | None = None) -> None:
-        self._writer = Writer(pathlib.Path(path), version=METADATA_VERSION, storage_plugin=StoragePlugin.MCAP)
-        for key, value in (custom_data or {}).items():
-            self._writer.set_custom_data(key, value)
-        self._connections: dict[str, object] = {}
+        self.path = pathlib.Path(path)
+        if self.path.exists():
+            raise FileExistsError(f"{self.path} exists already; a bag is never overwritten")
+        self._custom_data = dict(custom_data or {})
+        self._topics: dict[str, _Topic] = {}
+        self._schemas: dict[str, int] = {}
+        self._time_range = (2**63 - 1, 0)
+        self._file = None
+        self._mcap: Writer | None = None
+
+    @property
+    def _mcap_name(self) -> str:
+        return f"{self.path.name}.mcap"
 
     def __enter__(self) -> BagWriter:
         self.open()
@@ -121,64 +150,97 @@ class BagWriter:
 
     def open(self) -> None:
         """Create the bag directory and its MCAP file (what entering the ``with`` block does)."""
-        self._writer.open()
+        self.path.mkdir(parents=True)
+        self._file = (self.path / self._mcap_name).open("xb")
+        self._mcap = Writer(self._file, compression=CompressionType.NONE)
+        self._mcap.start(profile="ros2", library=f"h2df (mcap {version('mcap')})")
 
     def close(self) -> None:
         """Write the indexed summary and the final ``metadata.yaml`` (what leaving the ``with`` block does)."""
-        self._writer.close()
+        metadata = self._metadata()
+        self._mcap.add_metadata("rosbag2", {"serialized_metadata": json.dumps(metadata, indent=2)})
+        self._mcap.finish()
+        self._file.truncate()   # a provisional end longer than the summary would stay behind it
+        self._file.close()
+        self._write_metadata(metadata)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        """Declared topic -> messages written to it so far."""
+        return {topic: declared.count for topic, declared in self._topics.items()}
 
     def set_custom_data(self, key: str, value: str) -> None:
-        """Add ``key: value`` to the bag's ``custom_data`` (written when the bag is closed)."""
-        self._writer.set_custom_data(key, value)
+        """Add ``key: value`` to the bag's ``custom_data`` (in ``metadata.yaml`` from the next flush on)."""
+        self._custom_data[key] = value
 
-    def add_topic(self, topic: str, msgtype: str) -> None:
-        """Declare ``topic`` with its type; writing to an undeclared topic raises ``KeyError``."""
-        if topic not in self._connections:
-            self._connections[topic] = self._writer.add_connection(topic, msgtype, typestore=typestore())
+    def add_topic(self, topic: str, msgtype: str, offered_qos_profiles: Sequence[dict] = ()) -> None:
+        """Declare ``topic`` with its type and the QoS profiles its publishers offer (rosbag2's keys: ``history``,
+        ``depth``, ``reliability``, ...); writing to an undeclared topic raises ``KeyError``."""
+        if topic not in self._topics:
+            self._topics[topic] = _Topic(msgtype, typestore().hash_rihs01(msgtype), list(offered_qos_profiles))
+
+    def offer_qos(self, topic: str, offered_qos_profiles: Sequence[dict]) -> None:
+        """The QoS profiles that ``topic``'s publishers offer now: in ``metadata.yaml`` from the next flush on,
+        and in the MCAP channel if its first message is still to come."""
+        self._topics[topic].offered_qos_profiles = list(offered_qos_profiles)
 
     def write(self, topic: str, timestamp_ns: int, message: object) -> None:
         """Serialise ``message`` (a rosbags dataclass of the topic's type) and write it."""
-        connection = self._connections[topic]
-        self._writer.write(connection, timestamp_ns, typestore().serialize_cdr(message, connection.msgtype))
+        self.write_raw(topic, timestamp_ns, typestore().serialize_cdr(message, self._topics[topic].msgtype))
 
     def write_raw(self, topic: str, timestamp_ns: int, cdr: bytes) -> None:
         """Write an already CDR-serialised message (as a ROS subscription delivers it with ``raw=True``)."""
-        self._writer.write(self._connections[topic], timestamp_ns, cdr)
+        declared = self._topics[topic]
+        if declared.channel is None:
+            declared.channel = self._register_channel(topic, declared)
+        self._mcap.add_message(declared.channel, log_time=timestamp_ns, data=cdr, publish_time=timestamp_ns)
+        declared.count += 1
+        self._time_range = (min(self._time_range[0], timestamp_ns), max(self._time_range[1], timestamp_ns))
+
+    def _register_channel(self, topic: str, declared: _Topic) -> int:
+        """The MCAP channel of ``topic`` (and its type's schema, once per type), as rosbag2 writes them."""
+        if declared.msgtype not in self._schemas:
+            definition, _ = typestore().generate_msgdef(declared.msgtype, ros_version=2)
+            self._schemas[declared.msgtype] = self._mcap.register_schema(declared.msgtype, "ros2msg",
+                                                                         definition.encode())
+        return self._mcap.register_channel(topic, "cdr", self._schemas[declared.msgtype], {
+            "offered_qos_profiles": json.dumps(declared.offered_qos_profiles),
+            "topic_type_hash": declared.type_hash})
 
     def flush(self) -> None:
         """Make every message written so far readable from the files, even if this process is killed next.
 
-        Closes rosbags' pending chunk, ends the MCAP file provisionally (see
-        the module docstring), hands it to the operating system and rewrites
+        Ends the pending chunk, ends the MCAP file provisionally (see the
+        module docstring), hands it to the operating system and rewrites
         ``metadata.yaml`` with every declared topic and the counts so far.
         """
-        storage = self._writer.storage
-        if storage.chunk.msgs:
-            storage.close_chunk()
-        data_end = storage.bio.tell()
-        storage.bio.write(OPEN_END)
-        storage.bio.flush()
-        storage.bio.seek(data_end)   # the next chunk, or the final summary, overwrites the provisional end
-        self._write_metadata()
+        self._mcap.flush()
+        data_end = self._file.tell()
+        self._file.write(OPEN_END)
+        self._file.flush()
+        self._file.seek(data_end)   # the next chunk, or the final summary, overwrites the provisional end
+        self._write_metadata(self._metadata())
 
-    def _write_metadata(self) -> None:
-        """``metadata.yaml`` as rosbags writes it when closing, for the messages written so far."""
-        writer = self._writer
-        count = sum(writer.counts.values())
-        mcap_name = writer.storage.path.name
-        span = {"duration": {"nanoseconds": max(0, writer.max_timestamp - writer.min_timestamp)},
-                "starting_time": {"nanoseconds_since_epoch": writer.min_timestamp}}
-        topics = [{"topic_metadata": {"name": c.topic, "type": c.msgtype, "serialization_format": "cdr",
-                                      "offered_qos_profiles": [], "type_description_hash": c.digest},
-                   "message_count": writer.counts[c.id]} for c in writer.connections]
-        metadata = {"rosbag2_bagfile_information": {
-            "version": writer.version, "storage_identifier": "mcap", "relative_file_paths": [mcap_name], **span,
-            "message_count": count, "topics_with_message_count": topics, "compression_format": "",
-            "compression_mode": "", "files": [{"path": mcap_name, **span, "message_count": count}],
-            "custom_data": writer.custom_data or None, "ros_distro": "rosbags"}}
-        partial = writer.metapath.with_suffix(".yaml.tmp")
-        partial.write_text(yaml.dump(metadata, Dumper=getattr(yaml, "CSafeDumper", yaml.SafeDumper)))   # libyaml: fast
-        os.replace(partial, writer.metapath)
+    def _metadata(self) -> dict:
+        """The ``metadata.yaml`` content of the messages written so far, as the ROS 2 recorder writes it."""
+        count = sum(declared.count for declared in self._topics.values())
+        start, end = self._time_range if count else (0, 0)
+        span = {"duration": {"nanoseconds": end - start}, "starting_time": {"nanoseconds_since_epoch": start}}
+        topics = [{"topic_metadata": {"name": topic, "type": declared.msgtype, "serialization_format": "cdr",
+                                      "offered_qos_profiles": declared.offered_qos_profiles,
+                                      "type_description_hash": declared.type_hash},
+                   "message_count": declared.count} for topic, declared in self._topics.items()]
+        return {"rosbag2_bagfile_information": {
+            "version": METADATA_VERSION, "storage_identifier": "mcap", "relative_file_paths": [self._mcap_name],
+            **span, "message_count": count, "topics_with_message_count": topics, "compression_format": "",
+            "compression_mode": "", "files": [{"path": self._mcap_name, **span, "message_count": count}],
+            "custom_data": self._custom_data or None, "ros_distro": ROS_DISTRO}}
+
+    def _write_metadata(self, metadata: dict) -> None:
+        """``metadata.yaml``, atomically (by rename), as JSON: YAML 1.2 that is quick to write at every flush."""
+        partial = self.path / f"{METADATA_FILE}.tmp"
+        partial.write_text(json.dumps(metadata, indent=2) + "\n")
+        os.replace(partial, self.path / METADATA_FILE)
 
 
 WHAT_TO_DO = ("if its recorder was killed while writing, h2df_plant.bag.recover_bag (or `h2df report`) cuts off "
@@ -188,8 +250,8 @@ WHAT_TO_DO = ("if its recorder was killed while writing, h2df_plant.bag.recover_
 
 def _open_reader(path: pathlib.Path) -> Reader:
     """``path`` opened with rosbags; ``FileNotFoundError`` if it is no bag, ``ValueError`` if it is damaged."""
-    if not (path / "metadata.yaml").is_file():
-        raise FileNotFoundError(f"{path} is not a rosbag2 bag (no metadata.yaml)")
+    if not (path / METADATA_FILE).is_file():
+        raise FileNotFoundError(f"{path} is not a rosbag2 bag (no {METADATA_FILE})")
     reader = Reader(path)
     try:
         reader.open()
@@ -246,10 +308,10 @@ def read_messages(path: str | pathlib.Path, topics: Iterable[str] | None = None)
 
 def _bag_metadata(path: str | pathlib.Path) -> dict:
     """The ``rosbag2_bagfile_information`` of a bag's ``metadata.yaml``."""
-    metadata_file = pathlib.Path(path) / "metadata.yaml"
+    metadata_file = pathlib.Path(path) / METADATA_FILE
     if not metadata_file.is_file():
-        raise FileNotFoundError(f"{path} is not a rosbag2 bag (no metadata.yaml)")
-    return yaml.safe_load(metadata_file.read_text())["rosbag2_bagfile_information"]
+        raise FileNotFoundError(f"{path} is not a rosbag2 bag (no {METADATA_FILE})")
+    return read_yaml_file(metadata_file)["rosbag2_bagfile_information"]
 
 
 def bag_custom_data(path: str | pathlib.Path) -> dict[str, str]:
