@@ -19,7 +19,7 @@ WORKSPACE_SOURCES := $(shell find ros_ws/src -type f -not -path 'ros_ws/src/*/h2
 
 help:
 	@echo "make setup  - create .venv, install pinned dependencies, build ros_ws (idempotent)"
-	@echo "make demo   - set up if needed, then run the main end-to-end job"
+	@echo "make demo   - set up if needed, then run the main end-to-end job (DEMO_QUICK=1: a few hundred cycles a step)"
 	@echo "make test   - set up if needed, then run the whole test suite"
 	@echo "make bench  - measure every figure (bench/run_all.py) and compare the controllers on both plants (about 6 min);"
 	@echo "              keep the run in docs/bench/ and docs/comparison/ and rewrite the README's results"

@@ -1,4 +1,4 @@
-"""`h2df data fetch` against a real HTTP server on loopback, and where h2df looks for the data.
+"""`h2df data fetch` against a real HTTP server on loopback, where h2df looks for the data, and the demo without it.
 
 The server serves copies of the real data files in the data folder's layout; it can cut a response short, answer
 with an error, or ignore Range requests, as real servers and networks do.
@@ -7,8 +7,10 @@ with an error, or ignore Range requests, as real servers and networks do.
 from __future__ import annotations
 
 import http.server
+import os
 import pathlib
 import shutil
+import subprocess
 import threading
 import urllib.parse
 
@@ -17,6 +19,7 @@ import pytest
 from h2df_training import cli, data_files
 from h2df_training.data_files import DATA_FILES, TEST_502, default_data_dir, user_data_dir
 
+REPO = pathlib.Path(__file__).resolve().parents[1]
 CUT_AFTER = 1_000_000
 """Bytes of Test_502 (3.4 MB) the server sends before it drops the connection, in the cut-connection cases."""
 MODEL = "matlab_reference_model/Par_2024_0008_0008_0271.mat"
@@ -208,3 +211,22 @@ def test_the_data_folder_is_resolved_in_the_documented_order(tmp_path, monkeypat
     monkeypatch.setenv(data_files.DATA_DIR_VARIABLE, str(tmp_path / "chosen"))
     assert default_data_dir() == tmp_path / "chosen"   # the variable wins, data or not
 
+
+@pytest.mark.timeout(300)
+def test_the_demo_without_data_skips_the_data_steps_in_one_line_and_runs_the_rest(tmp_path):
+    empty = tmp_path / "no-data"
+    empty.mkdir()
+    run = tmp_path / "demo"
+    completed = subprocess.run([str(REPO / "scripts" / "demo.sh"), str(run)], capture_output=True, text=True,
+                               env={**os.environ, "H2DF_DATA_DIR": str(empty), "DEMO_QUICK": "1"}, timeout=280)
+    assert completed.returncode == 0, completed.stdout[-3000:] + completed.stderr[-3000:]
+    first = completed.stdout.splitlines()[0]
+    assert first.startswith(f"demo: no engine data in {empty}, so skipping steps 1-3") and "h2df data fetch" in first
+    assert not (run / "test502_bag").exists()
+    assert (run / "sysid_bag" / "metadata.yaml").is_file()
+    for algo in ("ppo", "td3"):
+        assert (run / f"validate_{algo}_gru.json").is_file()
+    for graph in ("cascade", "fallback", "ppo", "td3"):
+        assert (run / "graph" / graph / "metrics.json").is_file(), graph
+    assert (run / "graph" / "cascade" / "report.png").is_file()
+    assert f"demo finished: everything is in {run}" in completed.stdout
