@@ -97,11 +97,11 @@ def _download(file: DataFile, url: str, part: pathlib.Path, timeout_s: float) ->
     except urllib.error.HTTPError as error:
         if error.code == 416:   # the server's file is shorter than the .part: not the published one
             part.unlink()
-        raise FetchError(f"{file.path}: {url} answered HTTP {error.code} {error.reason}{resume}, "
-                         "or fetch from another server with --base-url") from None
+        raise FetchError(f"{file.path}: {url} answered HTTP {error.code} {error.reason}; run `{FETCH_COMMAND}` "
+                         "again later, or fetch from another server with --base-url") from None
     except urllib.error.URLError as error:
-        raise FetchError(f"{file.path}: cannot reach {url} ({error.reason}); check the network{resume}, "
-                         "or fetch from another server with --base-url") from None
+        raise FetchError(f"{file.path}: cannot reach {url} ({error.reason}); check the network and run "
+                         f"`{FETCH_COMMAND}` again, or fetch from another server with --base-url") from None
     except (OSError, http.client.HTTPException) as error:   # a reset connection, a timeout, a bad response
         raise FetchError(f"{file.path}: the download from {url} broke off after {have:,} of {file.size:,} "
                          f"bytes ({error or type(error).__name__}){resume}") from None
