@@ -228,7 +228,7 @@ def test_the_nmpc_node_beside_the_lockstep_plant_answers_each_cycle_with_the_nex
 
 @pytest.mark.parametrize("settings, message", [
     (None, "nmpc_config: {path} does not exist; give a YAML or JSON file of NmpcConfig settings"),
-    ("horizn: 3\n", "{path}: unknown NmpcConfig setting(s) horizn; known: horizon,"),
+    ("horizn: 3\n", "{path}: unknown setting(s) horizn; known: horizon,"),
     ("horizon: 0\n", "{path}: horizon and max_iterations must be at least 1"),
     ("solver: acados\n", "{path}: solver must be one of sqp, ipopt"),
 ])

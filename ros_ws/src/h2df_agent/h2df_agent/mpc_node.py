@@ -22,13 +22,12 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import dataclasses
 import os
 import pathlib
 import sys
 from collections.abc import Iterator
 
-import yaml
+from h2df_plant.config import load_config
 from h2df_plant.graph import run_node
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 
@@ -38,32 +37,18 @@ from h2df_agent.nmpc import GruNmpc, NmpcConfig
 
 
 def read_nmpc_config(path: str | pathlib.Path) -> NmpcConfig:
-    """``NmpcConfig`` with the settings of the YAML or JSON mapping in ``path`` (``""``: the defaults).
+    """``NmpcConfig`` with the settings of the YAML 1.2 or JSON mapping in ``path`` (``""``: the defaults), read as
+    ``h2df agent validate --nmpc-config`` reads it.
 
     ``FileNotFoundError`` for a missing file, ``ValueError`` naming the file
     and the setting for anything wrong in it.
     """
     if not str(path):
         return NmpcConfig()
-    path = pathlib.Path(path)
-    if not path.is_file():
+    if not pathlib.Path(path).is_file():
         raise FileNotFoundError(f"parameter nmpc_config: {path} does not exist; give a YAML or JSON file of "
                                 "NmpcConfig settings (h2df_agent.nmpc), or leave it empty for the defaults")
-    try:
-        settings = yaml.safe_load(path.read_text()) or {}   # JSON is YAML too
-    except yaml.YAMLError as error:
-        raise ValueError(f"{path}: not valid YAML or JSON ({error})") from None
-    if not isinstance(settings, dict):
-        raise ValueError(f"{path}: expected a mapping of setting: value, found {type(settings).__name__}")
-    known = [f.name for f in dataclasses.fields(NmpcConfig)]
-    unknown = sorted(set(settings) - set(known))
-    if unknown:
-        raise ValueError(f"{path}: unknown NmpcConfig setting(s) {', '.join(map(str, unknown))}; "
-                         f"known: {', '.join(known)}")
-    try:
-        return NmpcConfig(**settings)
-    except (TypeError, ValueError) as error:
-        raise ValueError(f"{path}: {error}") from None
+    return load_config(NmpcConfig(), path)
 
 
 @contextlib.contextmanager
