@@ -46,8 +46,7 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     goal): everything made while the node was built (modules, models,
     rclpy) is moved out of the garbage collector's generations
     (``gc.freeze``) before it spins, so that no collection inside a cycle
-    walks it: a full collection of an agent's ~50,000 start-up objects takes
-    about 10 ms, after the freeze well under 0.1 ms.
+    walks it (what that saves: docs/graph.md, Latency).
     """
     rclpy.init(args=args)
     node = None
