@@ -8,7 +8,7 @@ load request for k+1) and each cycle's figures are taken:
 - ``call_us``: the whole ``on_engine_cycle`` + ``on_reference`` of the cycle
   (with the core's bookkeeping), timed here.
 
-Median, p99 and max of each, per policy. Goal (issue 6): agent turnaround at
+Median, p99 and max of each, per policy. Goal: agent turnaround at
 most 1 ms at p99; this is the part of it that is the agent's own computation.
 
     python bench/bench_agent_core.py [--cycles N] [--json OUT.json]

@@ -1,6 +1,6 @@
 """Throughput of the H2DF-v0 env on one core: one env (steps/s) and the batched VecEnv (env-steps/s).
 
-Goals (issue 5): at least 20,000 steps/s for one env and 100,000 env-steps/s
+Goals: at least 20,000 steps/s for one env and 100,000 env-steps/s
 batched (16 or more plants). Each figure is the best of a few repeats of
 whole episodes (resets included), with constant actions, with and without
 state augmentation. The process is pinned to one CPU with one BLAS/OpenMP

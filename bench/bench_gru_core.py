@@ -1,6 +1,6 @@
 """Throughput of the NumPy GRU plant core: single steps per second and batched steps of 64 plants.
 
-Goals (issue 3): at least 50,000 single steps/s, and 64 batched plants at
+Goals: at least 50,000 single steps/s, and 64 batched plants at
 least 10x the single-step throughput per plant. Prints the figures and, with
 ``--json OUT``, writes them.
 

@@ -1,6 +1,6 @@
 """Compute time per cycle of the GRU NMPC against the PPO policy, on the same plant, load cycle and machine.
 
-Goal (issue 7): policy evaluation at least 50 times faster than the NMPC solve
+Goal: policy evaluation at least 50 times faster than the NMPC solve
 (the paper: 6 times), with the NMPC at its default formulation
 (``h2df_agent.nmpc.NmpcConfig()``, the public H2DF NMPC's).
 

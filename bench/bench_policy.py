@@ -1,6 +1,6 @@
 """Time per action of the NumPy policy runtime (``h2df_agent.policy.Policy.act``), one observation and batched.
 
-Goal (issue 5): at most 20 microseconds per action for one observation.
+Goal: at most 20 microseconds per action for one observation.
 Prints the figures and, with ``--json OUT``, writes them.
 
     python bench/bench_policy.py [--policy POLICY_DIR] [--json OUT.json]

@@ -1,4 +1,4 @@
-"""The soak run (issue 8): the full graph for an hour at real time, and what it costs over time.
+"""The soak run: the full graph for an hour at real time, and what it costs over time.
 
 The graph as ``h2df rig run --plant mabx --clock realtime`` makes it (the
 virtual MABX and the bridge over UDP, the PPO and TD3 agents, the selector, the

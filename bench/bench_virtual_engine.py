@@ -2,7 +2,7 @@
 
 Throughput: single steps per second of one engine, and engine-steps per
 second of batches (one process, one BLAS thread, best of a few repeats).
-Fidelity (issue 4 goal: RMSPE at most 8 % per output on the last 5 %): the
+Fidelity (goal: RMSPE at most 8 % per output on the last 5 %): the
 engine run open loop over the recorded actuation, variability off and on.
 Sensitivities: least-squares slopes of the outputs on the actuation, fitted
 to the measured data and to the engine's open-loop outputs over the same

@@ -55,19 +55,19 @@ REPOSITORY = pathlib.Path(__file__).resolve().parent.parent
 PLANT_FIT_METRICS = REPOSITORY / "docs" / "plant_test502" / "metrics.json"
 """What ``make plant-model`` recorded of the shipped plant's fit."""
 PUBLISHED_MODEL_TEST_RMSE = {"imep": 0.152, "nox": 25.7, "soot": 0.086, "mprr": 1.13}
-"""The published MATLAB model 0271's RMSE on the same last 5 % of Test_502 (issue 2's goal for the fit)."""
+"""The published MATLAB model 0271's RMSE on the same last 5 % of Test_502 (the fit's goal)."""
 PUBLISHED_MODEL_TEST_RMSPE = {"imep": 1.96, "nox": 2.47, "soot": 3.92, "mprr": 3.38}
 """Its RMSPE there [%] (``h2df plant eval`` of the imported model)."""
 PAPER_RMSPE_PCT = 4.6
 """The paper's claim: every output's RMSPE below this."""
 FIT_GOAL_S = 600.0
-"""Issue 2: the full default fit in at most 10 minutes (the published MATLAB training took 73)."""
+"""The goal: the full default fit in at most 10 minutes (the published MATLAB training took 73)."""
 SYSID_CYCLES = 85_000
 """The paper's system-identification run."""
 SYSID_GOAL_S = 90.0
-"""Issue 3: 1,000 cycles/s over UDP, so 85,000 cycles in under 90 s."""
+"""The goal: 1,000 cycles/s over UDP, so 85,000 cycles in under 90 s."""
 FUZZ_GOAL_INPUTS = 1_000_000
-"""Issue 3: a million datagrams through the codec and the receive path."""
+"""The goal: a million datagrams through the codec and the receive path."""
 
 
 @dataclass(frozen=True)
@@ -304,7 +304,7 @@ def sysid_figures(config: SuiteConfig, runs: pathlib.Path) -> tuple[dict[str, Fi
     return {"sysid": Figure(
         f"time to record {SYSID_CYCLES:,} sysid cycles (virtual MABX, lockstep over UDP, into MCAP)", extrapolated,
         "s", f"{extrapolated:.0f} s ({rate:,.0f} cycles/s over {summary['cycles']:,} cycles in "
-             f"{summary['seconds']:.1f} s)", f"< {SYSID_GOAL_S:.0f} s (issue 3: 1,000 cycles/s)",
+             f"{summary['seconds']:.1f} s)", f"< {SYSID_GOAL_S:.0f} s (1,000 cycles/s)",
         extrapolated < SYSID_GOAL_S, f"h2df rig sysid --cycles {config.sysid_cycles} --out BAG",
         f"extrapolated: {SYSID_CYCLES:,} / the rate of a {config.sysid_cycles:,}-cycle run, whose time includes "
         "starting the bridge and the virtual MABX",

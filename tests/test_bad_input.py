@@ -1,6 +1,6 @@
 """Bad input at the bench: what a user can get wrong, and that h2df refuses it in one line that says what to do.
 
-Each case asserts the whole promise (issue 8): a clear error, exit status 2 (the ``h2df`` commands and the
+Each case asserts the whole promise: a clear error, exit status 2 (the ``h2df`` commands and the
 nodes alike), nothing half started (no run directory, bag or output file left behind) and nothing
 overwritten (an existing output is byte-identical afterwards). Datagrams off the wire get the bridge's own
 promise: every one lands in the counter it belongs in, and none breaks the receive path.

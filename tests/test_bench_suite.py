@@ -17,7 +17,7 @@ BENCH = pathlib.Path(__file__).resolve().parent.parent / "bench"
 FIGURES = ("policy_vs_nmpc", "agent_step_vs_nmpc_step", "policy_runtime", "agent_turnaround", "selector_turnaround",
            "loop_latency", "lockstep_gru", "lockstep_mabx", "lockstep_bridge", "env_single", "env_batched",
            "gru_core_single", "gru_core_batched", "plant_fit_time", "plant_fit_accuracy", "sysid", "codec_fuzz")
-"""The figures the suite promises (README, issue 7)."""
+"""The figures the suite promises (the README's Results)."""
 
 
 @pytest.fixture(scope="module")

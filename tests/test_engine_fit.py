@@ -17,7 +17,7 @@ from h2df_training.engine_fit import FitConfig, as_cycles, fit_engine, run_open_
 from h2df_training.metrics import fit_metrics
 
 FIDELITY_GOAL_RMSPE = 8.0
-"""Issue 4's goal on Test_502's last 5 %, per output."""
+"""The virtual engine's fidelity goal on Test_502's last 5 %, per output (docs/virtual_engine.md)."""
 
 
 def _first(aligned: AlignedCycles, n: int) -> AlignedCycles:

@@ -1,4 +1,4 @@
-"""The fault matrix (issue 8): the whole graph on the virtual rig, every node a real process, faults injected.
+"""The fault matrix: the whole graph on the virtual rig, every node a real process, faults injected.
 
 Four runs through the MABX bridge and the virtual MABX (``h2df_bringup.rig``),
 each shared by the faults it injects one after the other (module-scoped

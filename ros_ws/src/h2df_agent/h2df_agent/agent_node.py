@@ -10,7 +10,7 @@ name it so; several agents run side by side, one process each) with parameters:
 - ``observer``: the GRU plant artifact the policy was trained on, its state observer; ``""`` takes the one the
   policy names. Either way its hash must be the one in the policy's spec.
 - ``fault``, ``fault_delay_s``, ``fault_start_cycle``: the test rig's fault injection for the fault matrix
-  (issue 8). From candidate cycle ``fault_start_cycle`` on, ``fault:=nan`` or ``fault:=inf`` publishes every
+  (tests/test_fault_matrix.py). From candidate cycle ``fault_start_cycle`` on, ``fault:=nan`` or ``fault:=inf`` publishes every
   actuation value as NaN or +infinity, and ``fault:=late`` waits ``fault_delay_s`` before publishing each
   candidate. ``""`` (the default): no fault. On the command line quote the text (``-p 'fault:="nan"'``): a bare
   ``nan`` or ``inf`` reads as a number. Never set on a real engine: the selector must reject such candidates,
