@@ -44,7 +44,7 @@ from tqdm import tqdm
 
 from h2df_mabx_bridge import bridge_node
 from h2df_mabx_bridge.codec import ActuationCommand, CycleReport, Heartbeat, Mode, Role, encode
-from h2df_mabx_bridge.diagnostics import values_of
+from h2df_plant.diagnostics import values_of
 from h2df_mabx_bridge.link import LinkConfig, ReceiveLink
 from bench_fuzz import FuzzConfig, fuzz_receive_path
 from timing import write_result

@@ -45,9 +45,9 @@ import matplotlib
 import numpy as np
 from h2df_bringup.rig import RigConfig, RigRun, plan_graph
 from h2df_mabx_bridge.bridge_node import DIAGNOSTIC_NAME as BRIDGE
-from h2df_mabx_bridge.diagnostics import values_of
 from h2df_mabx_bridge.virtual_mabx import DIAGNOSTIC_NAME as VIRTUAL_MABX
 from h2df_plant.bag import read_messages
+from h2df_plant.diagnostics import values_of
 from h2df_plant.signals import CYCLE_TIME_S
 from h2df_plant.topics import DIAGNOSTICS_TOPIC
 from h2df_training.report import read_run, run_metrics

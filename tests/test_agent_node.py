@@ -17,7 +17,8 @@ from h2df_agent.agent_core import shipped_policy
 from h2df_msgs.msg import Actuation, EngineCycle, LoadReference, PolicyAction
 from h2df_plant import signals
 from h2df_plant.graph import (ACTUATION_TOPIC, CANDIDATE_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC,
-                              REFERENCE_TOPIC, ns_from_stamp)
+                              REFERENCE_TOPIC)
+from h2df_plant.stamps import ns_from_stamp
 
 from ros_processes import ros_run, wait_until
 
@@ -178,7 +179,8 @@ def run_to_exit(parameters: dict, log_dir, executable: str = "agent_node") -> tu
     ({"agent": "agent-1"}, "use letters, digits and _"),
     ({"fault": "sometimes"}, "fault='sometimes'; use one of nan, inf, late"),
     ({"fault": "late"}, "fault:=late needs fault_delay_s:=<seconds> above 0"),
-    ({"fault": "late", "fault_delay_s": 1}, "give it with a decimal point, e.g. fault_delay_s:=1.0"),
+    ({"fault": "late", "fault_delay_s": 1}, "give fault_delay_s as a float, with a decimal point: fault_delay_s:=1.0"),
+    ({"fault_start_cycle": -1}, "parameter fault_start_cycle=-1 must be >= 0"),
 ])
 def test_bad_parameters_exit_2_saying_what_to_do(parameters, message, tmp_path):
     status, log = run_to_exit(parameters, tmp_path)

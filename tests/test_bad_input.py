@@ -353,9 +353,9 @@ def test_an_existing_json_output_is_refused_before_anything_runs(command, existi
 
 @pytest.mark.parametrize(("package", "executable", "parameters", "message"), [
     pytest.param("h2df_plant", "plant_node", {"deadline_s": "fast"},
-                 r"'deadline_s' to 'fast' of type 'STRING', expecting type 'DOUBLE'.*give the value in the "
-                 r"parameter's type", id="plant_node: a string for a float"),
-    pytest.param("h2df_plant", "plant_node", {"n_cycles": -3}, r"n_cycles=-3 must be >= 0 \(0: run until stopped\)",
+                 r"'deadline_s' to 'fast' of type 'STRING', expecting type 'DOUBLE'.*give deadline_s as a float, "
+                 r"with a decimal point: deadline_s:=1.0", id="plant_node: a string for a float"),
+    pytest.param("h2df_plant", "plant_node", {"n_cycles": -3}, r"n_cycles=-3 must be >= 0 \(.*0: run until stopped\)",
                  id="plant_node: negative cycle count"),
     pytest.param("h2df_plant", "plant_node", {"min_subscribers": -1}, r"min_subscribers=-1 must be >= 0",
                  id="plant_node: negative subscriber count"),
@@ -369,9 +369,11 @@ def test_an_existing_json_output_is_refused_before_anything_runs(command, existi
                  r"weights\.npz: not a readable \.npz file .*h2df agent fit-fallback",
                  id="selector_node: fallback map cut short"),
     pytest.param("h2df_mabx_bridge", "bridge_node", {"deadline_s": -0.04, "local_port": 0},
-                 r"deadline_s=-0.04: must be above 0 s", id="bridge_node: negative deadline"),
+                 r"deadline_s=-0.04 must be finite and >= 0.001", id="bridge_node: negative deadline"),
     pytest.param("h2df_mabx_bridge", "bridge_node", {"local_port": 70000},
-                 r"cannot receive on 127\.0\.0\.1:70000 .*set local_address/local_port", id="bridge_node: no port"),
+                 r"local_port=70000 must be in \[0, 65535\]", id="bridge_node: no port"),
+    pytest.param("h2df_mabx_bridge", "bridge_node", {"local_address": "192.0.2.1"},
+                 r"cannot receive on 192\.0\.2\.1:50101 .*set local_address/local_port", id="bridge_node: not ours"),
     pytest.param("h2df_mabx_bridge", "virtual_mabx", {"port": 0, "engine_params": File("params.json", None)},
                  r"no virtual engine parameter file there", id="virtual_mabx: missing engine parameters"),
     pytest.param("h2df_mabx_bridge", "virtual_mabx", {"port": 70000},

@@ -18,14 +18,14 @@ import time
 import numpy as np
 import pytest
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from h2df_msgs.msg import Actuation, EngineCycle, LoadReference
 from h2df_plant import signals
+from h2df_plant.diagnostics import values_of
 from h2df_plant.graph import ACTUATION_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
 
 from h2df_mabx_bridge import bridge_node, virtual_mabx
 from h2df_mabx_bridge.codec import ActuationCommand, CycleReport, Heartbeat, Mode, Role, encode
-from h2df_mabx_bridge.diagnostics import ERROR, values_of
 from h2df_mabx_bridge.link import LinkConfig, ReceiveLink
 from h2df_mabx_bridge.mabx_server import VirtualMabx, VirtualMabxConfig
 from ros_processes import free_udp_port, ros_run, wait_until
@@ -214,8 +214,8 @@ def test_the_plain_command_refuses_bad_options(options, message):
 
 @pytest.mark.parametrize("parameters, message", [
     ({"mabx_address": "mabx.local"}, "mabx_address='mabx.local': must be an IPv4 address"),
-    ({"mabx_port": 0}, "mabx_port=0: must be a UDP port"),
-    ({"timeout_s": 0.0}, "timeout_s=0.0: must be above 0 s"),
+    ({"mabx_port": 0}, "parameter mabx_port=0 must be in [1, 65535]"),
+    ({"timeout_s": 0.0}, "parameter timeout_s=0.0 must be finite and >= 0.001"),
 ])
 def test_the_bridge_refuses_bad_parameters_before_it_starts(tmp_path, parameters, message):
     with ros_run("h2df_mabx_bridge", "bridge_node", {"local_port": 0, **parameters}, log_dir=tmp_path) as process:
@@ -379,6 +379,6 @@ def test_a_silent_mabx_is_a_fault_announced_and_nothing_stale_is_forwarded(loop,
     assert mabx["injected_silenced"] == 8 and bridge["timeouts"] == 1 and bridge["gaps"] == 8
     numbers = loop.numbers()
     assert numbers == sorted(set(numbers)) and not set(range(60, 68)) & set(numbers)
-    errors = [(message, seen) for level, message, seen in loop.bridge_history if level == ERROR]
+    errors = [(message, seen) for level, message, seen in loop.bridge_history if level == DiagnosticStatus.ERROR]
     assert errors and all("silent" in message for message, _ in errors)
     assert all(loop.cycles[seen - 1].cycle == 59 for _, seen in errors)  # nothing forwarded while silent

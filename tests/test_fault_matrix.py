@@ -42,7 +42,7 @@ from h2df_mabx_bridge.bridge_node import DIAGNOSTIC_NAME as BRIDGE
 from h2df_mabx_bridge.virtual_mabx import DIAGNOSTIC_NAME as VIRTUAL_MABX
 from h2df_plant import signals
 from h2df_plant.bag import bag_message_counts, message_class, read_messages, recover_bag
-from h2df_plant.graph import ns_from_stamp
+from h2df_plant.stamps import ns_from_stamp
 from h2df_plant.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES,
                                SELECTOR_STATUS_TOPIC)
 

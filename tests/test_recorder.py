@@ -92,7 +92,7 @@ def test_existing_bag_is_refused_and_left_untouched(tmp_path):
 @pytest.mark.parametrize("parameters, message", [
     ({"run_dir": ""}, "parameter run_dir is required"),
     ({"topics": ["/h2df/engine_cycle", "/h2df/enigne_cycle"]}, "unknown /h2df/enigne_cycle; known: /h2df/engine_cycle"),
-    ({"flush_period_s": 2.0}, r"flush_period_s=2.0 must be in \(0, 1.0\]"),
+    ({"flush_period_s": 2.0}, r"flush_period_s=2.0 must be in \[0.01, 1.0\]"),
     ({"topics": []}, r"parameter topics is empty: give the topics to record, e.g. .*or leave it out"),
 ])
 def test_bad_parameters_exit_2_with_what_to_do(parameters, message, tmp_path):

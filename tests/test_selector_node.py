@@ -179,9 +179,10 @@ def test_candidates_are_chosen_or_rejected_with_the_reason_and_force_switches_at
 
 
 @pytest.mark.parametrize(("parameters", "message"), [
-    ({"margin": 1.5}, r"margin must be in [0, 1)"),
+    ({"margin": 1.5}, "parameter margin=1.5 must be in [0.0, 1.0]"),
+    ({"margin": 1.0}, "margin must be in [0, 1)"),
     ({"force": "mpc"}, "force='mpc' is neither a configured agent"),
-    ({"deadline_s": 0.0}, "deadline_s=0.0 must be a positive number"),
+    ({"deadline_s": 0.0}, "parameter deadline_s=0.0 must be in [0.001, 10.0]"),
     ({"agents": ["ppo", "fallback"]}, "may not be called fallback"),
     ({"transient_order": ["tdd3", "ppo"]}, "transient_order names tdd3, which is not among the agents [ppo, td3]"),
     ({"agents": [], "steady_order": ["ppo"]}, "steady_order names ppo, which is not among the agents []"),

@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import pathlib
 
-from h2df_plant.bag import BagWriter, message_class
-from h2df_plant.graph import ENGINE_CYCLE_TOPIC
 from h2df_plant.artifact import file_sha256
+from h2df_plant.bag import BagWriter, message_class
 from h2df_plant.signals import ACTUATOR_FIELDS, CYCLE_TIME_S, OUTPUT_FIELDS
+from h2df_plant.stamps import stamp_from_ns
+from h2df_plant.topics import ENGINE_CYCLE_TOPIC
 
 from h2df_training.engine_data import ALIGNMENT, ROW_FILTER, read_test_file
 
@@ -40,7 +41,6 @@ def import_test_file(source: str | pathlib.Path, bag_dir: str | pathlib.Path, li
 
     EngineCycle = message_class(ENGINE_CYCLE_TYPE)
     Header = message_class("std_msgs/msg/Header")
-    Time = message_class("builtin_interfaces/msg/Time")
     custom_data = {
         "source_file": source.name,
         "source_sha256": file_sha256(source),
@@ -58,8 +58,7 @@ def import_test_file(source: str | pathlib.Path, bag_dir: str | pathlib.Path, li
             safety_stops = ((EngineCycle.SAFETY_STOP_LEVEL1 if cycles.safety_stop_level1[i] else 0)
                             | (EngineCycle.SAFETY_STOP_LEVEL2 if cycles.safety_stop_level2[i] else 0))
             message = EngineCycle(
-                header=Header(stamp=Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000),
-                              frame_id=frame_id),
+                header=Header(stamp=stamp_from_ns(stamp_ns), frame_id=frame_id),
                 cycle=row, source=EngineCycle.SOURCE_IMPORT,
                 **{field: float(v) for field, v in zip(OUTPUT_FIELDS, cycles.outputs[i])},
                 **{field: float(v) for field, v in zip(ACTUATOR_FIELDS, cycles.actuation[i])},

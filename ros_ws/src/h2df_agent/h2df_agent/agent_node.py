@@ -37,13 +37,13 @@ import re
 import time
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from builtin_interfaces.msg import Time
 from h2df_msgs.msg import EngineCycle, LoadReference, PolicyAction
 from h2df_plant import signals
-from h2df_plant.graph import (CANDIDATE_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC,
-                              run_node, stamp_from_ns)
-from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.exceptions import InvalidParameterTypeException
+from h2df_plant.diagnostics import OK, WARN, Health
+from h2df_plant.graph import (CANDIDATE_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, DiagnosticsPublisher,
+                              declare_parameter, run_node)
+from h2df_plant.stamps import stamp_from_ns
 from rclpy.node import Node
 
 from h2df_agent.agent_core import AgentCore, Candidate, Controller, PolicyController, shipped_policy
@@ -52,9 +52,6 @@ from h2df_agent.policy import load_policy
 FAULT_VALUES = {"nan": math.nan, "inf": math.inf}
 """What ``fault:=nan|inf`` writes into every actuation value of a candidate."""
 FAULTS = ("", *FAULT_VALUES, "late")
-TYPE_HINTS = {str: "give it as quoted text, -p '{name}:=\"VALUE\"' (a bare nan or inf reads as a number)",
-              float: "give it with a decimal point, e.g. {name}:=1.0", int: "give it as a whole number"}
-"""How to write a parameter of each type on the command line, for the error when it came with another type."""
 
 
 class AgentNode(Node):
@@ -68,29 +65,27 @@ class AgentNode(Node):
 
     def __init__(self) -> None:
         super().__init__("agent")
-        self._agent = self._parameter("agent", self.DEFAULT_AGENT,
-                                      "agent name: in each candidate and the diagnostics name agent_<agent>")
-        self._fault = self._parameter("fault", "", "test-rig fault injection: empty (none) | nan | inf | late")
-        self._fault_delay_s = self._parameter("fault_delay_s", 0.0, "fault:=late: delay before each candidate, s")
-        self._fault_start_cycle = self._parameter("fault_start_cycle", 0, "first candidate cycle with the fault")
+        self._agent = declare_parameter(self, "agent", self.DEFAULT_AGENT,
+                                        "agent name: in each candidate and the diagnostics name agent_<agent>")
+        self._fault = declare_parameter(self, "fault", "", "test-rig fault injection: empty (none) | nan | inf | late")
+        self._fault_delay_s = declare_parameter(self, "fault_delay_s", 0.0, "fault:=late: delay before each "
+                                                "candidate, s", bounds=(0.0, None))
+        self._fault_start_cycle = declare_parameter(self, "fault_start_cycle", 0, "first candidate cycle with the "
+                                                    "fault", bounds=(0, None))
 
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self._agent):
             raise ValueError(f"parameter agent={self._agent!r}: use letters, digits and _ (it names the node "
                              "agent_<agent>), e.g. agent:=ppo")
         if self._fault not in FAULTS:
             raise ValueError(f"parameter fault={self._fault!r}; use one of nan, inf, late, or leave it empty")
-        if not (math.isfinite(self._fault_delay_s) and self._fault_delay_s >= 0.0):
-            raise ValueError(f"parameter fault_delay_s={self._fault_delay_s} must be a finite delay >= 0 s")
         if self._fault == "late" and self._fault_delay_s == 0.0:
             raise ValueError("fault:=late needs fault_delay_s:=<seconds> above 0")
-        if self._fault_start_cycle < 0:
-            raise ValueError(f"parameter fault_start_cycle={self._fault_start_cycle} must be >= 0")
         controller, self._artifact = self.make_controller()
         self._core = AgentCore(controller)
         self._non_finite_reported = 0
 
         self._publisher = self.create_publisher(PolicyAction, CANDIDATE_TOPIC, CYCLE_QOS)
-        self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        self._diagnostics = DiagnosticsPublisher(self, f"h2df_agent: agent_{self._agent}", self._artifact)
         self.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, self._on_engine_cycle, CYCLE_QOS)
         self.create_subscription(LoadReference, REFERENCE_TOPIC, self._on_reference, CYCLE_QOS)
         self.create_timer(1.0, self._publish_diagnostics)
@@ -106,19 +101,12 @@ class AgentNode(Node):
         policy of parameter ``policy`` with its observer. A bad value or
         artifact raises ``ValueError``.
         """
-        policy_path = self._parameter("policy", "", "policy artifact directory; empty: the shipped policy "
-                                                    "h2df_agent/data/policies/<agent>")
-        observer = self._parameter("observer", "", "GRU plant artifact the policy was trained on (its state "
-                                                   "observer, hash-checked); empty: the one the policy names")
+        policy_path = declare_parameter(self, "policy", "", "policy artifact directory; empty: the shipped policy "
+                                                            "h2df_agent/data/policies/<agent>")
+        observer = declare_parameter(self, "observer", "", "GRU plant artifact the policy was trained on (its state "
+                                                           "observer, hash-checked); empty: the one the policy names")
         policy_dir = policy_path or shipped_policy(self._agent)
         return PolicyController(load_policy(policy_dir), observer or None), str(policy_dir)
-
-    def _parameter(self, name: str, default, description: str):
-        """The value of the declared parameter ``name``; ``ValueError`` saying how to write it if its type is wrong."""
-        try:
-            return self.declare_parameter(name, default, ParameterDescriptor(description=description)).value
-        except InvalidParameterTypeException as error:
-            raise ValueError(f"{error}; {TYPE_HINTS[type(default)].format(name=name)}") from None
 
     def _on_engine_cycle(self, message: EngineCycle) -> None:
         received_ns = self.get_clock().now().nanoseconds
@@ -144,7 +132,7 @@ class AgentNode(Node):
                 actuation = np.full(len(signals.ACTUATORS), FAULT_VALUES[self._fault])
         message = PolicyAction(cycle=candidate.cycle, answers_cycle=candidate.answers_cycle, agent=self._agent,
                                compute_time_us=candidate.compute_time_us,
-                               received_stamp=stamp_from_ns(candidate.received_ns))
+                               received_stamp=stamp_from_ns(candidate.received_ns, Time))
         for name, value in zip(signals.ACTUATOR_FIELDS, actuation):
             setattr(message, name, float(value))
         message.header.stamp = self.get_clock().now().to_msg()
@@ -157,26 +145,21 @@ class AgentNode(Node):
         self._non_finite_reported = self._core.counters.non_finite_inputs
         text = f"dropped {what}: not finite; no candidate from it, resynchronising at the next good cycle"
         self.get_logger().warning(text, throttle_duration_sec=1.0)
-        self._publish_diagnostics(DiagnosticStatus.WARN, text)
+        self._publish_diagnostics(WARN, text)
 
-    def _publish_diagnostics(self, level: bytes | None = None, text: str | None = None) -> None:
+    def _publish_diagnostics(self, level: int | None = None, text: str | None = None) -> None:
         """The counters and the controller's values; by default OK (WARN while a fault is injected)."""
         if level is None:
-            level = DiagnosticStatus.WARN if self._fault else DiagnosticStatus.OK
+            level = WARN if self._fault else OK
             if self._fault:
                 text = f"fault injection {self._fault} from cycle {self._fault_start_cycle}"
             elif self._core.last_cycle is None:
                 text = "waiting for engine cycles"
             else:
                 text = "running"
-        status = DiagnosticStatus(name=f"h2df_agent: agent_{self._agent}", hardware_id=self._artifact,
-                                  level=level, message=text)
         values = {**self._core.counters.as_dict(), "last_cycle": self._core.last_cycle,
                   **self._core.controller.diagnostics()}
-        status.values = [KeyValue(key=key, value=str(value)) for key, value in values.items()]
-        array = DiagnosticArray(status=[status])
-        array.header.stamp = self.get_clock().now().to_msg()
-        self._diagnostics.publish(array)
+        self._diagnostics.publish(Health(level, text, values))
 
 
 def main(args: list[str] | None = None) -> None:

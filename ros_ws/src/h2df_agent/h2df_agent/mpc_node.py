@@ -28,7 +28,7 @@ import sys
 from collections.abc import Iterator
 
 from h2df_plant.config import load_config
-from h2df_plant.graph import run_node
+from h2df_plant.graph import declare_parameter, run_node
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 
 from h2df_agent.agent_core import Controller, NmpcController
@@ -81,10 +81,10 @@ class MpcNode(AgentNode):
 
     def make_controller(self) -> tuple[Controller, str]:
         """The NMPC of parameters ``model`` and ``nmpc_config``, with the model's directory (the artifact it runs)."""
-        model = self._parameter("model", "", "GRU plant artifact the NMPC predicts with (and its state observer); "
-                                             "empty: the shipped plant")
-        config_file = self._parameter("nmpc_config", "", "YAML or JSON file overriding NmpcConfig settings "
-                                                         "(h2df_agent.nmpc); empty: the public H2DF NMPC's")
+        model = declare_parameter(self, "model", "", "GRU plant artifact the NMPC predicts with (and its state "
+                                                     "observer); empty: the shipped plant")
+        config_file = declare_parameter(self, "nmpc_config", "", "YAML or JSON file overriding NmpcConfig settings "
+                                                                 "(h2df_agent.nmpc); empty: the public H2DF NMPC's")
         config = read_nmpc_config(config_file)
         model_dir = pathlib.Path(model) if model else DEFAULT_PLANT_DIR
         plant = load_plant(model_dir)

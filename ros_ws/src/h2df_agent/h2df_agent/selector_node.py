@@ -5,8 +5,8 @@
 - ``agents``: the agents whose candidates it waits for (``[ppo, td3]``; ``[]``: none, the fallback map drives).
 - ``deadline_s``: how long after engine cycle k arrived it waits for the request for k+1 and every agent's
   candidate (default 0.04 s, half an engine cycle: the other half is left for the actuation to reach the
-  plant before its next 0.08 s tick). It decides as soon as all of them are in, else at the deadline with
-  what it has; a candidate that comes later is counted as late.
+  plant before its next 0.08 s tick; 0.001 to 10 s). It decides as soon as all of them are in, else at the
+  deadline with what it has; a candidate that comes later is counted as late.
 - ``force``: ``""`` (the cascade decides), an agent's name or ``fallback``; settable at run time
   (``ros2 param set /selector force td3``), other values are refused with the reason.
 - ``observer``: the GRU plant artifact of the one-step prediction (``""``: the shipped plant).
@@ -24,61 +24,51 @@ and publishes ``Actuation`` (cycle k+1) on ``/h2df/actuation`` and then ``Select
 ``turnaround_us``, the selector's own, from the last input it waited for (the candidate or request that
 completed the decision, engine cycle k if that came last, or the deadline firing) received to the Actuation
 published; and ``loop_latency_us``, from engine cycle k received to the Actuation published, which adds the
-agents and their DDS hops (what the engine sees). If engine cycle k+1 arrives before the decision
-for k+1 was made, that decision is dropped (the plant has moved on) and counted. ``/diagnostics``
-(``h2df_agent: selector``) once a second and at once on a switch to the fallback: the cycles per source,
-the rejections per agent and reason, late candidates.
+agents and their DDS hops (what the engine sees). The pairing of cycles with their inputs, the deadline and
+what is counted (dropped decisions, late inputs) are :class:`h2df_agent.selector_core.SelectorCore`'s.
+``/diagnostics`` (``h2df_agent: selector``) once a second and at once on a switch to the fallback: the cycles
+per source, the rejections per agent and reason, late candidates.
 
 A bad parameter or artifact is reported in one line and the node exits with status 2 before subscribing.
 """
 
 from __future__ import annotations
 
-import math
 import pathlib
 import time
-from collections import Counter
-from dataclasses import dataclass, fields
+from dataclasses import fields
 
 import numpy as np
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from h2df_msgs.msg import Actuation, EngineCycle, LoadReference, PolicyAction, SelectorStatus
 from h2df_plant import signals
-from h2df_plant.graph import (ACTUATION_TOPIC, CANDIDATE_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC,
-                              REFERENCE_TOPIC, SELECTOR_STATUS_TOPIC, run_node)
+from h2df_plant.graph import (ACTUATION_TOPIC, CANDIDATE_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC,
+                              SELECTOR_STATUS_TOPIC, DiagnosticsPublisher, declare_parameter, run_node)
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
-from rclpy.exceptions import InvalidParameterTypeException
+from rcl_interfaces.msg import SetParametersResult
+from rclpy.clock import Clock, ClockType
 from rclpy.node import Node
-from rclpy.parameter import Parameter
 
 from h2df_agent.fallback_map import DEFAULT_FALLBACK_MAP_DIR, load_fallback_map
 from h2df_agent.policy import plant_sha256
-from h2df_agent.selector import FALLBACK, OPERATING_STATES, Decision, EngineInput, Selector, SelectorConfig
+from h2df_agent.selector import OPERATING_STATES, EngineInput, Selector, SelectorConfig
+from h2df_agent.selector_core import Decided, SelectorCore
 
 DEFAULT_DEADLINE_S = 0.04
 """Half an engine cycle (0.08 s)."""
-WINDOW = 256
-"""Most requests and candidate cycles kept for cycles not yet decided; the oldest go."""
-DESCRIPTIONS = {
-    "margin": "a candidate passes if its one-step prediction keeps every output <= (1 - margin) x hard limit",
-    "steady_order": "agents in cascade order in steady state (others follow in agents order)",
-    "transient_order": "agents in cascade order while the request moves or is not met",
-    "near_limit_order": "agents in cascade order near an output limit",
-    "transient_step_bar": "transient when the request changes by more than this per cycle, bar",
-    "transient_error_bar": "transient when request(k+1) - IMEP(k) exceeds this, bar",
-    "near_limit_fraction": "near a limit when an output (measured, or predicted with the actuation held) "
-                           "exceeds this fraction of its soft limit",
+CONFIG_PARAMETERS = {
+    "arbitration": ("how the agents are ordered each cycle: predicted_cost (cheapest predicted cost first) | "
+                    "operating_state (the operating state's order)", None),
+    "margin": ("a candidate passes if its one-step prediction keeps every output <= (1 - margin) x hard limit",
+               (0.0, 1.0)),
+    "steady_order": ("agents in cascade order in steady state (others follow in agents order)", None),
+    "transient_order": ("agents in cascade order while the request moves or is not met", None),
+    "near_limit_order": ("agents in cascade order near an output limit", None),
+    "transient_step_bar": ("transient when the request changes by more than this per cycle, bar", (0.0, None)),
+    "transient_error_bar": ("transient when request(k+1) - IMEP(k) exceeds this, bar", (0.0, None)),
+    "near_limit_fraction": ("near a limit when an output (measured, or predicted with the actuation held) "
+                            "exceeds this fraction of its soft limit", (0.0, None)),
 }
-"""Descriptions of the parameters that are fields of SelectorConfig (besides agents)."""
-
-
-@dataclass
-class _Pending:
-    """Engine cycle k, waiting for its decision for k+1."""
-
-    engine: EngineInput
-    received_monotonic_ns: int
+"""Description and bounds of each parameter that is a field of SelectorConfig (besides agents)."""
 
 
 class SelectorNode(Node):
@@ -86,47 +76,43 @@ class SelectorNode(Node):
 
     def __init__(self) -> None:
         super().__init__("selector")
-        agents = self._parameter("agents", list(SelectorConfig().agents),
-                                 "agents whose candidates are awaited; [] for none")
-        defaults = SelectorConfig(agents=tuple(agents or ()))   # [] arrives as None; the orders cut to the agents
-        deadline_s = self._parameter("deadline_s", DEFAULT_DEADLINE_S,
-                                     "longest wait after an engine cycle for the request and the candidates, s")
-        force = self._parameter("force", "", "'' (the cascade decides) | an agent's name | fallback; "
-                                             "settable at run time", read_only=False)
-        observer = self._parameter("observer", "", "GRU plant artifact of the one-step prediction; "
-                                                   "empty: the shipped plant")
-        fallback_path = self._parameter("fallback_map", "", "fallback map artifact; empty: the shipped map")
-        settings = {f.name: self._parameter(f.name, _parameter_value(getattr(defaults, f.name)),
-                                            DESCRIPTIONS[f.name])
-                    for f in fields(SelectorConfig) if f.name != "agents"}
+        agents = declare_parameter(self, "agents", list(SelectorConfig().agents),
+                                   "agents whose candidates are awaited; [] for none")
+        defaults = SelectorConfig(agents=tuple(agents))   # the orders cut to the agents
+        deadline_s = declare_parameter(self, "deadline_s", DEFAULT_DEADLINE_S, "longest wait after an engine "
+                                       "cycle for the request and the candidates, s", bounds=(0.001, 10.0))
+        force = declare_parameter(self, "force", "", "'' (the cascade decides) | an agent's name | fallback; "
+                                                     "settable at run time", dynamic=True)
+        observer = declare_parameter(self, "observer", "", "GRU plant artifact of the one-step prediction; "
+                                                           "empty: the shipped plant")
+        fallback_path = declare_parameter(self, "fallback_map", "", "fallback map artifact; empty: the shipped map")
+        settings = {}
+        for field in fields(SelectorConfig):
+            if field.name != "agents":
+                default = getattr(defaults, field.name)
+                description, bounds = CONFIG_PARAMETERS[field.name]
+                value = declare_parameter(self, field.name, list(default) if isinstance(default, tuple) else default,
+                                          description, bounds=bounds)
+                settings[field.name] = tuple(value) if isinstance(value, list) else value
 
-        if not (math.isfinite(deadline_s) and deadline_s > 0.0):
-            raise ValueError(f"parameter deadline_s={deadline_s} must be a positive number of seconds")
-        orders = {name: tuple(value or ()) for name, value in settings.items() if name.endswith("_order")}
-        config = SelectorConfig(agents=defaults.agents, **{**settings, **orders})
+        config = SelectorConfig(agents=defaults.agents, **settings)
         observer_dir = pathlib.Path(observer) if observer else DEFAULT_PLANT_DIR
         fallback_map = load_fallback_map(fallback_path or DEFAULT_FALLBACK_MAP_DIR)
-        self._selector = Selector(config, load_plant(observer_dir), fallback_map)
-        self._selector.force = force
+        self._core = SelectorCore(Selector(config, load_plant(observer_dir), fallback_map), deadline_s)
+        self._core.selector.force = force
 
         self._actuation = self.create_publisher(Actuation, ACTUATION_TOPIC, CYCLE_QOS)
         self._status = self.create_publisher(SelectorStatus, SELECTOR_STATUS_TOPIC, CYCLE_QOS)
-        self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        self._diagnostics = DiagnosticsPublisher(self, "h2df_agent: selector", "selector")
         self.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, self._on_engine_cycle, CYCLE_QOS)
         self.create_subscription(LoadReference, REFERENCE_TOPIC, self._on_reference, CYCLE_QOS)
         self.create_subscription(PolicyAction, CANDIDATE_TOPIC, self._on_candidate, CYCLE_QOS)
-        self._deadline = self.create_timer(deadline_s, self._on_deadline)
-        self._deadline.cancel()
+        # The deadline, on the monotonic clock the core's times come from; armed for the pending cycle only.
+        self._deadline = self.create_timer(deadline_s, self._on_deadline, clock=Clock(clock_type=ClockType.STEADY_TIME),
+                                           autostart=False)
+        self._armed_ns: int | None = None
         self.create_timer(1.0, self._publish_diagnostics)
         self.add_on_set_parameters_callback(self._on_set_parameters)
-
-        self._pending: _Pending | None = None
-        self._last_engine_cycle: int | None = None
-        self._decided: int | None = None              # the last cycle (k+1) decided
-        self._references: dict[int, float] = {}       # cycle -> request [bar]
-        self._candidates: dict[int, dict[str, np.ndarray]] = {}   # cycle -> agent -> actuation
-        self._counts: Counter[str] = Counter()
-        self._last: Decision | None = None
 
         verified_with = fallback_map.spec["plant"]
         if verified_with["sha256"] != plant_sha256(observer_dir):
@@ -136,101 +122,52 @@ class SelectorNode(Node):
         self.get_logger().info(f"agents {list(config.agents)}, deadline {deadline_s} s, margin {config.margin}, "
                                f"orders: {cascade}{f', forced {force}' if force else ''}")
 
-    def _parameter(self, name: str, default, description: str, read_only: bool = True):
-        """The value of the declared parameter ``name``; ``ValueError`` if it was given with another type."""
-        try:
-            return self.declare_parameter(
-                name, default, ParameterDescriptor(description=description, read_only=read_only)).value
-        except InvalidParameterTypeException as error:
-            kind = "list" if default is Parameter.Type.STRING_ARRAY else type(default).__name__
-            raise ValueError(f"{error}; give {name} as a {kind}") from None
-
     def _on_set_parameters(self, parameters) -> SetParametersResult:
         """Accept a new ``force`` if it names a configured agent, ``fallback`` or nothing; refuse it otherwise."""
         for parameter in parameters:
             if parameter.name == "force":
                 try:
-                    self._selector.force = parameter.value
+                    self._core.selector.force = parameter.value
                 except ValueError as error:
                     return SetParametersResult(successful=False, reason=str(error))
                 self.get_logger().info(f"force set to {parameter.value!r}")
         return SetParametersResult(successful=True)
 
     def _on_engine_cycle(self, message: EngineCycle) -> None:
-        received_ns = time.monotonic_ns()
-        if self._last_engine_cycle is not None and message.cycle <= self._last_engine_cycle:
-            self._counts["ignored_engine_cycles"] += 1
-            return
-        if self._pending is not None:
-            self._counts["dropped_decisions"] += 1
-        self._last_engine_cycle = message.cycle
         engine = EngineInput(cycle=message.cycle,
                              outputs=np.array([getattr(message, f) for f in signals.OUTPUT_FIELDS]),
                              applied=np.array([getattr(message, f) for f in signals.ACTUATOR_FIELDS]),
                              stale=bool(message.status_flags & EngineCycle.STATUS_STALE))
-        self._pending = _Pending(engine, received_ns)
-        self._deadline.reset()
-        self._decide_if_complete(received_ns)
+        self._after(self._core.on_engine_cycle(engine, time.monotonic_ns()))
 
     def _on_reference(self, message: LoadReference) -> None:
-        received_ns = time.monotonic_ns()
-        if self._decided is not None and message.cycle <= self._decided:
-            self._counts["late_references"] += 1
-            return
-        self._references[message.cycle] = message.imep_ref_bar
-        _keep_newest(self._references)
-        self._decide_if_complete(received_ns)
+        self._after(self._core.on_reference(message.cycle, message.imep_ref_bar, time.monotonic_ns()))
 
     def _on_candidate(self, message: PolicyAction) -> None:
-        received_ns = time.monotonic_ns()
-        if message.agent not in self._selector.config.agents:
-            self._counts[f"candidates_from_unknown_agent_{message.agent}"] += 1
-            return
-        if self._decided is not None and message.cycle <= self._decided:
-            self._counts[f"late_candidates_{message.agent}"] += 1
-            return
-        self._candidates.setdefault(message.cycle, {})[message.agent] = np.array(
-            [getattr(message, f) for f in signals.ACTUATOR_FIELDS])
-        _keep_newest(self._candidates)
-        self._decide_if_complete(received_ns)
-
-    def _awaited(self) -> tuple[str, ...]:
-        """The agents whose candidates the pending decision waits for."""
-        force = self._selector.force
-        if force == FALLBACK:
-            return ()
-        return (force,) if force else self._selector.config.agents
-
-    def _decide_if_complete(self, received_ns: int) -> None:
-        """Decide now if the pending decision has all it waits for; ``received_ns``: when the input just taken came."""
-        if self._pending is None:
-            return
-        cycle = self._pending.engine.cycle + 1
-        arrived = self._candidates.get(cycle, {})
-        if cycle in self._references and all(agent in arrived for agent in self._awaited()):
-            self._decide(received_ns)
+        actuation = np.array([getattr(message, f) for f in signals.ACTUATOR_FIELDS])
+        self._after(self._core.on_candidate(message.agent, message.cycle, actuation, time.monotonic_ns()))
 
     def _on_deadline(self) -> None:
-        fired_ns = time.monotonic_ns()
-        self._deadline.cancel()
-        if self._pending is not None:
-            self._counts["decisions_at_deadline"] += 1
-            self._decide(fired_ns)
+        self._armed_ns = None   # fired: arm again if the cycle is still pending (a timer that fired early)
+        self._after(self._core.on_deadline(time.monotonic_ns()))
 
-    def _decide(self, last_input_ns: int) -> None:
-        """Decide the pending cycle and publish it; ``last_input_ns``: when the input that let it decide came."""
-        pending, self._pending = self._pending, None
-        self._deadline.cancel()
-        cycle = pending.engine.cycle + 1
-        decision = self._selector.decide(pending.engine, self._references.get(cycle),
-                                         self._candidates.get(cycle, {}))
-        self._decided = cycle
-        for table in (self._references, self._candidates):
-            for old in [c for c in table if c <= cycle]:
-                del table[old]
+    def _after(self, decided: Decided | None) -> None:
+        """Publish a decision, if one was made; keep the deadline timer on the pending cycle's deadline."""
+        if decided is not None:
+            self._publish(decided)
+        deadline_ns = self._core.deadline_ns
+        if deadline_ns is None:
+            self._deadline.cancel()
+        elif deadline_ns != self._armed_ns:
+            self._deadline.timer_period_ns = max(1, deadline_ns - time.monotonic_ns())
+            self._deadline.reset()
+        self._armed_ns = deadline_ns
 
+    def _publish(self, decided: Decided) -> None:
+        """``Actuation``, then ``SelectorStatus`` with both latencies; the diagnostics on a switch to the fallback."""
+        decision = decided.decision
         stamp = self.get_clock().now().to_msg()
-        actuation = Actuation(cycle=cycle, answers_cycle=decision.answers_cycle, source=decision.source,
+        actuation = Actuation(cycle=decision.cycle, answers_cycle=decision.answers_cycle, source=decision.source,
                               agent=decision.agent, shield_flags=decision.shield_flags)
         for name, value in zip(signals.ACTUATOR_FIELDS, decision.actuation):
             setattr(actuation, name, float(value))
@@ -238,60 +175,22 @@ class SelectorNode(Node):
         self._actuation.publish(actuation)
         published_ns = time.monotonic_ns()
 
-        status = SelectorStatus(cycle=cycle, answers_cycle=decision.answers_cycle, source=decision.source,
+        status = SelectorStatus(cycle=decision.cycle, answers_cycle=decision.answers_cycle, source=decision.source,
                                 chosen=decision.chosen, leader=decision.leader, reason=decision.reason,
                                 operating_state=decision.operating_state, candidates=list(decision.candidates),
                                 rejections=list(decision.rejections), shield_flags=decision.shield_flags,
                                 interventions=decision.interventions,
-                                turnaround_us=(published_ns - last_input_ns) / 1e3,
-                                loop_latency_us=(published_ns - pending.received_monotonic_ns) / 1e3)
+                                turnaround_us=(published_ns - decided.last_input_ns) / 1e3,
+                                loop_latency_us=(published_ns - decided.engine_received_ns) / 1e3)
         for name, value in zip(signals.OUTPUT_FIELDS, decision.predicted):
             setattr(status, f"predicted_{name}", float(value))
         status.header.stamp = stamp
         self._status.publish(status)
-
-        switched = decision.chosen == FALLBACK and (self._last is None or self._last.chosen != FALLBACK)
-        self._count(decision)
-        self._last = decision
-        if switched:
+        if decided.switched_to_fallback:
             self._publish_diagnostics()
 
-    def _count(self, decision: Decision) -> None:
-        counts = self._counts
-        counts["decisions"] += 1
-        counts[f"cycles_{decision.chosen}"] += 1
-        for agent, why in zip(decision.candidates, decision.rejections):
-            if why:
-                counts[f"rejected_{agent}_{why.split(' ')[0].replace('-', '_')}"] += 1
-
     def _publish_diagnostics(self) -> None:
-        last = self._last
-        if last is None:
-            level, text = DiagnosticStatus.OK, "waiting for engine cycles"
-        else:
-            level = DiagnosticStatus.OK if last.agent else DiagnosticStatus.WARN
-            text = f"cycle {last.cycle}: {last.chosen} ({last.reason})"
-        status = DiagnosticStatus(name="h2df_agent: selector", hardware_id="selector", level=level, message=text)
-        values = {"force": self._selector.force, "last_cycle": last.cycle if last else None,
-                  "operating_state": last.operating_state if last else "", **dict(sorted(self._counts.items()))}
-        status.values = [KeyValue(key=key, value=str(value)) for key, value in values.items()]
-        array = DiagnosticArray(status=[status])
-        array.header.stamp = self.get_clock().now().to_msg()
-        self._diagnostics.publish(array)
-
-
-def _parameter_value(value):
-    """A SelectorConfig default as a ROS parameter value: tuples as lists, an empty one as a string array not
-    yet set (rclpy would type an empty list as bytes, and then refuse agent names given for it)."""
-    if isinstance(value, tuple):
-        return list(value) if value else Parameter.Type.STRING_ARRAY
-    return value
-
-
-def _keep_newest(table: dict) -> None:
-    """Drop the oldest cycles of ``table`` beyond :data:`WINDOW`."""
-    while len(table) > WINDOW:
-        del table[min(table)]
+        self._diagnostics.publish(self._core.health())
 
 
 def main(args: list[str] | None = None) -> None:

@@ -8,7 +8,7 @@
 - ``topics``: the topics to record, at least one, each one of
   ``h2df_plant.topics.MESSAGE_TYPES`` (default: all of them).
 - ``flush_period_s``: how often what was received is made safe in the files
-  (at most 1 s, default 0.5 s).
+  (0.01 to 1 s, default 0.5 s).
 
 Messages are written as the subscriptions deliver them, serialised CDR
 (``raw=True``, never deserialised), with the time of receipt (ROS clock, never
@@ -34,16 +34,15 @@ import pathlib
 
 import rclpy.logging
 from h2df_plant.bag import BagWriter
-from h2df_plant.graph import CYCLE_QOS, run_node
-from h2df_plant.topics import MESSAGE_TYPES
-from rcl_interfaces.msg import ParameterDescriptor
+from h2df_plant.graph import CYCLE_QOS, declare_parameter, run_node
+from h2df_plant.topics import BAG_DIR, MESSAGE_TYPES
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
-BAG_DIR = "bag"
-"""The bag's directory inside a run directory."""
 MAX_FLUSH_PERIOD_S = 1.0
 """The longest allowed flush period: a killed recorder loses at most this much."""
+MIN_FLUSH_PERIOD_S = 0.01
+"""The shortest allowed flush period (each flush ends the file and rewrites metadata.yaml)."""
 RECORDER_QOS = QoSProfile(depth=1000, reliability=CYCLE_QOS.reliability, history=CYCLE_QOS.history)
 """``CYCLE_QOS`` (reliable, keep last) with a queue of 1,000 messages instead of 50. On the 2-core development
 machine under load, the recorder then kept all of 10,000 messages published at 2,000 and 3,000 per second (a
@@ -62,24 +61,20 @@ class RecorderNode(Node):
 
     def __init__(self) -> None:
         super().__init__("recorder")
-        describe = lambda text: ParameterDescriptor(description=text)  # noqa: E731
-        run_dir = self.declare_parameter(
-            "run_dir", "", describe("run directory; the bag goes to <run_dir>/bag/ (must not hold a bag)")).value
-        topics = self.declare_parameter(
-            "topics", list(MESSAGE_TYPES), describe("topics to record (default: every h2df topic and /diagnostics)")
-        ).value
-        flush_period_s = self.declare_parameter(
-            "flush_period_s", 0.5, describe(f"seconds between flushes to disk (at most {MAX_FLUSH_PERIOD_S})")).value
+        run_dir = declare_parameter(self, "run_dir", "", "run directory; the bag goes to <run_dir>/bag/ (must not "
+                                                         "hold a bag)")
+        topics = declare_parameter(self, "topics", list(MESSAGE_TYPES), "topics to record (default: every h2df "
+                                                                        "topic and /diagnostics)")
+        flush_period_s = declare_parameter(self, "flush_period_s", 0.5, "seconds between flushes to disk",
+                                           bounds=(MIN_FLUSH_PERIOD_S, MAX_FLUSH_PERIOD_S))
 
         if not run_dir:
             raise ValueError("parameter run_dir is required: -p run_dir:=<directory> (the bag goes to <run_dir>/bag/)")
-        if not topics:   # topics:=[] arrives as None
+        if not topics:
             raise ValueError("parameter topics is empty: give the topics to record, e.g. -p "
                              f"\"topics:=[{next(iter(MESSAGE_TYPES))}]\", or leave it out to record all of them")
         if unknown := [t for t in topics if t not in MESSAGE_TYPES]:
             raise ValueError(f"parameter topics: unknown {', '.join(unknown)}; known: {', '.join(MESSAGE_TYPES)}")
-        if not 0.0 < flush_period_s <= MAX_FLUSH_PERIOD_S:
-            raise ValueError(f"parameter flush_period_s={flush_period_s} must be in (0, {MAX_FLUSH_PERIOD_S}] s")
         topics = list(dict.fromkeys(topics))   # each once, in the given order
         bag_dir = pathlib.Path(run_dir) / BAG_DIR
         if bag_dir.is_dir() and not any(bag_dir.iterdir()):

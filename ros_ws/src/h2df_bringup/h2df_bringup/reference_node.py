@@ -27,8 +27,7 @@ from __future__ import annotations
 import numpy as np
 from h2df_agent.reference import generate_load_reference, read_bag_reference, read_load_cycle_csv
 from h2df_msgs.msg import EngineCycle, LoadReference
-from h2df_plant.graph import CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, run_node
-from rcl_interfaces.msg import ParameterDescriptor
+from h2df_plant.graph import CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, declare_parameter, run_node
 from rclpy.node import Node
 
 SOURCES = {"generated": LoadReference.ORIGIN_GENERATED, "csv": LoadReference.ORIGIN_CSV,
@@ -40,24 +39,15 @@ class ReferenceNode(Node):
 
     def __init__(self) -> None:
         super().__init__("reference")
-        source = self.declare_parameter(
-            "source", "generated", ParameterDescriptor(description="generated | csv | bag")).value
-        csv_path = self.declare_parameter(
-            "csv_path", "", ParameterDescriptor(description="load cycle CSV (column imep_ref_bar) for source:=csv")).value
-        bag_path = self.declare_parameter(
-            "bag", "", ParameterDescriptor(description="recorded bag directory for source:=bag")).value
-        n_cycles = self.declare_parameter(
-            "n_cycles", 5000, ParameterDescriptor(description="cycles of the generated reference")).value
-        seed = self.declare_parameter(
-            "seed", 0, ParameterDescriptor(description="seed of the generated reference")).value
-        period_s = self.declare_parameter(
-            "period_s", 0.0, ParameterDescriptor(
-                description="0: answer each engine cycle k with cycle k+1; >0: publish on a timer")).value
-        self._lead_cycles = self.declare_parameter(
-            "lead_cycles", 1, ParameterDescriptor(
-                description="answer engine cycle k with the requests up to cycle k + lead_cycles")).value
-        if self._lead_cycles < 1:
-            raise ValueError(f"parameter lead_cycles={self._lead_cycles} must be at least 1 (1: cycle k+1 only)")
+        source = declare_parameter(self, "source", "generated", "generated | csv | bag")
+        csv_path = declare_parameter(self, "csv_path", "", "load cycle CSV (column imep_ref_bar) for source:=csv")
+        bag_path = declare_parameter(self, "bag", "", "recorded bag directory for source:=bag")
+        n_cycles = declare_parameter(self, "n_cycles", 5000, "cycles of the generated reference", bounds=(1, None))
+        seed = declare_parameter(self, "seed", 0, "seed of the generated reference", bounds=(0, None))
+        period_s = declare_parameter(self, "period_s", 0.0, "0: answer each engine cycle k with cycle k+1; "
+                                     ">0: publish on a timer, s", bounds=(0.0, None))
+        self._lead_cycles = declare_parameter(self, "lead_cycles", 1, "answer engine cycle k with the requests up "
+                                              "to cycle k + lead_cycles (1: cycle k+1 only)", bounds=(1, None))
 
         if source not in SOURCES:
             raise ValueError(f"parameter source={source!r}; use one of {', '.join(SOURCES)}")

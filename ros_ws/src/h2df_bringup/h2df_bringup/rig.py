@@ -45,11 +45,11 @@ from diagnostic_msgs.msg import DiagnosticArray
 from h2df_agent.reference import read_bag_reference, read_load_cycle_csv
 from h2df_agent.selector import FALLBACK
 from h2df_mabx_bridge.bridge_node import DIAGNOSTIC_NAME as BRIDGE_DIAGNOSTIC
-from h2df_mabx_bridge.diagnostics import values_of
 from h2df_mabx_bridge.mabx_server import VirtualMabxConfig
 from h2df_mabx_bridge.virtual_mabx import DIAGNOSTIC_NAME as VIRTUAL_MABX_DIAGNOSTIC
 from h2df_msgs.msg import EngineCycle, SelectorStatus
 from h2df_plant.bag import bag_message_counts, read_messages
+from h2df_plant.diagnostics import values_of
 from h2df_plant.graph import CYCLE_QOS
 from h2df_plant.plant_core import BagReplay
 from h2df_plant.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC,

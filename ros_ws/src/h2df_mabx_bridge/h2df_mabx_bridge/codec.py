@@ -32,8 +32,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from h2df_msgs.msg import EngineCycle
 from h2df_plant import signals
+from h2df_plant.bag import message_class
 
 MAGIC = b"H2MX"
 """First four bytes of every datagram."""
@@ -42,6 +42,8 @@ VERSION = 1
 
 HEADER = struct.Struct("!4sBBHQQ")
 """magic, version, message type, length of the whole datagram in bytes, cycle, sender timestamp in microseconds."""
+ENGINE_CYCLE = "h2df_msgs/msg/EngineCycle"
+"""The message type whose STATUS_* and SAFETY_STOP_* constants the cycle report's flags are (its .msg file)."""
 CRC = struct.Struct("!I")
 """CRC-32 (``zlib.crc32``) of every byte before it: header and payload."""
 
@@ -97,13 +99,15 @@ BOOLEAN = Rule("0 or 1", lambda x: x in (0, 1))
 ANY = Rule("any", lambda x: True)
 
 
-def bits_of(message_class: type, prefix: str) -> Rule:
-    """Only the bits that ``message_class`` defines as constants named ``prefix*`` may be set."""
+def bits_of(msgtype: str, prefix: str) -> Rule:
+    """Only the bits that the message type ``msgtype`` (e.g. ``"h2df_msgs/msg/EngineCycle"``) defines as constants
+    named ``prefix*`` may be set."""
+    constants = message_class(msgtype)
     mask = 0
-    for name in dir(message_class):
+    for name in dir(constants):
         if name.startswith(prefix):
-            mask |= getattr(message_class, name)
-    return Rule(f"only {message_class.__name__}.{prefix}* bits (mask 0x{mask:x})", lambda x: x & ~mask == 0)
+            mask |= getattr(constants, name)
+    return Rule(f"only {msgtype.rsplit('/', 1)[-1]}.{prefix}* bits (mask 0x{mask:x})", lambda x: x & ~mask == 0)
 
 
 def one_of(values: type[enum.IntEnum]) -> Rule:
@@ -135,8 +139,8 @@ CYCLE_REPORT_FIELDS: tuple[Field, ...] = (
     Field("ca50_deg", "d", FINITE_OR_NAN, "crank angle of 50 % mass fraction burned after TDC; NaN when unknown"),
     Field("load_request_imep_bar", "d", FINITE_OR_NAN,
           "the bench's load request (IMEP) for cycle k+1; finite when load_request_valid is 1, else NaN"),
-    Field("status_flags", "I", bits_of(EngineCycle, "STATUS_"), "EngineCycle.STATUS_* bits"),
-    Field("safety_stop_flags", "I", bits_of(EngineCycle, "SAFETY_STOP_"), "EngineCycle.SAFETY_STOP_* bits"),
+    Field("status_flags", "I", bits_of(ENGINE_CYCLE, "STATUS_"), "EngineCycle.STATUS_* bits"),
+    Field("safety_stop_flags", "I", bits_of(ENGINE_CYCLE, "SAFETY_STOP_"), "EngineCycle.SAFETY_STOP_* bits"),
     Field("load_request_valid", "B", BOOLEAN, "1 when the bench sent a load request with this report"),
 )
 """Payload of a :class:`CycleReport` (MABX -> host); the header's cycle is k."""

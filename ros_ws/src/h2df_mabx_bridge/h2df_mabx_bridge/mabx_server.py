@@ -30,14 +30,16 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from h2df_msgs.msg import EngineCycle
 from h2df_plant import signals
+from h2df_plant.bag import message_class
 from h2df_plant.virtual_engine import VirtualEngine, VirtualEngineParams
 
 from h2df_mabx_bridge.codec import ActuationCommand, CycleReport, Heartbeat, Mode, Role, encode
 from h2df_mabx_bridge.faults import HELP, FaultConfig, FaultInjector
 from h2df_mabx_bridge.link import LinkConfig, ReceiveLink
 
+EngineCycle = message_class("h2df_msgs/msg/EngineCycle")
+"""The rosbags EngineCycle class, for its STATUS_* and SAFETY_STOP_* constants (defined once, in the .msg file)."""
 CLOCKS = ("realtime", "lockstep")
 MAX_WAIT_S = 0.1
 """Longest the server waits for a datagram before it looks again whether to stop."""

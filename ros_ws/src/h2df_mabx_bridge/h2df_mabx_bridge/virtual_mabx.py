@@ -10,9 +10,9 @@ after ``--cycles``). ROS node, the same options as parameters, its status on
 
     ros2 run h2df_mabx_bridge virtual_mabx --ros-args -p port:=50100 -p clock:=lockstep
 
-The executable is a ROS node exactly when ``--ros-args`` is on its command
-line. The options are those of :class:`~h2df_mabx_bridge.mabx_server.VirtualMabxConfig`
-and :class:`~h2df_mabx_bridge.faults.FaultConfig`.
+The executable is a ROS node (:mod:`h2df_mabx_bridge.virtual_mabx_node`) exactly when ``--ros-args`` is on
+its command line; the plain command never loads rclpy. The options are those of
+:class:`~h2df_mabx_bridge.mabx_server.VirtualMabxConfig` and :class:`~h2df_mabx_bridge.faults.FaultConfig`.
 """
 
 from __future__ import annotations
@@ -21,12 +21,6 @@ import argparse
 import sys
 import threading
 
-from diagnostic_msgs.msg import DiagnosticArray
-from h2df_plant.graph import DIAGNOSTICS_TOPIC, run_node
-from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.node import Node
-
-from h2df_mabx_bridge.diagnostics import ERROR, OK, WARN, diagnostic_array
 from h2df_mabx_bridge.faults import HELP
 from h2df_mabx_bridge.mabx_server import VirtualMabx, VirtualMabxConfig
 
@@ -48,37 +42,6 @@ def describe(server: VirtualMabx) -> str:
     """One line about where the server listens and how it clocks."""
     address, port = server.address
     return f"virtual MABX on {address}:{port}, clock {server.config.clock}, deadline {server.config.deadline_s} s"
-
-
-class VirtualMabxNode(Node):
-    """The server in a thread of its own; its status on /diagnostics once a second."""
-
-    def __init__(self) -> None:
-        super().__init__("virtual_mabx")
-        values = {option.name: self.declare_parameter(
-            option.name, option.default, ParameterDescriptor(description=option.metadata[HELP])).value
-            for option in VirtualMabxConfig.options()}
-        self._server, self._stop, self._thread = start_server(VirtualMabxConfig.from_options(values),
-                                                              until_finished=False)
-        self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
-        self.create_timer(1.0, self._publish_status)
-        self.get_logger().info(describe(self._server))
-
-    def _publish_status(self) -> None:
-        status = self._server.status()
-        level = OK if status["host_link"] == "ok" else WARN
-        message = (f"{status['cycles']} cycles, {status['fallback_cycles']} on the base calibration, "
-                   f"host link {status['host_link']}")
-        if not (self._thread.is_alive() or status["finished"]):
-            level, message = ERROR, "the server stopped with an error; see the node's log"
-        self._diagnostics.publish(diagnostic_array(self.get_clock().now().to_msg(), DIAGNOSTIC_NAME,
-                                                   "virtual_mabx %s:%d" % self._server.address, level, message,
-                                                   status))
-
-    def destroy_node(self) -> None:
-        self._stop.set()
-        self._thread.join()
-        super().destroy_node()
 
 
 def run_plain(argv: list[str]) -> int:
@@ -111,7 +74,9 @@ def main(args: list[str] | None = None) -> None:
     """``virtual_mabx``: a ROS node when ``--ros-args`` is on the command line, else the plain command."""
     argv = sys.argv[1:] if args is None else args
     if "--ros-args" in argv:
-        run_node(VirtualMabxNode, args)
+        from h2df_mabx_bridge.virtual_mabx_node import main as run_as_node
+
+        run_as_node(args)
     else:
         sys.exit(run_plain(argv))
 

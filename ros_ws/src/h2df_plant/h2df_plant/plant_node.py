@@ -26,14 +26,14 @@ import math
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from h2df_msgs.msg import Actuation, EngineCycle
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.duration import Duration
 from rclpy.node import Node
 
 from h2df_plant import signals
-from h2df_plant.graph import ACTUATION_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, run_node
+from h2df_plant.diagnostics import OK, WARN, Health
+from h2df_plant.graph import (ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, DiagnosticsPublisher, declare_parameter,
+                              run_node)
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 from h2df_plant.plant_core import BagReplay, CycleRecord, GruPlantSimulation
 
@@ -65,32 +65,26 @@ class PlantNode(Node):
 
     def __init__(self) -> None:
         super().__init__("plant")
-        describe = lambda text: ParameterDescriptor(description=text)  # noqa: E731
-        mode = self.declare_parameter("mode", "gru", describe("gru | replay")).value
-        plant_path = self.declare_parameter(
-            "plant", str(DEFAULT_PLANT_DIR), describe("plant artifact directory (mode gru); default: the shipped GRU")).value
-        bag_path = self.declare_parameter("bag", "", describe("bag with EngineCycle messages (mode replay)")).value
-        self._clock_mode = self.declare_parameter("clock", "lockstep", describe("realtime | lockstep")).value
-        self._deadline_s = self.declare_parameter(
-            "deadline_s", 0.2, describe("lockstep: longest wait for the next actuation, s")).value
-        noise_std = self.declare_parameter(
-            "noise_std", [0.0, 0.0, 0.0, 0.0], describe("output noise std [IMEP bar, NOx ppm, soot mg/m3, MPRR bar/deg]")).value
-        seed = self.declare_parameter("seed", 0, describe("seed of the output noise")).value
-        self._n_cycles = self.declare_parameter("n_cycles", 0, describe("stop after this many cycles (0: never)")).value
-        self._min_subscribers = self.declare_parameter(
-            "min_subscribers", 1, describe("subscribers of /h2df/engine_cycle to wait for before cycle 0")).value
-        self._frame_id = self.declare_parameter("frame_id", "h2df_plant", describe("header frame_id")).value
+        mode = declare_parameter(self, "mode", "gru", "gru | replay")
+        plant_path = declare_parameter(self, "plant", str(DEFAULT_PLANT_DIR),
+                                       "plant artifact directory (mode gru); default: the shipped GRU")
+        bag_path = declare_parameter(self, "bag", "", "bag with EngineCycle messages (mode replay)")
+        self._clock_mode = declare_parameter(self, "clock", "lockstep", "realtime | lockstep")
+        self._deadline_s = declare_parameter(self, "deadline_s", 0.2, "lockstep: longest wait for the next "
+                                             "actuation, s", bounds=(0.001, 60.0))
+        noise_std = declare_parameter(self, "noise_std", [0.0, 0.0, 0.0, 0.0],
+                                      "output noise std [IMEP bar, NOx ppm, soot mg/m3, MPRR bar/deg]")
+        seed = declare_parameter(self, "seed", 0, "seed of the output noise", bounds=(0, None))
+        self._n_cycles = declare_parameter(self, "n_cycles", 0, "stop after this many cycles (0: run until stopped)",
+                                           bounds=(0, None))
+        self._min_subscribers = declare_parameter(self, "min_subscribers", 1, "subscribers of /h2df/engine_cycle "
+                                                  "to wait for before cycle 0", bounds=(0, None))
+        self._frame_id = declare_parameter(self, "frame_id", "h2df_plant", "header frame_id")
 
         if mode not in MODES:
             raise ValueError(f"parameter mode={mode!r}; use one of {', '.join(MODES)}")
         if self._clock_mode not in CLOCKS:
             raise ValueError(f"parameter clock={self._clock_mode!r}; use one of {', '.join(CLOCKS)}")
-        if not (math.isfinite(self._deadline_s) and self._deadline_s > 0.0):
-            raise ValueError(f"parameter deadline_s={self._deadline_s} must be a positive number of seconds")
-        if self._n_cycles < 0:
-            raise ValueError(f"parameter n_cycles={self._n_cycles} must be >= 0 (0: run until stopped)")
-        if self._min_subscribers < 0:
-            raise ValueError(f"parameter min_subscribers={self._min_subscribers} must be >= 0")
         if mode == "gru":
             self._source = GruPlantSimulation(load_plant(plant_path), noise_std=np.array(noise_std), seed=seed)
         else:
@@ -100,7 +94,7 @@ class PlantNode(Node):
         self._source_id = MODES[mode]
 
         self._publisher = self.create_publisher(EngineCycle, ENGINE_CYCLE_TOPIC, CYCLE_QOS)
-        self._diagnostics = self.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        self._diagnostics = DiagnosticsPublisher(self, "h2df_plant: plant", self._frame_id)
         self.create_subscription(Actuation, ACTUATION_TOPIC, self._on_actuation, CYCLE_QOS)
         self._pending: Actuation | None = None
         self._last_cycle: int | None = None
@@ -174,15 +168,10 @@ class PlantNode(Node):
         rclpy.shutdown()
 
     def _publish_diagnostics(self) -> None:
-        status = DiagnosticStatus(name="h2df_plant: plant", hardware_id=self._frame_id,
-                                  level=DiagnosticStatus.OK if self._started else DiagnosticStatus.WARN,
-                                  message="running" if self._started else "waiting for subscribers")
-        status.values = [KeyValue(key=k, value=str(v)) for k, v in (
-            ("cycles_published", self._published), ("last_cycle", self._last_cycle),
-            ("lockstep_deadline_misses", self._fallback_cycles), ("ignored_actuations", self._ignored_actuations))]
-        array = DiagnosticArray(status=[status])
-        array.header.stamp = self.get_clock().now().to_msg()
-        self._diagnostics.publish(array)
+        self._diagnostics.publish(Health(
+            OK if self._started else WARN, "running" if self._started else "waiting for subscribers",
+            {"cycles_published": self._published, "last_cycle": self._last_cycle,
+             "lockstep_deadline_misses": self._fallback_cycles, "ignored_actuations": self._ignored_actuations}))
 
 
 def main(args: list[str] | None = None) -> None:

@@ -1,7 +1,11 @@
-"""Topic names of the h2df graph and the message type each carries (pure: no rclpy).
+"""Topic names of the h2df graph, the message type each carries, and where a run directory keeps them (pure: no
+rclpy).
 
 Nodes, the recorder, bag readers and reports take names from here.
 """
+
+BAG_DIR = "bag"
+"""The bag's directory inside a run directory (the recorder writes it, reports read it)."""
 
 ENGINE_CYCLE_TOPIC = "/h2df/engine_cycle"
 ACTUATION_TOPIC = "/h2df/actuation"

@@ -1,0 +1,48 @@
+"""The virtual MABX as a ROS node: the server of :mod:`h2df_mabx_bridge.virtual_mabx` in a thread of its own, its
+options as parameters and its status on ``/diagnostics`` once a second (after ``cycles`` it idles, sending
+heartbeats)::
+
+    ros2 run h2df_mabx_bridge virtual_mabx --ros-args -p port:=50100 -p clock:=lockstep
+"""
+
+from __future__ import annotations
+
+from h2df_plant.diagnostics import ERROR, OK, WARN, Health
+from h2df_plant.graph import DiagnosticsPublisher, declare_parameter, run_node
+from rclpy.node import Node
+
+from h2df_mabx_bridge.faults import HELP
+from h2df_mabx_bridge.mabx_server import VirtualMabxConfig
+from h2df_mabx_bridge.virtual_mabx import DIAGNOSTIC_NAME, describe, start_server
+
+
+class VirtualMabxNode(Node):
+    """The server in a thread of its own; its status on /diagnostics once a second."""
+
+    def __init__(self) -> None:
+        super().__init__("virtual_mabx")
+        values = {option.name: declare_parameter(self, option.name, option.default, option.metadata[HELP])
+                  for option in VirtualMabxConfig.options()}
+        self._server, self._stop, self._thread = start_server(VirtualMabxConfig.from_options(values),
+                                                              until_finished=False)
+        self._diagnostics = DiagnosticsPublisher(self, DIAGNOSTIC_NAME, "virtual_mabx %s:%d" % self._server.address)
+        self.create_timer(1.0, self._publish_status)
+        self.get_logger().info(describe(self._server))
+
+    def _publish_status(self) -> None:
+        status = self._server.status()
+        level = OK if status["host_link"] == "ok" else WARN
+        message = (f"{status['cycles']} cycles, {status['fallback_cycles']} on the base calibration, "
+                   f"host link {status['host_link']}")
+        if not (self._thread.is_alive() or status["finished"]):
+            level, message = ERROR, "the server stopped with an error; see the node's log"
+        self._diagnostics.publish(Health(level, message, status))
+
+    def destroy_node(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        super().destroy_node()
+
+
+def main(args: list[str] | None = None) -> None:
+    run_node(VirtualMabxNode, args)
