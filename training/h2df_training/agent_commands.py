@@ -7,7 +7,7 @@ import dataclasses
 import pathlib
 
 from h2df_training.cli import UserError, refuse_existing
-from h2df_training.config import load_config as read_config
+from h2df_training.config import load_config
 from h2df_training.config import overridden
 
 
@@ -18,14 +18,6 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     add_compare(commands)
     add_curves(commands)
     add_fit_fallback(commands)
-
-
-def load_config(default, path: pathlib.Path | None):
-    """``default`` overridden by the YAML or JSON file ``path`` (if given); ``UserError`` says what is wrong."""
-    try:
-        return read_config(default, path)
-    except ValueError as error:
-        raise UserError(str(error)) from None
 
 
 def add_train(commands: argparse._SubParsersAction) -> None:
@@ -68,7 +60,7 @@ def train_command(args: argparse.Namespace) -> int:
         if args.no_augment:
             config = dataclasses.replace(config, env=config.env.replace(augment=False))
         metrics = train_agent(args.plant or DEFAULT_PLANT_DIR, config, args.out, tensorboard=args.tensorboard)
-    except (ValueError, FileExistsError, ModuleNotFoundError) as error:
+    except ModuleNotFoundError as error:
         raise UserError(str(error)) from None
     selected, baseline = metrics["selected_evaluation"], metrics["random_policy"]
     print(f"wrote {args.out}: {metrics['env_steps']:,} environment steps in {metrics['training_s']:.0f} s "
@@ -133,16 +125,13 @@ def validate_command(args: argparse.Namespace) -> int:
                         "not a policy: leave out --policy")
     if args.json is not None:
         refuse_existing("--json", args.json)
-    try:
-        if args.controller == "mpc":
-            nmpc_config = load_config(NmpcConfig(), args.nmpc_config)
-            metrics = validate_mpc(args.plant, args.reference, config, args.out, nmpc_config, model=args.observer)
-        elif args.controller == "cascade":
-            metrics = validate_cascade(args.plant, args.reference, config, args.out, model=args.observer)
-        else:
-            metrics = validate(args.policy, args.plant, args.reference, config, args.out, observer=args.observer)
-    except (ValueError, FileExistsError) as error:
-        raise UserError(str(error)) from None
+    if args.controller == "mpc":
+        nmpc_config = load_config(NmpcConfig(), args.nmpc_config)
+        metrics = validate_mpc(args.plant, args.reference, config, args.out, nmpc_config, model=args.observer)
+    elif args.controller == "cascade":
+        metrics = validate_cascade(args.plant, args.reference, config, args.out, model=args.observer)
+    else:
+        metrics = validate(args.policy, args.plant, args.reference, config, args.out, observer=args.observer)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         write_json(args.json, metrics)
@@ -185,10 +174,7 @@ def compare_command(args: argparse.Namespace) -> int:
     from h2df_training.validation import ValidationConfig
 
     config = load_config(ValidationConfig(), args.config)
-    try:
-        comparison = compare(args.plant, args.reference, config, args.out)
-    except (ValueError, FileExistsError) as error:
-        raise UserError(str(error)) from None
+    comparison = compare(args.plant, args.reference, config, args.out)
     print((args.out / "comparison.md").read_text(), end="")
     goals = ", ".join(f"{goal.replace('_', ' ')}: {'yes' if met else 'no'}"
                       for goal, met in comparison["cascade_goals"].items())
@@ -251,10 +237,7 @@ def fit_fallback_command(args: argparse.Namespace) -> int:
     from h2df_training.fallback_fit import ARTIFACT_DIR, FallbackFitConfig, fit_fallback_map
 
     config = load_config(FallbackFitConfig(), args.config)
-    try:
-        spec = fit_fallback_map(args.data, args.plant or DEFAULT_PLANT_DIR, config, args.out)
-    except (ValueError, FileExistsError) as error:
-        raise UserError(str(error)) from None
+    spec = fit_fallback_map(args.data, args.plant or DEFAULT_PLANT_DIR, config, args.out)
     result = spec["verification"]["summary"]
     margins = ", ".join(f"{name} {value:.2f}" for name, value in result["min_margin_to_hard"].items())
     print(f"wrote {args.out / ARTIFACT_DIR}: {spec['knots']} knots from {spec['fit']['cycles_kept']} of "

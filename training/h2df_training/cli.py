@@ -4,8 +4,10 @@ Each group lives in its own module with ``add_commands(subparsers)``, which
 adds its subcommands, or, for a group that is one command (``h2df report
 RUN_DIR``), ``add_arguments(parser)``; each (sub)command sets
 ``func(args) -> int`` (the exit status). Errors a user can fix (a missing
-file, a bad value) are raised as :class:`UserError` and printed as one line,
-exit status 2.
+file, a bad value, an output that exists, a rig that does not answer) are
+printed as one line, exit status 2: :class:`UserError` raised by the commands
+themselves, and the ``ValueError``, ``FileNotFoundError``, ``FileExistsError``
+and ``TimeoutError`` of the cores, whose messages say what to do.
 """
 
 from __future__ import annotations
@@ -59,7 +61,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (UserError, FileNotFoundError) as error:
+    except (UserError, ValueError, FileNotFoundError, FileExistsError, TimeoutError) as error:
         print(f"h2df {' '.join(filter(None, (args.group, args.command)))}: error: {error}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -67,10 +67,7 @@ def fetch_command(args: argparse.Namespace) -> int:
 
 def import_command(args: argparse.Namespace) -> int:
     """Import ``args.source`` into the new bag ``args.out``."""
-    try:
-        count = import_test_file(args.source, args.out)
-    except (ValueError, FileExistsError) as error:
-        raise UserError(str(error)) from None
+    count = import_test_file(args.source, args.out)
     print(f"wrote {count} engine cycles of {args.source.name} to {args.out}")
     return 0
 
@@ -79,14 +76,11 @@ def info_command(args: argparse.Namespace) -> int:
     """Print each topic's message count and cycle range, and the bag's custom metadata."""
     counts: collections.Counter[str] = collections.Counter()
     cycles: dict[str, list[int]] = {}
-    try:
-        for topic, _, message in read_messages(args.bag):
-            counts[topic] += 1
-            if hasattr(message, "cycle"):
-                first_last = cycles.setdefault(topic, [message.cycle, message.cycle])
-                first_last[0], first_last[1] = min(first_last[0], message.cycle), max(first_last[1], message.cycle)
-    except ValueError as error:   # a damaged bag
-        raise UserError(str(error)) from None
+    for topic, _, message in read_messages(args.bag):
+        counts[topic] += 1
+        if hasattr(message, "cycle"):
+            first_last = cycles.setdefault(topic, [message.cycle, message.cycle])
+            first_last[0], first_last[1] = min(first_last[0], message.cycle), max(first_last[1], message.cycle)
     print(f"bag {args.bag}")
     for topic, count in sorted(counts.items()):
         span = f"  cycles {cycles[topic][0]}..{cycles[topic][1]}" if topic in cycles else ""

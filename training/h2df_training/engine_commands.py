@@ -11,7 +11,7 @@ import numpy as np
 from h2df_plant.artifact import file_sha256, provenance
 from h2df_plant.virtual_engine import DEFAULT_PARAMS_FILE, VirtualEngineParams
 
-from h2df_training.cli import UserError, refuse_existing
+from h2df_training.cli import refuse_existing
 from h2df_training.data_files import TEST_502, default_data_dir
 from h2df_training.dataset import SPLITS, Cycles, load_dataset, split_chronological
 from h2df_training.engine_data import read_test_file
@@ -69,10 +69,7 @@ def fit_command(args: argparse.Namespace) -> int:
     refuse_existing("--out", args.out)
     data_file = args.data_file or default_data_dir() / TEST_502
     config = FitConfig(max_evaluations=args.max_evaluations, joint_refinement=not args.no_joint)
-    try:
-        aligned = read_test_file(data_file)
-    except ValueError as error:
-        raise UserError(str(error)) from None
+    aligned = read_test_file(data_file)
     params, stages = fit_engine(aligned, config, progress=True)
 
     cycles = as_cycles(aligned)
@@ -112,19 +109,16 @@ class _Recording:
 
 def _recording(args: argparse.Namespace) -> _Recording:
     """The recording named by ``--data`` or ``--data-file``, with the range of ``--split``."""
-    try:
-        if args.data is not None:
-            dataset = load_dataset(args.data)
-            cycles, parts, context = dataset.split("all"), (dataset.train, dataset.val, dataset.test), {}
-            sha256 = dataset.sha256
-        else:
-            aligned = read_test_file(args.data_file)
-            cycles = as_cycles(aligned)
-            parts = split_chronological(cycles)
-            context = {"h2_energy_share_pct": aligned.h2_energy_share_pct, "ca50_deg": aligned.ca50_deg}
-            sha256 = file_sha256(args.data_file)
-    except ValueError as error:
-        raise UserError(str(error)) from None
+    if args.data is not None:
+        dataset = load_dataset(args.data)
+        cycles, parts, context = dataset.split("all"), (dataset.train, dataset.val, dataset.test), {}
+        sha256 = dataset.sha256
+    else:
+        aligned = read_test_file(args.data_file)
+        cycles = as_cycles(aligned)
+        parts = split_chronological(cycles)
+        context = {"h2_energy_share_pct": aligned.h2_energy_share_pct, "ca50_deg": aligned.ca50_deg}
+        sha256 = file_sha256(args.data_file)
     bounds = np.cumsum([0] + [len(p) for p in parts])
     start, stop = {"train": bounds[0:2], "val": bounds[1:3], "test": bounds[2:4], "all": (0, bounds[3])}[args.split]
     return _Recording(cycles, int(start), int(stop), np.ptp(parts[0].outputs, axis=0),
@@ -135,10 +129,7 @@ def eval_command(args: argparse.Namespace) -> int:
     """Run open loop over the split, print and write the metrics, plot."""
     plot = args.json.with_suffix(".png")
     refuse_existing("--json", args.json, plot)
-    try:
-        params = VirtualEngineParams.load(args.params)
-    except ValueError as error:
-        raise UserError(str(error)) from None
+    params = VirtualEngineParams.load(args.params)
     recording = _recording(args)
     measured = recording.cycles.outputs[recording.start:recording.stop]
     evaluation = run_open_loop(params, recording.cycles.actuation, recording.start, recording.stop,

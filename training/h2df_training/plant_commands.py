@@ -42,11 +42,8 @@ def import_matlab_command(args: argparse.Namespace) -> int:
     if args.out.exists():
         raise UserError(f"{args.out} exists; a plant artifact is never overwritten: choose another --out")
     test_file = args.test_file or default_data_dir() / TEST_502
-    try:
-        weights, spec = import_matlab_model(args.par, args.norm)
-        spec["metrics"] = evaluate_on_test_file(GruPlant(weights, spec), test_file)
-    except ValueError as error:
-        raise UserError(str(error)) from None
+    weights, spec = import_matlab_model(args.par, args.norm)
+    spec["metrics"] = evaluate_on_test_file(GruPlant(weights, spec), test_file)
     save_plant(args.out, weights, spec)
     metrics = spec["metrics"]
     print(f"wrote {args.out} (from {args.par.name}, {args.norm.name})")
@@ -76,10 +73,7 @@ def fit_command(args: argparse.Namespace) -> int:
     """Fit, write the run directory, print the metrics of each split."""
     from h2df_training.plant_fit import fit_plant, load_config  # torch loads only for fit and eval
 
-    try:
-        metrics = fit_plant(args.data, load_config(args.config), args.out)
-    except (ValueError, FileExistsError) as error:
-        raise UserError(str(error)) from None
+    metrics = fit_plant(args.data, load_config(args.config), args.out)
     training = metrics["training"]
     print(f"wrote {args.out}: kept epoch {training['best_epoch']} of {training['epochs']} "
           f"(stopped: {training['stopped_because']}), {training['seconds']:.0f} s")
@@ -111,11 +105,8 @@ def eval_command(args: argparse.Namespace) -> int:
 
     if args.json is not None:
         refuse_existing("--json", args.json)
-    try:
-        plant = load_plant(args.model)
-        data = load_dataset(args.data)
-    except ValueError as error:
-        raise UserError(str(error)) from None
+    plant = load_plant(args.model)
+    data = load_dataset(args.data)
     _, metrics = evaluate(plant, data, [args.split])[args.split]
     samples = len(data.split(args.split))
     result = {"model": str(args.model), "data": str(args.data), "split": args.split, "samples": samples,

@@ -5,8 +5,6 @@ from __future__ import annotations
 import argparse
 import pathlib
 
-from h2df_training.cli import UserError
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The arguments of ``h2df report``."""
@@ -27,11 +25,8 @@ def report_command(args: argparse.Namespace) -> int:
     """Report the run and print a summary."""
     from h2df_training.report import format_summary, metrics_targets, report_run
 
-    try:
-        targets = metrics_targets(args.run_dir, args.json)
-        metrics = report_run(args.run_dir, args.json)
-    except ValueError as error:
-        raise UserError(str(error)) from None
+    targets = metrics_targets(args.run_dir, args.json)
+    metrics = report_run(args.run_dir, args.json)
     if metrics["recovered_bytes"]:
         print(f"recovered the bag: cut {metrics['recovered_bytes']} bytes of a torn last write")
     print(format_summary(metrics))

@@ -81,10 +81,7 @@ def sysid_command(args: argparse.Namespace) -> int:
     config = SysidConfig(cycles=args.cycles, seed=args.seed, mabx_address=args.mabx_address,
                          mabx_port=args.mabx_port,
                          excitation=dataclasses.replace(ExcitationConfig(), mean_hold_cycles=args.mean_hold))
-    try:
-        summary = run_sysid(config, args.out)
-    except (ValueError, FileExistsError, TimeoutError) as error:
-        raise UserError(str(error)) from None
+    summary = run_sysid(config, args.out)
     print(f"recorded {summary['cycles']} cycles from the {summary['rig']} in {summary['seconds']} s "
           f"({summary['cycles'] / max(summary['seconds'], 1e-9):.0f} cycles/s) into {args.out}")
     print(f"cycle gaps: {summary['gaps']}, range stops: {summary['range_stops']}")
@@ -101,10 +98,7 @@ def run_command(args: argparse.Namespace) -> int:
                        force=args.force, reference=args.reference,
                        replay_bag=str(args.bag or ""), mabx_address=args.mabx_address,
                        params_file=str(args.params_file or ""), overrides=tuple(args.overrides))
-    try:
-        plan = plan_graph(config, out)
-    except (ValueError, FileNotFoundError) as error:
-        raise UserError(str(error)) from None
+    plan = plan_graph(config, out)
     print(f"rig: {plan.source} ({config.clock}), agents {' '.join(config.agents)}"
           f"{f', forced {config.force}' if config.force else ''}, {plan.cycles or 'unlimited'} cycles -> {out}")
     interrupted = False
@@ -117,10 +111,7 @@ def run_command(args: argparse.Namespace) -> int:
     except (NodeDied, TimeoutError, ValueError, FileExistsError) as error:
         keeps = f"\n{out} keeps what was recorded: `h2df report {out}`" if (out / BAG_DIR).is_dir() else ""
         raise UserError(f"{error}{keeps}") from None
-    try:
-        metrics = report_run(out)
-    except ValueError as error:   # interrupted before the first cycle, say
-        raise UserError(str(error)) from None
+    metrics = report_run(out)
     print(f"\nthe run is in {out} (bag/, config.json, logs/, metrics.json, report.png); "
           f"{run.watch.cycles_seen} cycles in {run.seconds:.1f} s")
     print(format_summary(metrics))
