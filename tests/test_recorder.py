@@ -1,5 +1,6 @@
 """The recorder: a bag closed by SIGINT or SIGTERM holds every published cycle and reads with rosbags and the mcap
-library; after SIGKILL it still reads and lacks at most the last second; an existing bag is never overwritten.
+library; after SIGKILL it still reads and lacks at most the last second; it tells the graph whom it hears and what it
+made safe; an existing bag is never overwritten.
 Also the bag writer's flush and recovery on their own, with the file states a killed writer leaves."""
 
 from __future__ import annotations
@@ -10,8 +11,13 @@ import signal
 import time
 
 import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from h2df_plant.bag import BagWriter, bag_message_counts, message_class, read_messages, recover_bag
-from h2df_plant.topics import DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC
+from h2df_plant.diagnostics import values_of
+from h2df_plant.recorder_status import DIAGNOSTIC_NAME, RecorderStatus
+from h2df_plant.topics import ACTUATION_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC
+from h2df_plant.yaml12 import read_yaml_file
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
@@ -77,6 +83,43 @@ def test_killed_recorder_leaves_a_readable_bag_that_lacks_at_most_the_last_secon
     assert not indexed and [m.cycle for m in messages] == [c.cycle for c in cycles]
     assert bag_message_counts(bag)[ENGINE_CYCLE_TOPIC] <= len(cycles)   # metadata.yaml never claims more
     assert recover_bag(bag) == 0   # nothing torn: recovery leaves the bag as it is
+
+
+def test_the_recorder_says_whom_it_hears_and_what_it_made_safe(plant_dir, tmp_path):
+    """On /diagnostics: the publishers each subscription matched, and the messages as of its last flush; the bag
+    names each topic's offered QoS profiles and the ROS distribution, as the ROS 2 recorder writes them."""
+    rclpy.init()
+    node = rclpy.create_node("test_recorder_status")
+    statuses: list[RecorderStatus] = []
+    node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, lambda array: statuses.append(
+        RecorderStatus.from_values(values_of(array))) if array.status[0].name == DIAGNOSTIC_NAME else None, 50)
+    spin = lambda: rclpy.spin_once(node, timeout_sec=0.05)  # noqa: E731
+    try:
+        with ros_run("h2df_bringup", "recorder_node", {"run_dir": str(tmp_path)}, tmp_path):
+            assert wait_until(lambda: statuses, 30.0, spin)
+            assert statuses[-1].matched[ENGINE_CYCLE_TOPIC] == 0 and statuses[-1].recorded[ENGINE_CYCLE_TOPIC] == 0
+            with ros_run("h2df_plant", "plant_node", {"plant": str(plant_dir), "n_cycles": CYCLES, **LOCKSTEP},
+                         tmp_path) as plant:
+                assert wait_until(lambda: plant.poll() is not None, 60.0, spin)
+            assert wait_until(lambda: statuses[-1].recorded[ENGINE_CYCLE_TOPIC] == CYCLES, 10.0, spin)
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    assert any(status.matched[ENGINE_CYCLE_TOPIC] == 1 for status in statuses)
+    assert set(statuses[-1].recorded) == set(MESSAGE_TYPES)
+    metadata = read_yaml_file(tmp_path / "bag" / "metadata.yaml")["rosbag2_bagfile_information"]
+    offered = {t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"]
+               for t in metadata["topics_with_message_count"]}
+    assert [(p["reliability"], p["durability"]) for p in offered[ENGINE_CYCLE_TOPIC]] == [("reliable", "volatile")]
+    assert offered[ACTUATION_TOPIC] == [] and metadata["ros_distro"] == "jazzy"
+
+
+def test_recorder_status_reads_back_and_names_the_topics_whose_publishers_it_does_not_all_hear():
+    status = RecorderStatus({ENGINE_CYCLE_TOPIC: 1, DIAGNOSTICS_TOPIC: 3}, {ENGINE_CYCLE_TOPIC: 40, DIAGNOSTICS_TOPIC: 7})
+    assert RecorderStatus.from_values({key: str(value) for key, value in status.values().items()}) == status
+    assert status.unmatched({ENGINE_CYCLE_TOPIC: 2, DIAGNOSTICS_TOPIC: 3, REFERENCE_TOPIC: 1}) == {
+        ENGINE_CYCLE_TOPIC: (1, 2)}
+    assert status.unmatched({ENGINE_CYCLE_TOPIC: 1}) == {}
 
 
 def test_existing_bag_is_refused_and_left_untouched(tmp_path):

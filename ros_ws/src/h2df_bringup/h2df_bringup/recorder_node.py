@@ -12,9 +12,13 @@
 
 Messages are written as the subscriptions deliver them, serialised CDR
 (``raw=True``, never deserialised), with the time of receipt (ROS clock, never
-decreasing) as log time. Every topic is subscribed with :data:`RECORDER_QOS`:
-reliable like ``CYCLE_QOS``, with a deeper queue, so that a burst or a pause
-of this process (a flush, a busy machine) loses nothing.
+decreasing) as log time. Every topic is subscribed with :data:`RECORDER_QOS`.
+Each topic's ``offered_qos_profiles`` in the bag are those its publishers in
+the graph offer (one per publisher), as the ROS 2 recorder writes them.
+
+The recorder tells the graph what it hears and what it made safe: a
+:class:`h2df_plant.recorder_status.RecorderStatus` on ``/diagnostics`` whenever
+one of its subscriptions matched or lost a publisher, and after every flush.
 
 Stopping: on SIGINT or SIGTERM rclpy's signal handlers end the spin after the
 callback that runs; the bag is then closed (indexed summary and final
@@ -34,8 +38,11 @@ import pathlib
 
 import rclpy.logging
 from h2df_plant.bag import BagWriter
-from h2df_plant.graph import CYCLE_QOS, declare_parameter, run_node
+from h2df_plant.diagnostics import OK, Health
+from h2df_plant.graph import CYCLE_QOS, DiagnosticsPublisher, declare_parameter, run_node
+from h2df_plant.recorder_status import DIAGNOSTIC_NAME, RecorderStatus
 from h2df_plant.topics import BAG_DIR, MESSAGE_TYPES
+from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
@@ -44,10 +51,22 @@ MAX_FLUSH_PERIOD_S = 1.0
 MIN_FLUSH_PERIOD_S = 0.01
 """The shortest allowed flush period (each flush ends the file and rewrites metadata.yaml)."""
 RECORDER_QOS = QoSProfile(depth=1000, reliability=CYCLE_QOS.reliability, history=CYCLE_QOS.history)
-"""``CYCLE_QOS`` (reliable, keep last) with a queue of 1,000 messages instead of 50. On the 2-core development
-machine under load, the recorder then kept all of 10,000 messages published at 2,000 and 3,000 per second (a
-lockstep graph run publishes about 1,300), where a queue of 50 lost 0.3 to 24 % (bench/bench_recorder.py). The
-depth does not enter QoS matching: every publisher of the graph still matches."""
+"""``CYCLE_QOS`` (reliable, keep last) with a queue of 1,000 messages instead of 50, so that a burst of messages or
+a pause of this process (a flush, a busy machine) loses none (docs/graph.md, The recorder). The depth does not
+enter QoS matching: every publisher of the graph still matches."""
+
+
+def offered_qos(profile: QoSProfile) -> dict:
+    """A publisher's QoS profile as rosbag2 writes it into ``offered_qos_profiles`` (metadata version 9)."""
+    def duration(value) -> dict[str, int]:
+        sec, nsec = divmod(value.nanoseconds, 1_000_000_000)
+        return {"sec": sec, "nsec": nsec}
+    return {"history": profile.history.name.lower(), "depth": profile.depth,
+            "reliability": profile.reliability.name.lower(), "durability": profile.durability.name.lower(),
+            "deadline": duration(profile.deadline), "lifespan": duration(profile.lifespan),
+            "liveliness": profile.liveliness.name.lower(),
+            "liveliness_lease_duration": duration(profile.liveliness_lease_duration),
+            "avoid_ros_namespace_conventions": profile.avoid_ros_namespace_conventions}
 
 
 def ros_message_type(name: str) -> type:
@@ -91,27 +110,52 @@ class RecorderNode(Node):
         for topic in topics:
             self._bag.add_topic(topic, MESSAGE_TYPES[topic])
         self._bag.flush()   # metadata.yaml names every topic from the start
+        self._flushed = self._bag.counts
+        self._offered: dict[str, list[dict]] = {topic: [] for topic in topics}
+        """Topic -> every distinct QoS profile its publishers offered so far."""
         self._last_ns = 0
-        self._written = dict.fromkeys(topics, 0)
-        for topic in topics:
-            self.create_subscription(ros_message_type(MESSAGE_TYPES[topic]), topic,
-                                     lambda cdr, topic=topic: self._record(topic, cdr), RECORDER_QOS, raw=True)
-        self.create_timer(flush_period_s, self._bag.flush)
+        self._status = DiagnosticsPublisher(self, DIAGNOSTIC_NAME, str(bag_dir))
+        self._by_topic = {topic: self.create_subscription(
+            ros_message_type(MESSAGE_TYPES[topic]), topic, lambda cdr, topic=topic: self._record(topic, cdr),
+            RECORDER_QOS, raw=True, event_callbacks=SubscriptionEventCallbacks(
+                matched=lambda _, topic=topic: self._on_matched(topic))) for topic in topics}
+        self.create_timer(flush_period_s, self._flush)
         self.get_logger().info(f"recording {len(topics)} topics into {bag_dir}, flushed every {flush_period_s} s")
+        self._publish_status()
 
     def _record(self, topic: str, cdr: bytes) -> None:
         self._last_ns = max(self._last_ns, self.get_clock().now().nanoseconds)   # unindexed reads need log-time order
         self._bag.write_raw(topic, self._last_ns, cdr)
-        self._written[topic] += 1
+
+    def _on_matched(self, topic: str) -> None:
+        """A publisher of ``topic`` came or went: the QoS profiles offered into the bag, the news to the graph."""
+        offered = self._offered[topic]
+        for info in self.get_publishers_info_by_topic(topic):
+            if (profile := offered_qos(info.qos_profile)) not in offered:
+                offered.append(profile)
+        self._bag.offer_qos(topic, offered)
+        self._publish_status()
+
+    def _flush(self) -> None:
+        self._bag.flush()
+        self._flushed = self._bag.counts
+        self._publish_status()
+
+    def _publish_status(self) -> None:
+        """The :class:`RecorderStatus`: publishers matched per topic, and the messages as of the last flush."""
+        matched = {topic: subscription.get_publisher_count() for topic, subscription in self._by_topic.items()}
+        status = RecorderStatus(matched, self._flushed)
+        self._status.publish(Health(OK, f"recording {len(matched)} topics", status.values()))
 
     def destroy_node(self) -> None:
         """Close the bag (indexed summary, final metadata.yaml), then destroy the node."""
         if self._bag is not None:
+            counts = self._bag.counts
             self._bag.close()
             self._bag = None
             # rclpy's context may be shut down already (SIGINT, SIGTERM): a logger that has no /rosout publisher
             rclpy.logging.get_logger(f"{self.get_name()}.bag").info(
-                "closed the bag: " + ", ".join(f"{t} {n}" for t, n in self._written.items()))
+                "closed the bag: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
         super().destroy_node()
 
 
