@@ -31,7 +31,8 @@ import pathlib
 import tempfile
 from dataclasses import asdict, dataclass
 
-from h2df_bringup.rig import RigConfig, RigRun, plan_graph
+from h2df_bringup.rig.plan import RigConfig, plan_graph
+from h2df_bringup.rig.run import RigRun
 from h2df_training.report import report_run
 
 from timing import machine, write_result

@@ -43,7 +43,8 @@ from dataclasses import asdict, dataclass
 
 import matplotlib
 import numpy as np
-from h2df_bringup.rig import RigConfig, RigRun, plan_graph
+from h2df_bringup.rig.plan import RigConfig, plan_graph
+from h2df_bringup.rig.run import RigRun
 from h2df_mabx_bridge.bridge_node import DIAGNOSTIC_NAME as BRIDGE
 from h2df_mabx_bridge.virtual_mabx import DIAGNOSTIC_NAME as VIRTUAL_MABX
 from h2df_plant.bag import read_messages

@@ -37,7 +37,8 @@ from functools import cached_property
 import numpy as np
 import pytest
 from h2df_agent.selector import FALLBACK
-from h2df_bringup.rig import CONFIG_FILE, RigConfig, RigRun, plan_graph
+from h2df_bringup.rig.plan import RigConfig, plan_graph
+from h2df_bringup.rig.run import CONFIG_FILE, RigRun
 from h2df_mabx_bridge.bridge_node import DIAGNOSTIC_NAME as BRIDGE
 from h2df_mabx_bridge.virtual_mabx import DIAGNOSTIC_NAME as VIRTUAL_MABX
 from h2df_plant import signals

@@ -19,8 +19,10 @@ import pytest
 import rclpy
 from h2df_agent.reference import read_bag_reference
 from h2df_agent.selector import FALLBACK, OPERATING_STATES
-from h2df_bringup.rig import (CONFIG_FILE, RigConfig, RigRun, parse_overrides, plan_graph, read_params_file,
-                              shipped_params_file)
+from h2df_bringup.processes import ros_args
+from h2df_bringup.rig.plan import (START_ORDER, RigConfig, Role, parse_overrides, plan_graph, read_params_file,
+                                   shipped_params_file)
+from h2df_bringup.rig.run import CONFIG_FILE, RigRun
 from h2df_msgs.msg import EngineCycle, LoadReference
 from h2df_plant import signals
 from h2df_plant.bag import BagWriter, message_class, read_messages
@@ -159,9 +161,40 @@ def test_plan_refuses_what_cannot_run(config, message, tmp_path):
         plan_graph(config, tmp_path / "run")
 
 
-def test_overrides_are_yaml_values():
-    assert parse_overrides(("selector.deadline_s=0.05", "agent_ppo.fault=nan", "selector.agents=[ppo]")) == {
-        "selector": {"deadline_s": 0.05, "agents": ["ppo"]}, "agent_ppo": {"fault": "nan"}}
+def test_plan_gives_each_node_its_role_and_orders_by_role(tmp_path):
+    plan = plan_graph(RigConfig(plant="mabx", agents=("ppo", "mpc")), tmp_path / "run")
+    assert {node.name: node.role for node in plan.nodes} == {
+        "recorder": Role.RECORDER, "agent_ppo": Role.AGENT, "agent_mpc": Role.AGENT, "selector": Role.SELECTOR,
+        "reference": Role.REFERENCE, "mabx_bridge": Role.SOURCE, "virtual_mabx": Role.MABX}
+    stage = {role: k for k, roles in enumerate(START_ORDER) for role in roles}
+    assert [stage[node.role] for node in plan.nodes] == sorted(stage[node.role] for node in plan.nodes)
+    assert plan.source == "virtual_mabx" and plan.names(Role.AGENT) == ("agent_ppo", "agent_mpc")
+
+
+def test_overrides_are_yaml_1_2_values():
+    assert parse_overrides(("selector.deadline_s=0.05", "agent_ppo.fault=nan", "selector.agents=[ppo]",
+                            "selector.margin=1e-1", "plant.deadline_s=1")) == {
+        "selector": {"deadline_s": 0.05, "agents": ["ppo"], "margin": 0.1}, "agent_ppo": {"fault": "nan"},
+        "plant": {"deadline_s": 1}}
+
+
+def test_an_int_set_for_a_double_parameter_reaches_the_node_as_a_double(tmp_path):
+    """The YAML's and the run's own values say the type: ``--set selector.deadline_s=1`` is 1.0 (rcl would read
+    ``-p deadline_s:=1`` as an integer, which the node's double parameter refuses); an int parameter stays int."""
+    plan = plan_graph(RigConfig(overrides=("selector.deadline_s=1", "plant.seed=3", "plant.n_cycles=7")), tmp_path)
+    selector, plant = (next(n for n in plan.nodes if n.name == name) for name in ("selector", "plant"))
+    assert selector.parameters["deadline_s"] == 1.0 and isinstance(selector.parameters["deadline_s"], float)
+    assert "deadline_s:=1.0" in ros_args(selector.parameters)
+    assert (plant.parameters["seed"], plant.parameters["n_cycles"]) == (3, 7)
+    assert all(isinstance(plant.parameters[name], int) for name in ("seed", "n_cycles"))
+
+
+def test_params_file_numbers_are_yaml_1_2(tmp_path):
+    params = tmp_path / "rig.yaml"
+    params.write_text("virtual_mabx:\n  ros__parameters:\n    deadline_s: 5e-1\n    load_request_bar: 0e0\n")
+    assert read_params_file(params) == {"virtual_mabx": {"deadline_s": 0.5, "load_request_bar": 0.0}}
+    with pytest.raises(ValueError, match="--reference bench with the virtual MABX needs its request"):
+        plan_graph(RigConfig(plant="mabx", reference="bench", params_file=str(params)), tmp_path / "run")
 
 
 def write_bag(path: pathlib.Path, references: dict[int, float] | None = None,
@@ -248,6 +281,21 @@ def test_run_stops_at_a_bad_node_and_names_it(setting, message, tmp_path, capsys
     config = json.loads((run_dir / CONFIG_FILE).read_text())
     assert "plant" not in config["nodes"]   # the source never started
     assert all(node["exit_status"] is not None for node in config["nodes"].values())
+
+
+def test_yaml_numbers_reach_the_nodes_from_the_params_file_and_from_set(tmp_path):
+    """1e-4 style numbers are doubles in the params file (read by rcl in each node) and in ``--set`` (read by the
+    runner), and an int given for a double parameter is taken: as the nodes report their parameters."""
+    params = tmp_path / "rig.yaml"
+    params.write_text(shipped_params_file().read_text().replace("flush_period_s: 0.5", "flush_period_s: 25e-2"))
+    run_dir = tmp_path / "run"
+    assert cli.main(["rig", "run", "--cycles", "10", "--out", str(run_dir), "--params-file", str(params),
+                     "--set", "selector.deadline_s=1", "--set", "plant.deadline_s=3e-1"]) == 0
+    reported = {name: node["parameters"] for name, node in json.loads((run_dir / CONFIG_FILE).read_text())["nodes"]
+                .items()}
+    assert reported["recorder"]["flush_period_s"] == 0.25
+    assert reported["selector"]["deadline_s"] == 1.0 and reported["plant"]["deadline_s"] == 0.3
+    assert [m.cycle for m in messages(run_dir, ENGINE_CYCLE_TOPIC)] == list(range(10))
 
 
 # The closed loop.

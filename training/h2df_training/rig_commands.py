@@ -8,7 +8,10 @@ import json
 import pathlib
 import time
 
-from h2df_bringup.rig import BAG_DIR, BENCH, CLOCKS, FALLBACK, PLANTS, NodeDied, RigConfig, RigRun, plan_graph
+from h2df_bringup.rig.plan import RigConfig, plan_graph
+from h2df_bringup.rig.run import NodeDied, RigRun
+from h2df_plant.config import add_options, from_options, option_fields
+from h2df_plant.topics import BAG_DIR
 
 from h2df_training.cli import UserError
 from h2df_training.excitation import ExcitationConfig
@@ -17,7 +20,6 @@ from h2df_training.sysid import SysidConfig, run_sysid
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
     """Add the ``rig`` subcommands."""
-    rig_defaults = RigConfig()
     run = commands.add_parser(
         "run", help="run the closed-loop node graph: plant, agents, selector, reference, recorder",
         description="Start the node graph as processes (recorder, one agent_node per agent, the selector, the "
@@ -27,28 +29,8 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
                     "plots. Parameters come from the parameter YAML (default: h2df_bringup's config/rig.yaml), "
                     "then from these options, then from --set. Ctrl-C ends the run early; what was recorded "
                     "is kept and reported.")
-    run.add_argument("--plant", choices=PLANTS, default=rig_defaults.plant, help="the plant (default %(default)s)")
-    run.add_argument("--clock", choices=CLOCKS, default=rig_defaults.clock, help="default %(default)s")
-    run.add_argument("--cycles", type=int, default=rig_defaults.cycles,
-                     help="engine cycles to run (default: the reference's length, or the replayed bag's)")
-    run.add_argument("--agents", nargs="+", default=list(rig_defaults.agents),
-                     help="agents, in cascade order (default: %(default)s)")
-    run.add_argument("--remote-agents", nargs="+", default=list(rig_defaults.remote_agents), metavar="AGENT",
-                     help="agents whose agent_node runs on another computer (docs/graph.md): no process here")
-    run.add_argument("--force", default=rig_defaults.force,
-                     help=f"force one agent or {FALLBACK} (default: the cascade chooses)")
-    run.add_argument("--reference", default=rig_defaults.reference,
-                     help=f"generated (the default; with --plant replay: the replayed bag's), a CSV load cycle "
-                          f"(column imep_ref_bar), a recorded bag, or {BENCH} (the bench's request through the "
-                          "bridge; --plant mabx)")
-    run.add_argument("--bag", type=pathlib.Path, help="the bag to replay (--plant replay); also its reference "
-                                                      "unless --reference is given")
-    run.add_argument("--mabx-address", default=rig_defaults.mabx_address,
-                     help="a real MABX's IPv4 address (--plant mabx; default: a virtual MABX on this machine)")
-    run.add_argument("--params-file", type=pathlib.Path, help="parameter YAML (default: config/rig.yaml)")
-    run.add_argument("--set", dest="overrides", action="append", default=[], metavar="NODE.PARAM=VALUE",
-                     help="set a node's parameter, e.g. --set selector.deadline_s=0.03 (repeatable)")
-    run.add_argument("--out", type=pathlib.Path, help="run directory to create (default: runs/rig-PLANT-TIME)")
+    add_options(run, option_fields(RigConfig))
+    run.add_argument("--out", type=pathlib.Path, help="run directory to create; none: runs/rig-PLANT-TIME")
     run.set_defaults(func=run_command)
 
     compare = commands.add_parser(
@@ -93,11 +75,7 @@ def run_command(args: argparse.Namespace) -> int:
     from h2df_training.report import format_summary, report_run
 
     out = args.out or pathlib.Path("runs") / f"rig-{args.plant}-{time.strftime('%Y%m%d-%H%M%S')}"
-    config = RigConfig(plant=args.plant, clock=args.clock, cycles=args.cycles, agents=tuple(args.agents),
-                       remote_agents=tuple(args.remote_agents),
-                       force=args.force, reference=args.reference,
-                       replay_bag=str(args.bag or ""), mabx_address=args.mabx_address,
-                       params_file=str(args.params_file or ""), overrides=tuple(args.overrides))
+    config = from_options(RigConfig, args)
     plan = plan_graph(config, out)
     print(f"rig: {plan.source} ({config.clock}), agents {' '.join(config.agents)}"
           f"{f', forced {config.force}' if config.force else ''}, {plan.cycles or 'unlimited'} cycles -> {out}")

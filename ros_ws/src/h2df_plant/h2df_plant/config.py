@@ -5,8 +5,8 @@ One way from a dataclass to its options: each field that a user sets
 carries its description in ``metadata[HELP]``, and optionally ``OPTION`` (the
 option's name, when it is not the field's) and ``CLI`` (more ``argparse``
 keywords: ``choices``, ``metavar``, ``action``). :func:`add_options` makes the
-``--options`` of those fields, :func:`from_options` the dataclass of their
-values; :func:`launch_arguments` and :func:`from_texts` do the same for launch
+``--options`` of those fields (:func:`option_fields`), :func:`from_options`
+the dataclass of their values; :func:`launch_arguments` and :func:`from_texts` do the same for launch
 arguments (``name:=text``); a node declares its ROS parameters from the same
 fields (:func:`option_fields`, each with ``metadata[HELP]`` as its
 description). Files are read with the one YAML 1.2 reader
@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import pathlib
+from collections.abc import Iterable
 
 from h2df_plant.yaml12 import read_yaml, read_yaml_file
 
@@ -81,17 +82,19 @@ def option_name(option: dataclasses.Field) -> str:
     return option.metadata.get(OPTION, option.name)
 
 
-def add_options(parser: argparse.ArgumentParser, config_class) -> None:
-    """Add ``--name`` for each of :func:`option_fields`, its default the class's (shown unless empty); a tuple field
-    takes one or more values."""
-    for option in option_fields(config_class):
-        default = option.default
-        keywords = {"type": type(default), "default": default}
-        if isinstance(default, tuple):
-            keywords = {"nargs": "+", "default": list(default)}
-        shown = " (default: %(default)s)" if default not in ("", ()) else ""
-        parser.add_argument("--" + option_name(option).replace("_", "-"), dest=option.name,
-                            help=option.metadata[HELP] + shown, **{**keywords, **option.metadata.get(CLI, {})})
+def add_options(parser: argparse.ArgumentParser, fields: Iterable[dataclasses.Field]) -> None:
+    """Add ``--name`` for each of ``fields`` (:func:`option_fields`), its default the field's (named in its help
+    unless empty); a tuple field takes one or more values."""
+    for option in fields:
+        default, name = option.default, option_name(option)
+        keywords = {"nargs": "+", "default": list(default)} if isinstance(default, tuple) else {
+            "type": type(default), "default": default}
+        keywords.update({"metavar": name.upper()} if "choices" not in option.metadata.get(CLI, {}) else {},
+                        **option.metadata.get(CLI, {}))
+        shown = " ".join(map(str, default)) if isinstance(default, tuple) else str(default)
+        help_text = option.metadata[HELP] + (f" (default: {shown})" if shown else "")
+        parser.add_argument("--" + name.replace("_", "-"), dest=option.name, help=help_text.replace("%", "%%"),
+                            **keywords)
 
 
 def from_options(config_class, args: argparse.Namespace, **others):

@@ -2,9 +2,10 @@
 
 YAML 1.2 reads numbers as JSON does and as ROS's own parameter-file parser
 does: ``1e-4`` and ``3E5`` are floats (YAML 1.1 readers such as PyYAML's
-``safe_load`` leave them strings), and ``yes``, ``no``, ``on``, ``off`` are
-strings (only ``true`` and ``false`` are booleans). Every JSON text is YAML
-1.2, so h2df writes the YAML files it makes (bag metadata) as JSON.
+``safe_load`` leave them strings). Only ``true`` and ``false`` are booleans
+(``yes`` and ``on`` are strings, which ROS's parser reads as booleans: write
+``true``). Every JSON text is YAML 1.2, so h2df writes the YAML files it makes
+(bag metadata) as JSON.
 """
 
 from __future__ import annotations
