@@ -55,6 +55,8 @@ from h2df_plant import signals
 from h2df_plant.bag import BagWriter, message_class
 from h2df_plant.artifact import provenance
 from h2df_plant.gru import load_plant
+from h2df_plant.stamps import stamp_from_ns
+from h2df_plant.topics import BAG_DIR
 from stable_baselines3 import PPO, TD3
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.noise import NormalActionNoise
@@ -64,13 +66,11 @@ from h2df_training.config import finite_number, positive_number, require, whole_
 from h2df_training.env import EnvConfig, H2dfBatch, H2dfVecEnv, make_plant_core
 from h2df_training.policy_export import export_policy
 from h2df_training.validation import (
-    BAG_DIR,
     CYCLE_NS,
     EngineCycle,
     Header,
     LoadReference,
     Rollout,
-    Time,
     declare_episode_topics,
     episode_metrics,
     run_closed_loop,
@@ -416,8 +416,7 @@ def write_training_bag(path: pathlib.Path, curve: list[dict], rollout: Rollout, 
                                       message=f"{config.algo} after {point['env_steps']} environment steps",
                                       hardware_id=config.algo, values=values)
             bag.write(LEARNING_CURVE_TOPIC, stamp_ns, DiagnosticArray(
-                header=Header(stamp=Time(sec=stamp_ns // 1_000_000_000, nanosec=stamp_ns % 1_000_000_000),
-                              frame_id="training"), status=[status]))
+                header=Header(stamp=stamp_from_ns(stamp_ns), frame_id="training"), status=[status]))
         declare_episode_topics(bag)
         cycle = 0
         for i in range(len(rollout.reference)):

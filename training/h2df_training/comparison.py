@@ -31,8 +31,9 @@ import matplotlib
 import numpy as np
 from h2df_agent.agent_core import shipped_policy
 from h2df_plant import signals
+from h2df_plant.topics import BAG_DIR
 
-from h2df_training.report import BAG_DIR, RunRecord, read_run
+from h2df_training.report import RunRecord, read_run
 from h2df_training.validation import ValidationConfig, validate, validate_cascade, validate_mpc, write_json
 
 matplotlib.use("Agg")

@@ -44,8 +44,9 @@ import matplotlib
 import numpy as np
 from h2df_plant import signals
 from h2df_plant.bag import bag_message_counts, message_class, read_messages, recover_bag
-from h2df_plant.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC,
-                               SELECTOR_STATUS_TOPIC)
+from h2df_plant.stamps import ns_from_stamp
+from h2df_plant.topics import (ACTUATION_TOPIC, BAG_DIR, CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES,
+                               REFERENCE_TOPIC, SELECTOR_STATUS_TOPIC)
 from tqdm import tqdm
 
 from h2df_training.metrics import closed_loop_metrics, percentile_summary
@@ -56,8 +57,6 @@ from matplotlib import pyplot as plt  # noqa: E402  (after choosing the non-inte
 EngineCycle = message_class(MESSAGE_TYPES[ENGINE_CYCLE_TOPIC])
 Actuation = message_class(MESSAGE_TYPES[ACTUATION_TOPIC])
 
-BAG_DIR = "bag"
-"""The bag's directory inside a run directory."""
 WRITTEN_BY = "h2df report"
 """The ``written_by`` of the report's ``metrics.json`` (a ``metrics.json`` without it is another command's)."""
 SOURCE_NAMES = {Actuation.SOURCE_FALLBACK: "fallback", Actuation.SOURCE_HOLD: "hold"}
@@ -106,11 +105,6 @@ class RunRecord:
         return int(commanded[0]) if commanded.size else 0
 
 
-def _ns(stamp) -> int:
-    """Nanoseconds of a ``builtin_interfaces/Time`` (as rosbags reads it)."""
-    return stamp.sec * 1_000_000_000 + stamp.nanosec
-
-
 def read_run(bag: pathlib.Path) -> RunRecord:
     """Read the bag at ``bag`` and join its messages per engine cycle; ``ValueError`` if it has no EngineCycle."""
     topics = (ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, ACTUATION_TOPIC, SELECTOR_STATUS_TOPIC, CANDIDATE_TOPIC)
@@ -130,7 +124,7 @@ def read_run(bag: pathlib.Path) -> RunRecord:
         elif topic == SELECTOR_STATUS_TOPIC:
             status[m.cycle] = m
         else:
-            turnaround[m.agent].append((_ns(m.header.stamp) - _ns(m.received_stamp)) / 1e3)
+            turnaround[m.agent].append((ns_from_stamp(m.header.stamp) - ns_from_stamp(m.received_stamp)) / 1e3)
             compute[m.agent].append(m.compute_time_us)
     if not engine:
         raise ValueError(f"{bag} holds no {MESSAGE_TYPES[ENGINE_CYCLE_TOPIC]} messages on {ENGINE_CYCLE_TOPIC}: "

@@ -49,7 +49,8 @@ from h2df_agent.shield import actuation_to_action
 from h2df_plant import signals
 from h2df_plant.bag import BagWriter, message_class
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
-from h2df_plant.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC
+from h2df_plant.stamps import stamp_from_ns
+from h2df_plant.topics import ACTUATION_TOPIC, BAG_DIR, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC
 from h2df_plant.virtual_engine import fuel_energy
 from tqdm import tqdm
 
@@ -63,10 +64,7 @@ EngineCycle = message_class(MESSAGE_TYPES[ENGINE_CYCLE_TOPIC])
 Actuation = message_class(MESSAGE_TYPES[ACTUATION_TOPIC])
 LoadReference = message_class(MESSAGE_TYPES[REFERENCE_TOPIC])
 Header = message_class("std_msgs/msg/Header")
-Time = message_class("builtin_interfaces/msg/Time")
 
-BAG_DIR = "bag"
-"""The bag's directory inside a run directory."""
 CYCLE_NS = round(signals.CYCLE_TIME_S * 1e9)
 
 
@@ -181,10 +179,6 @@ def episode_metrics(rollout: Rollout, index: int = 0, fuel_params=None) -> dict:
             "reward_terms": dict(zip(RewardTerms.NAMES, rollout.reward_terms[index].sum(axis=0).tolist()))}
 
 
-def _stamp(nanoseconds: int) -> Time:
-    return Time(sec=nanoseconds // 1_000_000_000, nanosec=nanoseconds % 1_000_000_000)
-
-
 def declare_episode_topics(bag: BagWriter) -> None:
     """Declare the three topics :func:`write_episode` writes."""
     for topic in (REFERENCE_TOPIC, ENGINE_CYCLE_TOPIC, ACTUATION_TOPIC):
@@ -212,18 +206,18 @@ def write_episode(bag: BagWriter, rollout: Rollout, index: int, agent: str, fram
         cycle = first_cycle + t
         start_ns, end_ns = cycle * CYCLE_NS, (cycle + 1) * CYCLE_NS
         bag.write(REFERENCE_TOPIC, start_ns, LoadReference(
-            header=Header(stamp=_stamp(start_ns), frame_id=frame_id), cycle=cycle, origin=reference_origin,
+            header=Header(stamp=stamp_from_ns(start_ns), frame_id=frame_id), cycle=cycle, origin=reference_origin,
             imep_ref_bar=float(reference[t])))
         if t > 0:
             decision = decisions[t - 1] if decisions is not None else None
             bag.write(ACTUATION_TOPIC, start_ns, Actuation(
-                header=Header(stamp=_stamp(start_ns), frame_id=frame_id), cycle=cycle, answers_cycle=cycle - 1,
+                header=Header(stamp=stamp_from_ns(start_ns), frame_id=frame_id), cycle=cycle, answers_cycle=cycle - 1,
                 source=Actuation.SOURCE_AGENT if decision is None else decision.source,
                 agent=agent if decision is None else decision.agent,
                 **{f: float(v) for f, v in zip(signals.ACTUATOR_FIELDS, applied[t])},
                 shield_flags=int(rollout.shield_flags[index, t - 1])))
         bag.write(ENGINE_CYCLE_TOPIC, end_ns, EngineCycle(
-            header=Header(stamp=_stamp(end_ns), frame_id=frame_id), cycle=cycle, source=source,
+            header=Header(stamp=stamp_from_ns(end_ns), frame_id=frame_id), cycle=cycle, source=source,
             **{f: float(v) for f, v in zip(signals.OUTPUT_FIELDS, measured[t])},
             **{f: float(v) for f, v in zip(signals.ACTUATOR_FIELDS, applied[t])},
             engine_speed_rpm=signals.ENGINE_SPEED_RPM,
