@@ -33,6 +33,7 @@ from h2df_msgs.msg import EngineCycle
 from h2df_plant.bag import BagWriter, bag_message_counts, read_messages, recover_bag
 from h2df_plant.graph import CYCLE_QOS, ENGINE_CYCLE_TOPIC
 from h2df_plant.gru import DEFAULT_PLANT_DIR
+from h2df_plant.stamps import ns_from_stamp
 from h2df_plant.topics import MESSAGE_TYPES
 from rclpy.serialization import serialize_message
 from tqdm import tqdm
@@ -128,7 +129,7 @@ def kill_once(node, rng: np.random.Generator, work_dir: pathlib.Path, index: int
     cycles_lost = received_before - last.cycle
     return {"opened_without_recovery": recovered_bytes == 0, "recovered_bytes": recovered_bytes,
             "cycles_in_bag": len(cycles), "contiguous": [c.cycle for c in cycles] == list(range(len(cycles))),
-            "seconds_lost": (killed_ns - (last.header.stamp.sec * 10**9 + last.header.stamp.nanosec)) / 1e9,
+            "seconds_lost": (killed_ns - ns_from_stamp(last.header.stamp)) / 1e9,
             "cycles_lost": cycles_lost, "cdr_bytes_lost": cycles_lost * len(serialize_message(received[-1]))}
 
 
