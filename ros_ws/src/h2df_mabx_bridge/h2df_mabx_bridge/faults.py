@@ -13,9 +13,8 @@ import heapq
 from dataclasses import dataclass, field
 
 import numpy as np
+from h2df_plant.config import HELP
 
-HELP = "help"
-"""Key of a config field's metadata that describes it (for ROS parameter descriptions and --help)."""
 
 
 @dataclass(frozen=True)

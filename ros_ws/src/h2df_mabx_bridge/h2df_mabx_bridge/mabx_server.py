@@ -32,10 +32,11 @@ from dataclasses import dataclass, field
 import numpy as np
 from h2df_plant import signals
 from h2df_plant.bag import message_class
+from h2df_plant.config import HELP
 from h2df_plant.virtual_engine import VirtualEngine, VirtualEngineParams
 
 from h2df_mabx_bridge.codec import ActuationCommand, CycleReport, Heartbeat, Mode, Role, encode
-from h2df_mabx_bridge.faults import HELP, FaultConfig, FaultInjector
+from h2df_mabx_bridge.faults import FaultConfig, FaultInjector
 from h2df_mabx_bridge.link import LinkConfig, ReceiveLink
 
 EngineCycle = message_class("h2df_msgs/msg/EngineCycle")

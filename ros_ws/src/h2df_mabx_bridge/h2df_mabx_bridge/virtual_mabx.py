@@ -21,7 +21,8 @@ import argparse
 import sys
 import threading
 
-from h2df_mabx_bridge.faults import HELP
+from h2df_plant.config import add_options
+
 from h2df_mabx_bridge.mabx_server import VirtualMabx, VirtualMabxConfig
 
 DIAGNOSTIC_NAME = "h2df_mabx_bridge: virtual_mabx"
@@ -46,12 +47,9 @@ def describe(server: VirtualMabx) -> str:
 
 def run_plain(argv: list[str]) -> int:
     """The plain command: parse ``argv``, serve until Ctrl-C or the last cycle; the exit status."""
-    parser = argparse.ArgumentParser(prog="virtual_mabx", description=__doc__.splitlines()[0],
-                                     formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    for option in VirtualMabxConfig.options():
-        parser.add_argument("--" + option.name.replace("_", "-"), dest=option.name, type=type(option.default),
-                            default=option.default, help=option.metadata[HELP])
-    parser.add_argument("--status-period-s", type=float, default=5.0, help="time between status lines")
+    parser = argparse.ArgumentParser(prog="virtual_mabx", description=__doc__.splitlines()[0])
+    add_options(parser, VirtualMabxConfig.options())
+    parser.add_argument("--status-period-s", type=float, default=5.0, help="time between status lines (default: 5)")
     args = vars(parser.parse_args(argv))
     status_period_s = args.pop("status_period_s")
     try:

@@ -7,11 +7,11 @@ heartbeats)::
 
 from __future__ import annotations
 
+from h2df_plant.config import HELP
 from h2df_plant.diagnostics import ERROR, OK, WARN, Health
 from h2df_plant.graph import DiagnosticsPublisher, declare_parameter, run_node
 from rclpy.node import Node
 
-from h2df_mabx_bridge.faults import HELP
 from h2df_mabx_bridge.mabx_server import VirtualMabxConfig
 from h2df_mabx_bridge.virtual_mabx import DIAGNOSTIC_NAME, describe, start_server
 
