@@ -97,11 +97,11 @@ def add_options(parser: argparse.ArgumentParser, fields: Iterable[dataclasses.Fi
                             **keywords)
 
 
-def from_options(config_class, args: argparse.Namespace, **others):
-    """The ``config_class`` of the options :func:`add_options` added (lists as tuples), and ``others``."""
+def from_options(config_class, args: argparse.Namespace):
+    """The ``config_class`` of the options :func:`add_options` added for its :func:`option_fields` (lists as
+    tuples)."""
     values = {f.name: getattr(args, f.name) for f in option_fields(config_class)}
-    return config_class(**{name: tuple(value) if isinstance(value, list) else value
-                            for name, value in values.items()}, **others)
+    return config_class(**{name: tuple(value) if isinstance(value, list) else value for name, value in values.items()})
 
 
 def launch_arguments(config_class) -> dict[str, tuple[str, str]]:
@@ -118,10 +118,10 @@ def from_texts(config_class, texts: dict[str, str]):
     separated by spaces, text as it is; ``ValueError`` names the argument
     whose text is not of its type.
     """
-    values = {}
+    values, defaults = {}, launch_arguments(config_class)
     for option in option_fields(config_class):
         name, default = option_name(option), option.default
-        text = texts.get(name, launch_arguments(config_class)[name][0])
+        text = texts.get(name, defaults[name][0])
         if isinstance(default, tuple):
             values[option.name] = tuple(text.split())
         elif isinstance(default, (int, float)) and not isinstance(default, bool):
