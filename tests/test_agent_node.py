@@ -22,6 +22,8 @@ from h2df_plant.stamps import ns_from_stamp
 
 from ros_processes import ros_run, wait_until
 
+pytestmark = pytest.mark.graph
+
 CYCLES = 60
 FAULT_START = 20
 MPC_CYCLES = 40

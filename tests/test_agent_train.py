@@ -27,6 +27,7 @@ def ppo_run(plant_dir, tmp_path_factory):
     return run_dir, train_agent(plant_dir, config, run_dir)
 
 
+@pytest.mark.slow
 def test_short_ppo_run_beats_random_actions_and_its_untrained_start(ppo_run):
     run_dir, metrics = ppo_run
     curve = json.loads((run_dir / "learning_curve.json").read_text())
@@ -38,6 +39,7 @@ def test_short_ppo_run_beats_random_actions_and_its_untrained_start(ppo_run):
     assert metrics["selected_evaluation"]["mean_return"] == max(returns)
 
 
+@pytest.mark.slow
 def test_run_directory_has_policy_curve_bag_and_config(ppo_run, plant_dir):
     run_dir, metrics = ppo_run
     for name in ("learning_curve.png", "sb3_model.zip", "best_model.zip", "metrics.json"):
@@ -61,6 +63,7 @@ def test_run_directory_has_policy_curve_bag_and_config(ppo_run, plant_dir):
     assert cycles == list(range(2 * 626))   # two evaluation episodes of 625 cycles after their settled start
 
 
+@pytest.mark.slow
 def test_td3_run_stops_at_the_mean_return_threshold(plant_dir, tmp_path):
     config = TrainConfig(algo="td3", timesteps=100_000, eval_every=1024, stop_mean_return=-1e9,
                          td3=Td3Config(learning_starts=512, gradient_steps=1), **SMALL)
@@ -69,6 +72,7 @@ def test_td3_run_stops_at_the_mean_return_threshold(plant_dir, tmp_path):
     assert load_policy(tmp_path / "td3" / "policy").spec["network"]["activations"] == ["relu", "relu", "tanh"]
 
 
+@pytest.mark.slow
 def test_curves_groups_runs_by_algorithm_and_augmentation(ppo_run, tmp_path):
     run_dir, _ = ppo_run
     figure = tmp_path / "curves.png"

@@ -351,6 +351,7 @@ def test_an_existing_json_output_is_refused_before_anything_runs(command, existi
 
 # -- the nodes --------------------------------------------------------------------------------------------------
 
+@pytest.mark.graph
 @pytest.mark.parametrize(("package", "executable", "parameters", "message"), [
     pytest.param("h2df_plant", "plant_node", {"deadline_s": "fast"},
                  r"'deadline_s' to 'fast' of type 'STRING', expecting type 'DOUBLE'.*give deadline_s as a float, "
@@ -426,6 +427,7 @@ class ParameterClient:
         rclpy.try_shutdown()
 
 
+@pytest.mark.graph
 @pytest.mark.parametrize(("name", "value", "reason"), [
     pytest.param("force", "sac", r"force='sac' is neither a configured agent", id="force: an unknown agent"),
     pytest.param("force", 5, r"[Ww]rong parameter type", id="force: a number"),

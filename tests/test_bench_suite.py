@@ -13,6 +13,8 @@ import sys
 
 import pytest
 
+pytestmark = pytest.mark.graph
+
 BENCH = pathlib.Path(__file__).resolve().parent.parent / "bench"
 FIGURES = ("policy_vs_nmpc", "agent_step_vs_nmpc_step", "policy_runtime", "agent_turnaround", "selector_turnaround",
            "loop_latency", "lockstep_gru", "lockstep_mabx", "lockstep_bridge", "env_single", "env_batched",

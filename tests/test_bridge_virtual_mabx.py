@@ -180,6 +180,7 @@ def test_realtime_never_runs_a_cycle_before_its_time(serve):
 
 # -- the plain command -------------------------------------------------------------------------------------------
 
+@pytest.mark.graph
 def test_the_plain_command_serves_its_cycles_and_exits():
     port = free_udp_port()
     process = subprocess.Popen([sys.executable, "-m", "h2df_mabx_bridge.virtual_mabx", "--port", str(port),
@@ -200,6 +201,7 @@ def test_the_plain_command_serves_its_cycles_and_exits():
     assert "cycles=20 commands_applied=19 fallback_cycles=1" in output
 
 
+@pytest.mark.graph
 @pytest.mark.parametrize("options, message", [
     (["--clock", "sometimes"], "clock='sometimes'; use one of realtime, lockstep"),
     (["--drop-fraction", "0.7", "--corrupt-fraction", "0.7"], "fault fractions add up to 1.400"),
@@ -212,6 +214,7 @@ def test_the_plain_command_refuses_bad_options(options, message):
 
 # -- bridge and virtual MABX as ROS processes, closed loop ----------------------------------------------------------
 
+@pytest.mark.graph
 @pytest.mark.parametrize("parameters, message", [
     ({"mabx_address": "mabx.local"}, "mabx_address='mabx.local': must be an IPv4 address"),
     ({"mabx_port": 0}, "parameter mabx_port=0 must be in [1, 65535]"),
@@ -312,6 +315,7 @@ def counters(status: dict[str, str]) -> dict[str, int]:
     return {k: int(v) for k, v in status.items() if v.lstrip("-").isdigit()}
 
 
+@pytest.mark.graph
 def test_closed_loop_in_lockstep_forwards_every_cycle_once_in_order(loop, tmp_path):
     bridge_port = free_udp_port()
 
@@ -355,6 +359,7 @@ FAULTS = {
 }
 
 
+@pytest.mark.graph
 @pytest.mark.parametrize("fault", FAULTS)
 def test_each_injected_fault_is_counted_by_the_bridge_and_never_forwarded_as_fresh(loop, tmp_path, fault):
     options, injected, bridge_counters, missing_per_fault = FAULTS[fault]
@@ -371,6 +376,7 @@ def test_each_injected_fault_is_counted_by_the_bridge_and_never_forwarded_as_fre
     assert {name: bridge[name] for name in quiet} == dict.fromkeys(quiet, 0)
 
 
+@pytest.mark.graph
 def test_a_silent_mabx_is_a_fault_announced_and_nothing_stale_is_forwarded(loop, tmp_path):
     mabx, bridge = loop.run({"cycles": FAULT_CYCLES, "deadline_s": 0.3, "silence_at_cycle": 60,
                              "silence_cycles": 8}, {"local_port": 0, "deadline_s": 0.25, "timeout_s": 1.0},

@@ -93,6 +93,7 @@ def test_cascade_refuses_options_of_other_controllers(plant_dir, tmp_path, capsy
     assert not (tmp_path / "run").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("plant", ["shipped", "virtual"])
 def test_compare_writes_one_table_and_the_plots(plant, plant_dir, short_config, tmp_path, capsys):
     plant_arg = str(plant_dir) if plant == "shipped" else "virtual"

@@ -212,6 +212,7 @@ def test_the_data_folder_is_resolved_in_the_documented_order(tmp_path, monkeypat
     assert default_data_dir() == tmp_path / "chosen"   # the variable wins, data or not
 
 
+@pytest.mark.graph
 @pytest.mark.timeout(300)
 def test_the_demo_without_data_skips_the_data_steps_in_one_line_and_runs_the_rest(tmp_path):
     empty = tmp_path / "no-data"

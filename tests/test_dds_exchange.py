@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import rclpy
 from h2df_agent.reference import generate_load_reference
 from h2df_msgs.msg import EngineCycle, LoadReference
@@ -17,6 +18,7 @@ def test_reference_node_is_found_through_the_ament_index():
     assert "install" in path.parts
 
 
+@pytest.mark.graph
 def test_reference_node_answers_engine_cycles_with_the_seeded_reference(tmp_path):
     expected = generate_load_reference(300, np.random.default_rng(7))
     rclpy.init()
@@ -43,6 +45,7 @@ def test_reference_node_answers_engine_cycles_with_the_seeded_reference(tmp_path
         assert received[cycle].origin == LoadReference.ORIGIN_GENERATED
 
 
+@pytest.mark.graph
 def test_reference_node_rejects_a_bad_source_before_publishing(tmp_path):
     with ros_run("h2df_bringup", "reference_node", {"source": "wave"}, log_dir=tmp_path) as process:
         assert process.wait(30) == 2

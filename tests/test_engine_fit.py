@@ -6,6 +6,7 @@ import dataclasses
 import json
 
 import numpy as np
+import pytest
 from h2df_plant.virtual_engine import DEFAULT_PARAMS_FILE, VirtualEngineParams, default_params, open_loop
 
 from h2df_training import cli
@@ -25,6 +26,7 @@ def _first(aligned: AlignedCycles, n: int) -> AlignedCycles:
     return AlignedCycles(**{f.name: getattr(aligned, f.name)[:n] for f in dataclasses.fields(aligned)})
 
 
+@pytest.mark.slow
 def test_a_small_fit_beats_a_constant_on_held_back_cycles(test_502):
     part = _first(test_502, 3000)
     config = FitConfig(max_evaluations=8, joint_refinement=False, nox_delays=(4,), soot_delays=(3,))

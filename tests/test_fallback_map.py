@@ -109,6 +109,7 @@ def test_settled_cycles_need_a_steady_actuation_over_consecutive_cycles():
     assert settled(data, 3, 0.01).tolist() == [False] * 3 + [True] + [False] * 4 + [True, False, False, False]
 
 
+@pytest.mark.slow
 def test_fit_fallback_on_test_502(engine_data_dir, plant_dir, tmp_path, capsys):
     out = tmp_path / "fit"
     assert h2df(["agent", "fit-fallback", "--data", str(engine_data_dir / TEST_502), "--plant", str(plant_dir),
@@ -122,6 +123,7 @@ def test_fit_fallback_on_test_502(engine_data_dir, plant_dir, tmp_path, capsys):
     assert all(margin >= FallbackFitConfig().margin for margin in summary["min_margin_to_hard"].values())
 
 
+@pytest.mark.slow
 def test_fit_fallback_reads_an_imported_bag(engine_data_dir, plant_dir, tmp_path):
     bag = tmp_path / "bag"
     import_test_file(engine_data_dir / TEST_502, bag, limit=8000)

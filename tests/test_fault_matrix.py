@@ -47,6 +47,8 @@ from h2df_plant.stamps import ns_from_stamp
 from h2df_plant.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES,
                                SELECTOR_STATUS_TOPIC)
 
+pytestmark = pytest.mark.graph
+
 EngineCycle = message_class(MESSAGE_TYPES[ENGINE_CYCLE_TOPIC])
 DiagnosticStatus = message_class("diagnostic_msgs/msg/DiagnosticStatus")
 SELECTOR = "h2df_agent: selector"

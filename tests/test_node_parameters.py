@@ -73,6 +73,7 @@ def test_a_dynamic_parameter_with_a_range_refuses_a_value_outside_it_at_set_time
     assert count.read_only and count.integer_range[0].from_value == 1
 
 
+@pytest.mark.graph
 def test_a_node_declares_its_parameters_described_ranged_and_read_only_but_force(executor, tmp_path):
     services = ParameterServices("selector", executor)
     with ros_run("h2df_agent", "selector_node", {"agents": ["ppo"]}, tmp_path) as selector:

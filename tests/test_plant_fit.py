@@ -39,6 +39,7 @@ def run(bag, tmp_path_factory):
     return folder / "run"
 
 
+@pytest.mark.slow
 def test_run_directory_holds_artifact_metrics_config_and_plots(run):
     for name in ("plant/weights.npz", "plant/spec.json", "metrics.json", "config.json", "training.json",
                  "test_timeseries.png", "test_scatter.png", "loss.png"):
@@ -49,6 +50,7 @@ def test_run_directory_holds_artifact_metrics_config_and_plots(run):
     assert set(metrics["test"]) == {"imep", "nox", "soot", "mprr"}
 
 
+@pytest.mark.slow
 def test_artifact_carries_scaling_and_provenance(run, bag):
     spec = load_plant(run / "plant").spec
     data = load_dataset(bag)
@@ -61,6 +63,7 @@ def test_artifact_carries_scaling_and_provenance(run, bag):
     assert spec["metrics"] == json.loads((run / "metrics.json").read_text())
 
 
+@pytest.mark.slow
 def test_short_fit_beats_the_training_mean_on_held_back_data(run, bag):
     data = load_dataset(bag)
     constant = np.broadcast_to(data.train.outputs.mean(axis=0), data.test.outputs.shape)
@@ -71,6 +74,7 @@ def test_short_fit_beats_the_training_mean_on_held_back_data(run, bag):
         assert fitted[name]["rmse"] < 0.5 * baseline[name]["rmse"], name
 
 
+@pytest.mark.slow
 def test_numpy_core_equals_the_torch_network(run, bag):
     """The saved artifact stepped by the NumPy core gives the torch network's outputs and state (both float64)."""
     plant = load_plant(run / "plant")
@@ -88,6 +92,7 @@ def test_numpy_core_equals_the_torch_network(run, bag):
     np.testing.assert_allclose(states[-1], last_state[0, 0].numpy(), rtol=0, atol=1e-5)
 
 
+@pytest.mark.slow
 def test_eval_writes_the_metrics_of_the_fit(run, bag, tmp_path, capsys):
     out = tmp_path / "eval.json"
     assert cli.main(["plant", "eval", "--model", str(run / "plant"), "--data", str(bag),
@@ -100,11 +105,13 @@ def test_eval_writes_the_metrics_of_the_fit(run, bag, tmp_path, capsys):
         assert metric["rmse"] == pytest.approx(fitted[name]["rmse"], rel=1e-12)
 
 
+@pytest.mark.slow
 def test_fit_refuses_an_existing_run_directory(run, bag, capsys):
     assert cli.main(["plant", "fit", "--data", str(bag), "--out", str(run)]) == 2
     assert "never overwritten" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_same_seed_gives_the_same_weights(bag):
     data = load_dataset(bag)
     config = FitConfig(max_epochs=2, validate_every=1, batch_windows=128, window=16, warmup=2, stride=16, seed=3)

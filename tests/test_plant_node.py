@@ -15,6 +15,8 @@ from h2df_plant.graph import ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC
 
 from ros_processes import ros_run, wait_until
 
+pytestmark = pytest.mark.graph
+
 
 class LoopPartner:
     """The other end of the loop: records every EngineCycle and answers cycle k with an Actuation for k+1."""

@@ -45,6 +45,7 @@ def engine_cycle_counts(bag) -> int:
     return bag_message_counts(bag)[ENGINE_CYCLE_TOPIC] if (bag / "metadata.yaml").is_file() else 0
 
 
+@pytest.mark.graph
 @pytest.mark.parametrize("stop_signal", [signal.SIGINT, signal.SIGTERM])
 def test_stopped_recorder_closes_a_bag_with_every_cycle(stop_signal, plant_dir, tmp_path):
     bag = tmp_path / "bag"
@@ -65,6 +66,7 @@ def test_stopped_recorder_closes_a_bag_with_every_cycle(stop_signal, plant_dir, 
     assert any(status.name == "h2df_plant: plant" for m in diagnostics for status in m.status)
 
 
+@pytest.mark.graph
 def test_killed_recorder_leaves_a_readable_bag_that_lacks_at_most_the_last_second(plant_dir, tmp_path):
     bag = tmp_path / "bag"
     with ros_run("h2df_plant", "plant_node", {"plant": str(plant_dir), "n_cycles": 3000, **LOCKSTEP}, tmp_path):
@@ -85,6 +87,7 @@ def test_killed_recorder_leaves_a_readable_bag_that_lacks_at_most_the_last_secon
     assert recover_bag(bag) == 0   # nothing torn: recovery leaves the bag as it is
 
 
+@pytest.mark.graph
 def test_the_recorder_says_whom_it_hears_and_what_it_made_safe(plant_dir, tmp_path):
     """On /diagnostics: the publishers each subscription matched, and the messages as of its last flush; the bag
     names each topic's offered QoS profiles and the ROS distribution, as the ROS 2 recorder writes them."""
@@ -122,6 +125,7 @@ def test_recorder_status_reads_back_and_names_the_topics_whose_publishers_it_doe
     assert status.unmatched({ENGINE_CYCLE_TOPIC: 1}) == {}
 
 
+@pytest.mark.graph
 def test_existing_bag_is_refused_and_left_untouched(tmp_path):
     with BagWriter(tmp_path / "bag") as writer:
         writer.add_topic(REFERENCE_TOPIC, MESSAGE_TYPES[REFERENCE_TOPIC])
@@ -132,6 +136,7 @@ def test_existing_bag_is_refused_and_left_untouched(tmp_path):
     assert {p.name: p.read_bytes() for p in (tmp_path / "bag").iterdir()} == before
 
 
+@pytest.mark.graph
 @pytest.mark.parametrize("parameters, message", [
     ({"run_dir": ""}, "parameter run_dir is required"),
     ({"topics": ["/h2df/engine_cycle", "/h2df/enigne_cycle"]}, "unknown /h2df/enigne_cycle; known: /h2df/engine_cycle"),
@@ -145,6 +150,7 @@ def test_bad_parameters_exit_2_with_what_to_do(parameters, message, tmp_path):
     assert not (tmp_path / "bag").exists()
 
 
+@pytest.mark.graph
 @pytest.mark.parametrize("run_dir", ["run", "run/inside"], ids=["a file", "below a file"])
 def test_a_run_dir_that_cannot_hold_a_bag_exits_2_and_leaves_the_file_untouched(run_dir, tmp_path):
     (tmp_path / "run").write_text("not a directory")

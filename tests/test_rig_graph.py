@@ -239,6 +239,7 @@ def test_bag_reference_refuses_a_bag_without_valid_requests(references, message,
         read_bag_reference(write_bag(tmp_path / "bag", references))
 
 
+@pytest.mark.graph
 def test_reference_node_with_a_lead_sends_each_request_once_ahead(tmp_path):
     """lead_cycles:=2: engine cycle k brings the request for k+2; a jump or a restart of the counter starts again."""
     rclpy.init()
@@ -267,6 +268,7 @@ def test_reference_node_with_a_lead_sends_each_request_once_ahead(tmp_path):
 
 # The runner's refusals once nodes run: the failing node named, its log kept, nothing left running.
 
+@pytest.mark.graph
 @pytest.mark.parametrize("setting, message", [
     ("recorder.flush_period=0.5", "recorder has no parameter flush_period"),
     ("reference.source=wave", "reference exited with status 2 while starting"),
@@ -283,6 +285,7 @@ def test_run_stops_at_a_bad_node_and_names_it(setting, message, tmp_path, capsys
     assert all(node["exit_status"] is not None for node in config["nodes"].values())
 
 
+@pytest.mark.graph
 def test_yaml_numbers_reach_the_nodes_from_the_params_file_and_from_set(tmp_path):
     """1e-4 style numbers are doubles in the params file (read by rcl in each node) and in ``--set`` (read by the
     runner), and an int given for a double parameter is taken: as the nodes report their parameters."""
@@ -300,6 +303,7 @@ def test_yaml_numbers_reach_the_nodes_from_the_params_file_and_from_set(tmp_path
 
 # The closed loop.
 
+@pytest.mark.graph
 @pytest.mark.parametrize("run", ["cascade", "fallback", "virtual_mabx", "replay", "faults"])
 def test_every_cycle_is_in_the_bag_and_answered(run, request):
     run_dir, metrics = request.getfixturevalue(run)[:2]
@@ -316,6 +320,7 @@ def test_every_cycle_is_in_the_bag_and_answered(run, request):
     assert all(node["exit_status"] == 0 for name, node in config["nodes"].items() if name != "agent_td3")
 
 
+@pytest.mark.graph
 @pytest.mark.parametrize("run", ["cascade", "virtual_mabx", "faults"])
 def test_every_selector_status_explains_the_choice(run, request):
     run_dir = request.getfixturevalue(run)[0]
@@ -329,12 +334,14 @@ def test_every_selector_status_explains_the_choice(run, request):
     assert {s.chosen for s in statuses} & {"ppo", "td3"}, "no agent ever drove"
 
 
+@pytest.mark.graph
 def test_cascade_tracks_better_than_the_fallback_alone(cascade, fallback):
     assert cascade[1]["imep_rmse_bar"] < fallback[1]["imep_rmse_bar"]
     assert set(fallback[1]["sources"]) == {FALLBACK}
     assert set(cascade[1]["sources"]) <= {"ppo", "td3", FALLBACK}
 
 
+@pytest.mark.graph
 def test_commands_reach_the_virtual_mabx_over_udp(virtual_mabx):
     run_dir, metrics = virtual_mabx
     cycles = {m.cycle: m for m in messages(run_dir, ENGINE_CYCLE_TOPIC)}
@@ -347,6 +354,7 @@ def test_commands_reach_the_virtual_mabx_over_udp(virtual_mabx):
     assert metrics["plant_fallback_cycles"] == 0
 
 
+@pytest.mark.graph
 def test_replay_plays_the_recorded_cycles_and_reference(cascade, replay):
     recorded, replayed = (messages(run[0], ENGINE_CYCLE_TOPIC) for run in (cascade, replay))
     for field in signals.OUTPUT_FIELDS + signals.ACTUATOR_FIELDS:
@@ -358,6 +366,7 @@ def test_replay_plays_the_recorded_cycles_and_reference(cascade, replay):
     assert {m.origin for m in references.values()} == {LoadReference.ORIGIN_BAG}
 
 
+@pytest.mark.graph
 def test_nan_policy_and_killed_agent_leave_the_loop_within_one_cycle(faults):
     run_dir, metrics, killed_after = faults
     statuses = {s.cycle: s for s in messages(run_dir, SELECTOR_STATUS_TOPIC)}
@@ -379,6 +388,7 @@ def test_nan_policy_and_killed_agent_leave_the_loop_within_one_cycle(faults):
     assert metrics["sources"]["td3"]["cycles"] > 0 and metrics["sources"][FALLBACK]["cycles"] > 0
 
 
+@pytest.mark.graph
 def test_bag_reads_back_with_rosbags_and_mcap(cascade):
     bag = cascade[0] / "bag"
     by_rosbags: dict[str, list] = {}

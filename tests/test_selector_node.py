@@ -21,6 +21,8 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 
 from ros_processes import ros_run, wait_until
 
+pytestmark = pytest.mark.graph
+
 AgentFunction = Callable[[EngineCycle], np.ndarray]
 """A fake agent: engine cycle k -> its candidate actuation for k+1."""
 

@@ -55,6 +55,7 @@ def sysid_bag(tmp_path_factory):
     return out, summary
 
 
+@pytest.mark.graph
 def test_every_cycle_is_recorded_and_answered(sysid_bag):
     bag, summary = sysid_bag
     assert summary["cycles"] == 300 and summary["gaps"] == 0
@@ -69,12 +70,14 @@ def test_every_cycle_is_recorded_and_answered(sysid_bag):
     assert json.loads(bag_custom_data(bag)["summary"])["cycles"] == 300
 
 
+@pytest.mark.graph
 def test_the_dataset_reader_takes_the_sysid_bag(sysid_bag):
     dataset = load_dataset(sysid_bag[0])
     assert len(dataset.train) + len(dataset.val) + len(dataset.test) == 299   # the first cycle has no previous IMEP
     assert np.all(np.isfinite(dataset.train.outputs))
 
 
+@pytest.mark.graph
 def test_plant_fit_takes_the_sysid_bag(sysid_bag, tmp_path):
     from h2df_plant.gru import load_plant
     from h2df_training.plant_fit import FitConfig, fit_plant
@@ -85,6 +88,7 @@ def test_plant_fit_takes_the_sysid_bag(sysid_bag, tmp_path):
     assert load_plant(tmp_path / "fit" / "plant").spec["provenance"]["seed"] == 1
 
 
+@pytest.mark.graph
 def test_an_existing_bag_is_never_overwritten(sysid_bag):
     with pytest.raises(FileExistsError, match="never overwritten"):
         run_sysid(SysidConfig(cycles=10), sysid_bag[0])
