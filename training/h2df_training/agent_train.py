@@ -44,6 +44,7 @@ import importlib.util
 import json
 import pathlib
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import matplotlib
@@ -277,9 +278,11 @@ class TrainingMonitor(BaseCallback):
     evaluation is saved (SB3's format) as the one to export.
     """
 
-    def __init__(self, evaluator: Evaluator, config: TrainConfig, best_model_path: pathlib.Path) -> None:
+    def __init__(self, evaluator: Evaluator, config: TrainConfig, best_model_path: pathlib.Path,
+                 on_evaluation: Callable[[dict], None] | None = None) -> None:
         super().__init__()
         self.evaluator, self.config, self.best_model_path = evaluator, config, best_model_path
+        self.on_evaluation = on_evaluation
         self.curve: list[dict] = []
         self.best: dict | None = None
         """The evaluation with the highest mean return so far; its model is saved at ``best_model_path``."""
@@ -301,6 +304,8 @@ class TrainingMonitor(BaseCallback):
             self.best = point
             self.model.save(self.best_model_path)
         self._next_eval = self.num_timesteps + self.config.eval_every
+        if self.on_evaluation is not None:
+            self.on_evaluation(point)
         self.bar.set_postfix(mean_return=f"{point['mean_return']:.1f}",
                              imep_rmse=f"{point['imep_rmse_bar_mean']:.3f} bar")
 
@@ -337,8 +342,10 @@ def check_tensorboard() -> None:
 
 
 def train_agent(plant: str | pathlib.Path, config: TrainConfig, run_dir: str | pathlib.Path,
-                tensorboard: bool = False) -> dict:
+                tensorboard: bool = False, on_evaluation: Callable[[dict], None] | None = None) -> dict:
     """Train ``config.algo`` on the GRU plant artifact ``plant`` and write the run directory; return its metrics.
+
+    ``on_evaluation``, if given, is called with each point of the learning curve as it is evaluated.
 
     Raises ``FileExistsError`` if ``run_dir`` exists and ``ModuleNotFoundError``
     for ``tensorboard`` without the package, before training. The env and the
@@ -358,7 +365,7 @@ def train_agent(plant: str | pathlib.Path, config: TrainConfig, run_dir: str | p
     evaluator = Evaluator(model_plant, config)
     model = make_model(config, env, run_dir / "tensorboard" if tensorboard else None)
     run_dir.mkdir(parents=True)
-    monitor = TrainingMonitor(evaluator, config, run_dir / "best_model.zip")
+    monitor = TrainingMonitor(evaluator, config, run_dir / "best_model.zip", on_evaluation)
     checkpoints = CheckpointCallback(max(config.checkpoint_every // config.n_envs, 1), str(run_dir / "checkpoints"),
                                      name_prefix=config.algo)
     began = time.perf_counter()
