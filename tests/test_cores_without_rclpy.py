@@ -1,6 +1,6 @@
 """Every core runs without ROS: each module of the packages and of training, except the node shells and the few
 modules that drive the graph, imports in a Python where rclpy and the generated message packages cannot be
-imported, and the virtual MABX and the bag path run there."""
+imported, and the virtual MABX, the bag path and the h2df command run there."""
 
 from __future__ import annotations
 
@@ -20,7 +20,6 @@ ROS_EDGES = {
     "h2df_bringup.rig.run": "starts the graph and watches it",
     "h2df_bringup.rig.watch": "watches the graph as a node of it",
     "h2df_training.sysid": "drives the rig as a node of the graph",
-    "h2df_training.rig_commands": "h2df rig: runs the graph",
 }
 """The modules besides the node shells (``*_node``) that are ROS by design, and why."""
 BLOCKER = """
@@ -81,7 +80,7 @@ def test_every_core_module_imports_without_rclpy():
     assert set(failed_imports(["h2df_plant.graph", *nodes])) == {"h2df_plant.graph", *nodes}   # the blocker blocks
 
 
-def test_the_virtual_mabx_command_and_the_bag_path_run_without_rclpy(tmp_path):
+def test_the_virtual_mabx_the_bag_path_and_the_h2df_command_run_without_rclpy(tmp_path):
     result = without_ros("""
 import socket
 from h2df_mabx_bridge import virtual_mabx
@@ -102,6 +101,10 @@ with BagWriter(sys.argv[1]) as bag:
         bag.write(REFERENCE_TOPIC, k, LoadReference(header=Header(stamp=stamp_from_ns(k), frame_id=""), cycle=k,
                                                     origin=0, imep_ref_bar=6.5))
 print([message.cycle for _, _, message in read_messages(sys.argv[1])])
+
+from h2df_training import cli
+assert cli.main(["data", "info", sys.argv[1]]) == 0
 """, str(tmp_path / "bag"))
     assert result.returncode == 0, result.stderr
-    assert "cycles=5 " in result.stdout and result.stdout.splitlines()[-1] == "[0, 1, 2]"
+    assert "cycles=5 " in result.stdout and "[0, 1, 2]" in result.stdout.splitlines()
+    assert "/h2df/reference" in result.stdout.split("[0, 1, 2]")[-1]   # what h2df data info printed

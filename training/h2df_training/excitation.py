@@ -5,11 +5,12 @@ cycles on average), each hold draws a new level for every actuator, uniformly
 inside the actuator bounds, and keeps it for a random number of cycles. When a
 measured output passes its soft limit, the excitation backs off to the base
 calibration for a while, as the test bench's range stop does, and then resumes.
+:class:`SysidConfig` is a whole identification run (``h2df rig sysid``, :mod:`h2df_training.sysid`).
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from h2df_plant import signals
@@ -69,3 +70,23 @@ class Excitation:
             self._remaining = int(self._rng.integers(self.config.min_hold_cycles, longest + 1))
         self._remaining -= 1
         return self._level.copy(), stop
+
+
+@dataclass(frozen=True)
+class SysidConfig:
+    """One system-identification run."""
+
+    cycles: int = 85_000
+    """Engine cycles to record (the paper: 85,000)."""
+    seed: int = 0
+    """Seed of the excitation and of the virtual engine."""
+    excitation: ExcitationConfig = field(default_factory=ExcitationConfig)
+    """Shape of the excitation (holds, range, range stop)."""
+    mabx_address: str = ""
+    """Address of a real MABX; empty: start a virtual MABX on this machine."""
+    mabx_port: int = 50100
+    """UDP port of a real MABX (a virtual one gets a free port)."""
+    deadline_s: float = 0.5
+    """Virtual MABX in lockstep: longest wait for a command before it runs its base calibration."""
+    stall_timeout_s: float = 30.0
+    """Give up when no cycle arrived for this long."""

@@ -9,13 +9,11 @@ import pathlib
 import time
 
 from h2df_bringup.rig.plan import RigConfig, plan_graph
-from h2df_bringup.rig.run import NodeDied, RigRun
 from h2df_plant.config import add_options, from_options, option_fields
 from h2df_plant.topics import BAG_DIR
 
 from h2df_training.cli import UserError
-from h2df_training.excitation import ExcitationConfig
-from h2df_training.sysid import SysidConfig, run_sysid
+from h2df_training.excitation import ExcitationConfig, SysidConfig
 
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
@@ -60,6 +58,8 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
 
 def sysid_command(args: argparse.Namespace) -> int:
     """Run the identification and print its summary."""
+    from h2df_training.sysid import run_sysid   # rclpy loads only for the runs, not for the plan or the parser
+
     config = SysidConfig(cycles=args.cycles, seed=args.seed, mabx_address=args.mabx_address,
                          mabx_port=args.mabx_port,
                          excitation=dataclasses.replace(ExcitationConfig(), mean_hold_cycles=args.mean_hold))
@@ -72,6 +72,7 @@ def sysid_command(args: argparse.Namespace) -> int:
 
 def run_command(args: argparse.Namespace) -> int:
     """Run the graph, report it and print where the run lies and a summary; 1 if an agent died on the way."""
+    from h2df_bringup.rig.run import NodeDied, RigRun   # rclpy loads only for the runs
     from h2df_training.report import format_summary, report_run
 
     out = args.out or pathlib.Path("runs") / f"rig-{args.plant}-{time.strftime('%Y%m%d-%H%M%S')}"

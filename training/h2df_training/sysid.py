@@ -15,7 +15,6 @@ import dataclasses
 import json
 import pathlib
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 import rclpy
@@ -28,30 +27,10 @@ from h2df_plant.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES
 from rclpy.serialization import deserialize_message, serialize_message
 from tqdm import tqdm
 
-from h2df_training.excitation import Excitation, ExcitationConfig
+from h2df_training.excitation import Excitation, SysidConfig
 
 AGENT_NAME = "sysid"
 """``Actuation.agent`` of the excitation's commands."""
-
-
-@dataclass(frozen=True)
-class SysidConfig:
-    """One system-identification run."""
-
-    cycles: int = 85_000
-    """Engine cycles to record (the paper: 85,000)."""
-    seed: int = 0
-    """Seed of the excitation and of the virtual engine."""
-    excitation: ExcitationConfig = field(default_factory=ExcitationConfig)
-    """Shape of the excitation (holds, range, range stop)."""
-    mabx_address: str = ""
-    """Address of a real MABX; empty: start a virtual MABX on this machine."""
-    mabx_port: int = 50100
-    """UDP port of a real MABX (a virtual one gets a free port)."""
-    deadline_s: float = 0.5
-    """Virtual MABX in lockstep: longest wait for a command before it runs its base calibration."""
-    stall_timeout_s: float = 30.0
-    """Give up when no cycle arrived for this long."""
 
 
 class SysidDriver:
