@@ -3,31 +3,23 @@
 ``ros2 run h2df_agent selector_node`` (node name ``selector``) with parameters:
 
 - ``agents``: the agents whose candidates it waits for (``[ppo, td3]``; ``[]``: none, the fallback map drives).
-- ``deadline_s``: how long after engine cycle k arrived it waits for the request for k+1 and every agent's
-  candidate (default 0.04 s, half an engine cycle: the other half is left for the actuation to reach the
-  plant before its next 0.08 s tick; 0.001 to 10 s). It decides as soon as all of them are in, else at the
-  deadline with what it has; a candidate that comes later is counted as late.
-- ``force``: ``""`` (the cascade decides), an agent's name or ``fallback``; settable at run time
-  (``ros2 param set /selector force td3``), other values are refused with the reason.
-- ``observer``: the GRU plant artifact of the one-step prediction (``""``: the shipped plant).
-- ``fallback_map``: the fallback map artifact (``""``: the shipped ``h2df_agent/data/fallback_map``).
-- ``margin``, ``steady_order``, ``transient_order``, ``near_limit_order``, ``transient_step_bar``,
-  ``transient_error_bar``, ``near_limit_fraction``: the fields of
-  :class:`h2df_agent.selector.SelectorConfig`, where the cascade, the operating-state rule and their
-  measured defaults are described. An order left out is the measured one cut to ``agents``; an order
-  naming an agent that is not in ``agents`` (a typo) is refused.
+- ``deadline_s``: the longest wait after engine cycle k for the request and the candidates for k+1 (0.04 s,
+  half an engine cycle, leaves the other half for the actuation to reach the plant; 0.001 to 10 s).
+- ``force``: ``""`` (the cascade decides), an agent's name or ``fallback``; the one parameter settable at run
+  time (``ros2 param set /selector force td3``), other values are refused with the reason.
+- ``observer``, ``fallback_map``: the GRU plant artifact of the one-step prediction and the fallback map
+  (``""``: the shipped ones).
+- every other field of :class:`h2df_agent.selector.SelectorConfig` (the margin, the orders, the thresholds), as
+  described there; an order naming an agent that is not in ``agents`` is refused.
 
-Per engine cycle k (``/h2df/engine_cycle``) it takes the load request for k+1 (``/h2df/reference``) and the
-``PolicyAction`` candidates for k+1 (``/h2df/candidates``), decides with :class:`h2df_agent.selector.Selector`
-and publishes ``Actuation`` (cycle k+1) on ``/h2df/actuation`` and then ``SelectorStatus`` on
-``/h2df/selector_status``, both stamped when published. Two latencies go with each status (monotonic clock):
-``turnaround_us``, the selector's own, from the last input it waited for (the candidate or request that
-completed the decision, engine cycle k if that came last, or the deadline firing) received to the Actuation
-published; and ``loop_latency_us``, from engine cycle k received to the Actuation published, which adds the
-agents and their DDS hops (what the engine sees). The pairing of cycles with their inputs, the deadline and
-what is counted (dropped decisions, late inputs) are :class:`h2df_agent.selector_core.SelectorCore`'s.
-``/diagnostics`` (``h2df_agent: selector``) once a second and at once on a switch to the fallback: the cycles
-per source, the rejections per agent and reason, late candidates.
+Engine cycle k (``/h2df/engine_cycle``), its load request (``/h2df/reference``) and the ``PolicyAction``
+candidates for k+1 (``/h2df/candidates``) go to :class:`h2df_agent.selector_core.SelectorCore`, which pairs
+them and decides as soon as all are in, else at the deadline. Each decision is published as ``Actuation`` on
+``/h2df/actuation``, then ``SelectorStatus`` on ``/h2df/selector_status``, with two latencies (monotonic clock):
+``turnaround_us`` from the input that completed the decision (or the deadline) to the Actuation published, and
+``loop_latency_us`` from engine cycle k received, which adds the agents and their DDS hops. ``/diagnostics``
+(``h2df_agent: selector``) once a second and at once on a switch to the fallback: the cycles per source, the
+rejections per agent and reason, late and dropped inputs.
 
 A bad parameter or artifact is reported in one line and the node exits with status 2 before subscribing.
 """
