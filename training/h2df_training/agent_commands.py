@@ -9,6 +9,7 @@ import pathlib
 from h2df_training.cli import UserError, refuse_existing
 from h2df_training.config import load_config
 from h2df_training.config import overridden
+from h2df_training.sweep_commands import add_sweep
 
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
@@ -18,6 +19,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     add_compare(commands)
     add_curves(commands)
     add_fit_fallback(commands)
+    add_sweep(commands)
 
 
 def add_train(commands: argparse._SubParsersAction) -> None:
