@@ -25,7 +25,7 @@ import numpy as np
 from h2df_agent.agent_core import AgentCore, PolicyController, shipped_agents, shipped_policy
 from h2df_agent.policy import load_policy
 from h2df_plant.gru import DEFAULT_PLANT_DIR
-from h2df_training.env import EnvConfig, H2dfBatch, make_plant_core
+from h2df_training.env import H2dfBatch, make_plant_core, policy_env_config
 from h2df_training.validation import run_closed_loop
 from timing import machine, write_result
 from tqdm import tqdm
@@ -51,7 +51,7 @@ def measure(agent: str, config: BenchConfig) -> dict:
     """The per-cycle figures of the shipped policy ``agent`` over one recorded episode."""
     policy = load_policy(shipped_policy(agent))
     core, model = make_plant_core(DEFAULT_PLANT_DIR, 1, augment=True)
-    batch = H2dfBatch(core, EnvConfig(episode_cycles=config.cycles), model)
+    batch = H2dfBatch(core, policy_env_config(policy, episode_cycles=config.cycles), model)
     rollout = run_closed_loop(policy.act, batch, [np.random.default_rng(config.seed)])
     measured = np.concatenate([rollout.start_measured, rollout.measured[0]])
     applied = np.concatenate([rollout.start_applied, rollout.applied[0]])

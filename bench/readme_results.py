@@ -20,9 +20,24 @@ from h2df_training.comparison import markdown_table
 
 REPOSITORY = pathlib.Path(__file__).resolve().parent.parent
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
-PLANTS = {"gru": "the shipped GRU plant (plant_test502, the plant the policies and the NMPC's model come from)",
-          "virtual": "the virtual engine (physically structured, not the model any controller was made on)"}
-"""The comparison's folders under ``docs/comparison/``, and what each plant is."""
+COMPARISONS = {
+    "gru": "the shipped GRU plant (plant_test502, the plant the policies and the NMPC's model come from), the generated "
+           "validation cycle",
+    "gru_bench": "the shipped GRU plant, the bench-shaped cycle (docs/load_cycles/bench_cycle.csv)",
+    "virtual": "the virtual engine (physically structured, not the model any controller was made on), the generated "
+               "validation cycle",
+    "virtual_bench": "the virtual engine, the bench-shaped cycle",
+}
+"""The comparison's folders under ``docs/comparison/``, and what each compares on."""
+GOALS = {
+    "imep_rmse_at_most_the_nmpcs": "IMEP RMSE at most the NMPC's",
+    "steady_state_rmse_within_its_limit": "steady-state RMSE within its limit (0.06 bar on the GRU, 1.25 times the "
+                                          "variability floor on the virtual engine)",
+    "at_most_the_best_member_plus_0_01_bar": "at most its best member's RMSE plus 0.01 bar",
+    "doi_h2_change_at_most_0_03_ms": "every agent's and the cascade's DOI H2 change at most 0.03 ms per cycle",
+    "zero_cycles_above_a_hard_limit": "zero cycles above a hard limit",
+}
+"""Each goal of ``comparison.json``'s ``cascade_goals``, in words."""
 
 
 def speed_section(results: dict) -> list[str]:
@@ -42,33 +57,30 @@ def speed_section(results: dict) -> list[str]:
 
 
 def goal_sentence(comparison: dict) -> str:
-    """The cascade against the NMPC on one plant, goal by goal, in words."""
+    """The cascade's goals on one plant and cycle, each met or not, in words."""
     cascade, mpc = comparison["controllers"]["cascade"], comparison["controllers"]["mpc"]
-    goals = comparison["cascade_goals"]
-
-    def verdict(met: bool) -> str:
-        return "met" if met else "**not met**"
-
-    return (f"IMEP RMSE {cascade['imep_rmse_bar']:.3f} bar against the NMPC's {mpc['imep_rmse_bar']:.3f}: "
-            f"{verdict(goals['imep_rmse_at_most_the_nmpcs'])}; {cascade['cycles_above_hard']} cycles above a hard "
-            f"limit: {verdict(goals['zero_cycles_above_a_hard_limit'])}; mean NOx {cascade['nox_ppm_mean']:.0f} "
-            f"against {mpc['nox_ppm_mean']:.0f} ppm: {verdict(goals['lower_mean_nox_than_the_nmpc'])}.")
+    verdicts = [f"{GOALS[goal]}: {'met' if met else '**not met**'}" for goal, met in comparison["cascade_goals"].items()]
+    return (f"IMEP RMSE {cascade['imep_rmse_bar']:.3f} bar (the NMPC's {mpc['imep_rmse_bar']:.3f}), in steady state "
+            f"{cascade['imep_rmse_steady_bar']:.3f} bar; " + "; ".join(verdicts) + ".")
 
 
 def comparison_section(comparison_dir: pathlib.Path, readme_dir: pathlib.Path) -> list[str]:
-    """Per plant: the comparison's table, the cascade's goals against the NMPC, and its two plots (linked relative
+    """Per plant and load cycle: the comparison's tables, the cascade's goals, and its two plots (linked relative
     to ``readme_dir``)."""
     lines = ["**Control: PPO, TD3, the cascade and the GRU NMPC on the same load cycle** (`h2df agent compare "
-             "--plant PLANT|virtual --reference generated --out RUN_DIR`; the shipped policies, the cascade over them "
-             "with the selector's defaults and the shipped fallback map, the NMPC at the public formulation; "
-             "[docs/comparison/](docs/comparison/)). The goal: the cascade at least as good as the NMPC in IMEP RMSE, "
-             "with zero cycles above a hard limit and a lower mean NOx."]
-    for plant, what in PLANTS.items():
-        folder = comparison_dir / plant
+             "--plant PLANT|virtual --reference generated|docs/load_cycles/bench_cycle.csv --out RUN_DIR`; the "
+             "shipped policies, the cascade over them with the selector's defaults and the shipped fallback map, "
+             "the NMPC at the public formulation; [docs/comparison/](docs/comparison/)). The goals: the cascade at "
+             "least as good as the NMPC in IMEP RMSE on the GRU plant, where the NMPC's model is exact, and within "
+             "0.01 bar of its best member everywhere; steady state within 0.06 bar on the GRU and within 1.25 times "
+             "the variability floor on the virtual engine; DOI H2 moved at most 0.03 ms per cycle on average; zero "
+             "cycles above a hard limit."]
+    for name, what in COMPARISONS.items():
+        folder = comparison_dir / name
         comparison = json.loads((folder / "comparison.json").read_text())
         relative = pathlib.Path(os.path.relpath(folder, readme_dir)).as_posix()
         lines += ["", f"On {what}:", "", markdown_table(comparison).rstrip(), "",
-                  f"The cascade against the NMPC here: {goal_sentence(comparison)}", "",
+                  f"The cascade here: {goal_sentence(comparison)}", "",
                   f"![reference and IMEP of each controller]({relative}/comparison_imep.png)",
                   f"![NOx and MPRR of each controller]({relative}/comparison_limits.png)"]
     return lines

@@ -11,12 +11,11 @@ import numpy as np
 import pytest
 from h2df_agent.agent_core import AgentCore, NmpcController, PolicyController, shipped_agents, shipped_policy
 from h2df_agent.nmpc import GruNmpc
-from h2df_agent.observation import observation_names, observation_scaling
 from h2df_agent.policy import PolicyArtifactError, load_policy, plant_sha256, policy_spec, save_policy
-from h2df_agent.shield import action_to_actuation
+from h2df_agent.shield import to_actuation
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 
-from h2df_training.env import EnvConfig, H2dfBatch, make_plant_core
+from h2df_training.env import H2dfBatch, make_plant_core, policy_env_config
 from h2df_training.validation import run_closed_loop
 
 CYCLES = 200
@@ -45,13 +44,14 @@ class RecordedRun:
 def record(policy, seed: int = 3) -> RecordedRun:
     """One training-like episode (random load reference, the env's default noise) of ``policy`` on the GRU plant."""
     core, model = make_plant_core(DEFAULT_PLANT_DIR, 1, augment=True)
-    batch = H2dfBatch(core, EnvConfig(episode_cycles=CYCLES), model)
+    batch = H2dfBatch(core, policy_env_config(policy, episode_cycles=CYCLES), model)
     rollout = run_closed_loop(policy.act, batch, [np.random.default_rng(seed)])
     first = np.full((1, 4), np.nan)
-    return RecordedRun(measured=np.concatenate([rollout.start_measured, rollout.measured[0]]),
-                       applied=np.concatenate([rollout.start_applied, rollout.applied[0]]),
+    applied = np.concatenate([rollout.start_applied, rollout.applied[0]])
+    return RecordedRun(measured=np.concatenate([rollout.start_measured, rollout.measured[0]]), applied=applied,
                        request=np.concatenate([[np.nan], batch.reference[0]]),
-                       candidate=np.concatenate([first, action_to_actuation(rollout.action[0])]))
+                       candidate=np.concatenate([first, to_actuation(policy.action_mode, rollout.action[0],
+                                                                     applied[:-1])]))
 
 
 @pytest.fixture(scope="module", params=shipped_agents())
@@ -167,12 +167,12 @@ def test_an_observer_that_is_not_the_trained_on_plant_is_refused(policy, tmp_pat
 
 
 def test_a_policy_for_another_observation_layout_is_refused(policy, tmp_path):
-    names = [f"entry_{i}" for i in range(len(observation_names(True)))]
+    names = [f"entry_{i}" for i in range(len(policy.observation_names))]
     spec = policy_spec(policy.algorithm, policy.spec["network"]["layer_sizes"], policy.spec["network"]["activations"],
-                       names, *observation_scaling(True),
+                       names, policy.observation_offset, policy.observation_scale,
                        {"path": str(DEFAULT_PLANT_DIR), "sha256": plant_sha256(DEFAULT_PLANT_DIR)}, {})
     weights = dict(np.load(policy.source / "weights.npz"))
-    with pytest.raises(PolicyArtifactError, match="the policy reads observations laid out as"):
+    with pytest.raises(PolicyArtifactError, match="is none of the layouts paper, rate_aware"):
         PolicyController(load_policy(save_policy(tmp_path / "policy", weights, spec)))
 
 

@@ -9,11 +9,15 @@ import re
 
 import numpy as np
 import pytest
-from h2df_agent.policy import load_policy
+from h2df_agent.policy import load_policy, plant_sha256, policy_layout
+from h2df_agent.reference import ReferenceConfig
+from h2df_plant import signals
 from h2df_plant.bag import read_messages
 
 from h2df_training import cli
 from h2df_training.agent_train import LEARNING_CURVE_TOPIC, PpoConfig, TrainConfig, Td3Config, train_agent
+from h2df_training.env import EnvConfig, H2dfBatch, make_plant_core
+from h2df_training.validation import run_closed_loop
 
 SMALL = {"n_envs": 16, "eval_episodes": 2}
 """The smallest setting that learns reliably: 16 engines, 2 evaluation episodes."""
@@ -23,7 +27,8 @@ SMALL = {"n_envs": 16, "eval_episodes": 2}
 def ppo_run(plant_dir, tmp_path_factory):
     """8,192 steps of PPO (8 updates of 1,024 transitions), evaluated at 0, 4,096 and 8,192 steps."""
     run_dir = tmp_path_factory.mktemp("runs") / "ppo"
-    config = TrainConfig(algo="ppo", seed=0, timesteps=8192, eval_every=4096, ppo=PpoConfig(n_steps=64), **SMALL)
+    config = TrainConfig(algo="ppo", seed=0, timesteps=8192, eval_every=4096, ppo=PpoConfig(n_steps=64),
+                         training_plants=(str(plant_dir),), **SMALL)
     return run_dir, train_agent(plant_dir, config, run_dir)
 
 
@@ -48,7 +53,9 @@ def test_run_directory_has_policy_curve_bag_and_config(ppo_run, plant_dir):
     assert config["algo"] == "ppo" and config["learning_rate"] == 1e-4 and config["plant"] == str(plant_dir)
 
     policy = load_policy(run_dir / "policy")
-    assert policy.algorithm == "ppo" and len(policy.observation_names) == 16
+    assert policy.algorithm == "ppo" and len(policy.observation_names) == 20
+    assert policy.action_mode == "increment" and policy_layout(policy) == "rate_aware"
+    assert config["training_plant_sha256"] == [plant_sha256(plant_dir)] * 2
     assert policy.spec["provenance"]["seed"] == 0 and policy.spec["provenance"]["config"]["timesteps"] == 8192
     # The exported NumPy policy scores on the evaluation episodes what SB3's predict scored with that model.
     assert metrics["numpy_policy_evaluation"]["mean_return"] == pytest.approx(
@@ -61,6 +68,25 @@ def test_run_directory_has_policy_curve_bag_and_config(ppo_run, plant_dir):
     assert float(values["mean_return"]) == pytest.approx(metrics["final_evaluation"]["mean_return"])
     cycles = [m.cycle for _, _, m in read_messages(run_dir / "bag", ["/h2df/engine_cycle"])]
     assert cycles == list(range(2 * 626))   # two evaluation episodes of 625 cycles after their settled start
+
+
+@pytest.mark.slow
+def test_a_short_run_holds_a_constant_request_with_less_actuator_travel_than_random_actions(ppo_run, plant_dir):
+    run_dir, _ = ppo_run
+    policy = load_policy(run_dir / "policy")
+    config = EnvConfig(episode_cycles=300, reference=ReferenceConfig(imep_min_bar=6.0, imep_max_bar=6.0))
+    core, observer = make_plant_core(plant_dir, 1, augment=True)
+    batch = H2dfBatch(core, config, observer)
+    rng = np.random.default_rng(0)
+    random = run_closed_loop(lambda o: rng.uniform(-1.0, 1.0, (len(o), 4)), batch, [np.random.default_rng(1)])
+    trained = run_closed_loop(policy.act, batch, [np.random.default_rng(1)])
+
+    def travel(rollout):   # mean change per cycle of every actuator, in units of its rate limit
+        applied = np.concatenate([rollout.start_applied[:, None], rollout.applied], axis=1)[0]
+        return float((np.abs(np.diff(applied, axis=0)) / signals.ACTUATOR_MAX_STEP).mean())
+
+    assert np.all(trained.reference == 6.0)
+    assert travel(trained) < 0.5 * travel(random)
 
 
 @pytest.mark.slow

@@ -225,7 +225,7 @@ VALIDATE = ["agent", "validate", "--plant", PLANT, "--out", OUT]
     pytest.param(VALIDATE + ["--policy", Damaged(PPO, spec_edited(lambda s: s.pop("observation")))],
                  r"'observation' must be an object", id="policy: spec without observation"),
     pytest.param(VALIDATE + ["--policy", Damaged(PPO, spec_edited(renamed_observations))],
-                 r"laid out as .*train a policy for this layout", id="policy: another observation layout"),
+                 r"is none of the layouts paper, rate_aware .*h2df agent train", id="policy: another observation layout"),
     pytest.param(VALIDATE + ["--policy", PPO, "--observer", Damaged(PLANT, reformatted_spec)],
                  r"not the plant the policy was trained on .*give the trained-on artifact",
                  id="policy: observer of another plant"),

@@ -4,6 +4,7 @@ figures and the comparisons between the README's markers, leaving the rest alone
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import math
 import os
@@ -12,10 +13,15 @@ import subprocess
 import sys
 
 import pytest
+from h2df_training.comparison import COLUMNS
 
 pytestmark = pytest.mark.graph
 
 BENCH = pathlib.Path(__file__).resolve().parent.parent / "bench"
+_spec = importlib.util.spec_from_file_location("readme_results", BENCH / "readme_results.py")
+readme_results = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(readme_results)
+COMPARISONS, GOALS = readme_results.COMPARISONS, readme_results.GOALS
 FIGURES = ("policy_vs_nmpc", "agent_step_vs_nmpc_step", "policy_runtime", "agent_turnaround", "selector_turnaround",
            "loop_latency", "lockstep_gru", "lockstep_mabx", "lockstep_bridge", "env_single", "env_batched",
            "gru_core_single", "gru_core_batched", "plant_fit_time", "plant_fit_accuracy", "sysid", "codec_fuzz")
@@ -59,20 +65,16 @@ def readme(tmp_path):
 
 
 def comparison_dir(tmp_path: pathlib.Path) -> pathlib.Path:
-    """docs/comparison/ with a made-up comparison of each plant (the figures' values do not matter here)."""
-    row = {"imep_rmse_bar": 0.2, "cycles_above_hard": 0, "cycles_above_soft": 1, "nox_ppm_mean": 300.0,
-           "soot_mg_m3_mean": 0.3, "mprr_bar_per_deg_mean": 2.7, "h2_energy_share_pct_mean": None,
-           "doi_main_ms_mean": 0.39, "doi_h2_ms_mean": 2.4, "diesel_mg_per_cycle": None, "h2_mg_per_cycle": None,
-           "compute_us_median": 10.0, "compute_us_p99": 20.0}
+    """docs/comparison/ with a made-up comparison of each plant and cycle (the figures' values do not matter here)."""
+    row = {column.key: 0.2 for column in COLUMNS}
     folder = tmp_path / "comparison"
-    for plant in ("gru", "virtual"):
-        (folder / plant).mkdir(parents=True)
-        comparison = {"plant": plant, "reference": "generated", "cycles": 5000,
-                      "controllers": {name: dict(row) for name in ("ppo", "td3", "cascade", "mpc")},
-                      "cascade_share_per_source": {"ppo": 0.9, "td3": 0.1},
-                      "cascade_goals": {"imep_rmse_at_most_the_nmpcs": True, "zero_cycles_above_a_hard_limit": True,
-                                        "lower_mean_nox_than_the_nmpc": False}}
-        (folder / plant / "comparison.json").write_text(json.dumps(comparison))
+    for name in COMPARISONS:
+        (folder / name).mkdir(parents=True)
+        goals = {goal: True for goal in GOALS} | {"doi_h2_change_at_most_0_03_ms": False}
+        comparison = {"plant": name, "reference": "generated", "cycles": 5000,
+                      "controllers": {controller: dict(row) for controller in ("ppo", "td3", "cascade", "mpc")},
+                      "cascade_share_per_source": {"ppo": 0.9, "td3": 0.1}, "cascade_goals": goals}
+        (folder / name / "comparison.json").write_text(json.dumps(comparison))
     return folder
 
 
@@ -90,7 +92,8 @@ def test_readme_results_rewrites_only_between_the_markers(quick_results, readme,
     assert "old figures" not in text and text.count("<!-- results:begin -->") == 1
     for figure in results["figures"].values():
         assert figure["figure"] in text
-    assert text.count("| cascade (PPO, TD3) |") == 2 and "mean NOx 300 against 300 ppm: **not met**" in text
+    assert text.count("| cascade (PPO, TD3) |") == 2 * len(COMPARISONS)   # two tables per comparison
+    assert text.count("0.03 ms per cycle: **not met**") == len(COMPARISONS)
 
 
 def test_readme_results_refuses_a_quick_run(quick_results, readme, tmp_path):

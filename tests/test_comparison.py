@@ -106,18 +106,24 @@ def test_compare_writes_one_table_and_the_plots(plant, plant_dir, short_config, 
     for name, row in comparison["controllers"].items():
         assert set(row) == {c.key for c in COLUMNS}
         for key, value in row.items():
+            metrics = json.loads((run_dir / name / "metrics.json").read_text())
             if plant == "shipped" and key in modelled_by_virtual_only:
                 assert value is None, (name, key)
+            elif key.startswith("imep_rmse_") and key.endswith("_bar") and key[10:] in metrics["cycles_by_band"]:
+                band = key[10:]   # a load band the short cycle never requests has no RMSE
+                assert (value is None) == (metrics["cycles_by_band"][band] == 0), (name, key)
             else:
                 assert math.isfinite(value), (name, key)
-        metrics = json.loads((run_dir / name / "metrics.json").read_text())
         assert row["imep_rmse_bar"] == metrics["imep_rmse_bar"]
-    assert set(comparison["cascade_goals"]) == {"imep_rmse_at_most_the_nmpcs", "zero_cycles_above_a_hard_limit",
-                                                "lower_mean_nox_than_the_nmpc"}
+        assert row["doi_h2_change_ms"] == metrics["actuator_travel"]["doi_h2"]["mean_abs_change_per_cycle"]
+        assert (row["variability_floor_bar"] == 0.0) == (plant == "shipped")   # the GRU has no variability
+    assert set(comparison["cascade_goals"]) == {
+        "imep_rmse_at_most_the_nmpcs", "steady_state_rmse_within_its_limit", "at_most_the_best_member_plus_0_01_bar",
+        "doi_h2_change_at_most_0_03_ms", "zero_cycles_above_a_hard_limit"}
     table = (run_dir / "comparison.md").read_text()
     assert table in capsys.readouterr().out
-    assert [line.split("|")[1].strip() for line in table.splitlines() if line.startswith("| ")][1:] == \
-        ["PPO", "TD3", "cascade (PPO, TD3)", "GRU NMPC"]
+    rows = [line.split("|")[1].strip() for line in table.splitlines() if line.startswith("| ")]
+    assert rows == ["controller", "PPO", "TD3", "cascade (PPO, TD3)", "GRU NMPC"] * 2   # tracking, then the rest
     for png in ("comparison_imep.png", "comparison_limits.png"):
         assert (run_dir / png).stat().st_size > 0
 

@@ -16,7 +16,7 @@ from h2df_plant.gru import GruPlant, load_plant
 from h2df_plant.plant_core import GruPlantSimulation
 from h2df_plant.virtual_engine import VirtualEngineParams
 
-from h2df_training.env import ENV_ID, GruPlantCore, H2dfEnv, H2dfVecEnv
+from h2df_training.env import ENV_ID, GruPlantCore, H2dfEnv, H2dfVecEnv, MultiPlantCore
 
 SHORT = 30
 """Cycles per episode where a test needs several episodes."""
@@ -49,11 +49,12 @@ def test_gymnasium_checker_passes(plant_dir, augment):
         check_env(env.unwrapped)
 
 
-@pytest.mark.parametrize(("augment", "size"), [(True, 16), (False, 8)])
-def test_observation_layout(plant, augment, size):
-    env = H2dfEnv(plant, augment=augment)
+@pytest.mark.parametrize(("augment", "layout", "size"), [(True, "rate_aware", 20), (False, "rate_aware", 12),
+                                                     (True, "paper", 16), (False, "paper", 8)])
+def test_observation_layout(plant, augment, layout, size):
+    env = H2dfEnv(plant, augment=augment, observation=layout)
     assert env.observation_space.shape == (size,) and env.observation_space.dtype == np.float32
-    assert env.observation_names == observation_names(augment)
+    assert env.observation_names == observation_names(augment, layout=layout)
     assert env.action_space.shape == (4,) and np.all(env.action_space.low == -1) and np.all(env.action_space.high == 1)
     observation, _ = env.reset(seed=0)
     assert observation.shape == (size,) and observation.dtype == np.float32
@@ -121,8 +122,56 @@ def test_a_non_finite_action_holds_the_last_actuation(plant):
     assert info["shield_flags"] == NON_FINITE
 
 
+def test_increments_step_from_the_applied_actuation_and_absolute_actions_span_the_bounds(plant):
+    increments = H2dfEnv(plant, action="increment")
+    increments.reset(seed=0)
+    held = increments.step(np.zeros(4, dtype=np.float32))[4]
+    np.testing.assert_array_equal(held["applied"], signals.BASE_CALIBRATION)
+    assert held["reward_terms"]["change"] == 0.0
+    stepped = increments.step(np.array([1.0, -1.0, 0.5, 1.0], dtype=np.float32))[4]
+    np.testing.assert_allclose(stepped["applied"] - held["applied"],
+                               [1.0, -1.0, 0.5, 1.0] * signals.ACTUATOR_MAX_STEP, rtol=1e-12)
+    assert stepped["shield_flags"] == 0          # an increment within [-1, 1] never needs the rate limit
+    absolute = H2dfEnv(plant, action="absolute")
+    absolute.reset(seed=0)
+    info = absolute.step(np.ones(4, dtype=np.float32))[4]
+    np.testing.assert_allclose(info["applied"], signals.BASE_CALIBRATION + signals.ACTUATOR_MAX_STEP, rtol=1e-12)
+
+
+def test_the_gru_plant_varies_from_cycle_to_cycle_and_feeds_the_varied_imep_back(plant):
+    quiet = H2dfEnv(plant, noise_std=(0.0, 0.0, 0.0, 0.0), variability_rel=(0.0, 0.0, 0.0, 0.0))
+    varied = H2dfEnv(plant, noise_std=(0.0, 0.0, 0.0, 0.0), variability_rel=(0.03, 0.1, 0.2, 0.2),
+                     variability_autocorrelation=(0.5, 0.5, 0.5, 0.5))
+    quiet.reset(seed=1)
+    varied.reset(seed=1)
+    hold = np.zeros(4, dtype=np.float32)
+    ratio = np.array([varied.step(hold)[4]["outputs"] / quiet.step(hold)[4]["outputs"] for _ in range(600)])
+    assert np.all(ratio > 0.0)
+    # IMEP's factor mixes with its own feedback through the GRU; the others are the factor itself.
+    np.testing.assert_allclose(np.log(ratio[:, 1:]).std(axis=0), [0.1, 0.2, 0.2], rtol=0.2)
+    assert 0.01 < np.log(ratio[:, 0]).std() < 0.1
+    lag_one = np.corrcoef(np.log(ratio[:-1, 1]), np.log(ratio[1:, 1]))[0, 1]
+    assert 0.35 < lag_one < 0.65
+
+
+def test_several_plant_models_share_the_engines_in_turn(plant, plant_dir):
+    vec = H2dfVecEnv(4, [plant, load_plant(plant_dir)], episode_cycles=SHORT, variability_rel=(0.0,) * 4)
+    core = vec.batch.core
+    assert isinstance(core, MultiPlantCore) and [c.n for c in core.cores] == [2, 2]
+    assert vec.batch.observer.plant is plant
+    single = H2dfVecEnv(4, plant, episode_cycles=SHORT, variability_rel=(0.0,) * 4)
+    for env in (vec, single):
+        env.seed(3)
+        env.reset()
+    actions = np.random.default_rng(4).uniform(-1, 1, (5, 4, 4)).astype(np.float32)
+    for action in actions:   # the same model twice: the engines run as on one plant
+        np.testing.assert_allclose(vec.step(action)[0], single.step(action)[0], rtol=1e-6, atol=1e-9)
+    with pytest.raises(ValueError, match="2 plant models need at least as many engines, got 1"):
+        H2dfVecEnv(1, [plant, plant])
+
+
 def test_the_gru_core_steps_the_plant_as_the_plant_node_does(plant):
-    env = H2dfEnv(plant, noise_std=(0.0, 0.0, 0.0, 0.0))
+    env = H2dfEnv(plant, noise_std=(0.0, 0.0, 0.0, 0.0), variability_rel=(0.0, 0.0, 0.0, 0.0), action="absolute")
     env.reset(seed=0)
     node = GruPlantSimulation(plant, initial_actuation=signals.BASE_CALIBRATION)
     for action in np.random.default_rng(5).uniform(-1, 1, size=(30, 4)):
@@ -178,7 +227,7 @@ def test_stable_baselines3_trains_on_the_vec_env(plant):
 def test_the_virtual_engine_runs_the_env_with_the_gru_as_observer(plant):
     env = gymnasium.make(ENV_ID, plant=VirtualEngineParams(), observer=plant, episode_cycles=SHORT)
     observation, _ = env.reset(seed=0)
-    assert observation.shape == (16,)
+    assert observation.shape == (20,)
     truncated = False
     while not truncated:
         observation, reward, _, truncated, info = env.step(env.action_space.sample())
@@ -188,18 +237,21 @@ def test_the_virtual_engine_runs_the_env_with_the_gru_as_observer(plant):
     vec.seed(0)
     vec.reset()
     observations, rewards, _, _ = vec.step(np.zeros((4, 4), dtype=np.float32))
-    assert observations.shape == (4, 16) and np.all(np.isfinite(rewards))
+    assert observations.shape == (4, 20) and np.all(np.isfinite(rewards))
 
 
 def test_not_augmented_on_the_virtual_engine_needs_no_gru():
     env = H2dfEnv(VirtualEngineParams(), augment=False, episode_cycles=SHORT)
-    assert env.reset(seed=0)[0].shape == (8,)
+    assert env.reset(seed=0)[0].shape == (12,)
 
 
 @pytest.mark.parametrize(("options", "error", "message"), [
     ({"episode_lenght": 10}, TypeError, "unknown H2DF-v0 option.*episode_lenght.*valid: .*episode_cycles"),
     ({"noise_std": (0.1, 0.1)}, ValueError, "noise_std needs 4 finite values"),
     ({"start_actuation": (1.0, 1050.0, -2.0, 3.2)}, ValueError, "start_actuation .* outside the actuator bounds"),
+    ({"action": "relative"}, ValueError, "action is 'relative'; choose one of absolute, increment"),
+    ({"observation": "full"}, ValueError, "observation layout 'full' is not one of paper, rate_aware"),
+    ({"variability_autocorrelation": (1.0, 0.5, 0.5, 0.5)}, ValueError, "must lie in"),
 ])
 def test_bad_options_are_refused(plant, options, error, message):
     with pytest.raises(error, match=message):

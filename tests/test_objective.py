@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from h2df_agent.objective import Objective, ObjectiveConfig, RewardTerms, staging_bonus
-from h2df_plant.signals import actuator, output
+from h2df_plant.signals import ACTUATOR_LOWER, ACTUATOR_MAX_STEP, ACTUATOR_UPPER, actuator, output
 
-CONFIG = ObjectiveConfig(alpha=2.0, q_tracking=3.0, q_mprr=5.0, q_emissions=7.0, beta=0.5,
-                         r_actuators=(1.0, 2.0, 3.0, 4.0), zeta=11.0)
+CONFIG = ObjectiveConfig(alpha=2.0, q_tracking=3.0, q_tracking_abs=13.0, q_mprr=5.0, q_emissions=7.0, beta=0.5,
+                         r_actuators=(1.0, 2.0, 3.0, 4.0), c_change=(0.1, 0.2, 0.3, 0.4), zeta=11.0)
 """Weights all different, so that a term taking another's weight shows."""
 
 REFERENCE = np.array([7.0])
@@ -21,16 +21,19 @@ def scaled(signal, value):
 
 
 def test_each_term_equals_its_hand_computed_value():
-    terms = Objective(CONFIG)(REFERENCE, OUTPUTS, ACTUATION)
+    previous = ACTUATION - [[0.002, 1.0, -0.1, 0.12]]
+    terms = Objective(CONFIG)(REFERENCE, OUTPUTS, ACTUATION, previous)
     imep, nox, soot, mprr = (output(name) for name in ("imep", "nox", "soot", "mprr"))
     expected = {
-        "tracking": -2.0 * 3.0 * (0.5 / imep.scale_std) ** 2,
+        "tracking": -2.0 * (3.0 * (0.5 / imep.scale_std) ** 2 + 13.0 * 0.5 / imep.scale_std),
         "mprr": -2.0 * 5.0 * scaled(mprr, 9.0) ** 2,
         "emissions": -2.0 * 7.0 * (scaled(nox, 700.0) ** 2 + scaled(soot, 0.4) ** 2),
         "effort": -0.5 * sum(r * scaled(actuator(name), u) ** 2 for r, name, u in zip(
             (1.0, 2.0, 3.0, 4.0), ("doi_main", "p2m", "soi_main", "doi_h2"), ACTUATION[0])),
         "staging": 0.0025,          # a 0.5 bar error: 5 - log10(5e4 Pa) = 0.3, floor 0, 10^0
         "violation": 0.0,           # every output below its hard limit
+        "change": -sum(c * (d / step) ** 2 for c, d, step in zip((0.1, 0.2, 0.3, 0.4), (0.002, 1.0, -0.1, 0.12),
+                                                                 ACTUATOR_MAX_STEP)),
     }
     expected["total"] = sum(expected.values())
     assert terms.as_dict(0) == pytest.approx(expected, rel=1e-12, abs=1e-15)
@@ -84,11 +87,24 @@ def test_batched_engines_get_the_terms_each_would_get_alone():
     np.testing.assert_allclose(batch.total, batch.values[:-1].sum(axis=0), rtol=1e-12)
 
 
+def test_holding_the_actuation_pays_no_change_and_a_swing_between_the_rate_limits_pays_the_most():
+    objective = Objective()
+    middle = np.array([(ACTUATOR_LOWER + ACTUATOR_UPPER) / 2.0])
+    assert objective(REFERENCE, OUTPUTS, middle, middle)["change"][0] == 0.0
+    assert objective(REFERENCE, OUTPUTS, middle)["change"][0] == 0.0          # no previous cycle: nothing charged
+    rng = np.random.default_rng(3)
+    within = middle + rng.uniform(-1.0, 1.0, (500, 4)) * ACTUATOR_MAX_STEP   # every step within the rate limits
+    changes = objective(np.full(500, 7.0), np.repeat(OUTPUTS, 500, axis=0), within, np.repeat(middle, 500, axis=0))
+    swing = objective(REFERENCE, OUTPUTS, middle + ACTUATOR_MAX_STEP, middle)["change"][0]
+    assert swing == pytest.approx(-sum(ObjectiveConfig().c_change), rel=1e-12)
+    assert np.all(changes["change"] < 0.0) and np.all(changes["change"] >= swing)
+
+
 def test_default_weights_put_tracking_first():
     """At a typical operating point a 1 bar tracking error costs more than all other costs together."""
     terms = Objective()(np.array([7.5]), np.array([[6.5, 600.0, 0.3, 8.0]]), np.array([[0.37, 1050.0, -2.0, 3.2]]))
     costs = terms.as_dict(0)
-    assert -costs["tracking"] == pytest.approx(0.652, abs=1e-3)
+    assert -costs["tracking"] == pytest.approx(0.652 + 0.161, abs=1e-3)
     assert -costs["tracking"] > -(costs["mprr"] + costs["emissions"] + costs["effort"])
 
 
@@ -96,6 +112,8 @@ def test_default_weights_put_tracking_first():
     ({"zeta": -1.0}, "zeta = -1.0 must be finite and not negative"),
     ({"q_tracking": float("nan")}, "q_tracking"),
     ({"r_actuators": (1.0, 1.0, 1.0)}, "r_actuators needs 4 weights"),
+    ({"c_change": (1.0, 1.0)}, "c_change needs 4 weights"),
+    ({"q_tracking_abs": -0.1}, "q_tracking_abs = -0.1 must be finite"),
     ({"staging_error_floor_bar": 0.0}, "staging_error_floor_bar must be above 0 bar"),
 ])
 def test_bad_weights_are_refused(changes, message):

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from h2df_agent.observation import (DIFFERENCE_GAIN, GruObserver, ObservationBuilder, observation_names,
-                                    observation_scaling)
+from h2df_agent.observation import (DEFAULT_LAYOUT, DIFFERENCE_GAIN, GruObserver, ObservationBuilder, layout_of,
+                                    observation_names, observation_scaling)
 from h2df_plant.artifact import provenance
 from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, plant_spec, weight_shapes
 from h2df_plant.signals import BASE_CALIBRATION, output
@@ -24,16 +24,45 @@ def plant() -> GruPlant:
 
 
 @pytest.mark.parametrize(("augment", "size"), [(True, 16), (False, 8)])
-def test_the_layout_is_the_papers(augment, size):
-    names = observation_names(augment)
+def test_the_paper_layout_is_the_papers(augment, size):
+    names = observation_names(augment, layout="paper")
     assert len(names) == size and names[:8] == PAPER_LAYOUT
     assert names[8:] == tuple(f"gru_hidden_{i}" for i in range(size - 8))
-    builder = ObservationBuilder(augment=augment)
+    builder = ObservationBuilder(augment=augment, layout="paper")
     assert builder.names == names and builder.size == size
+    assert layout_of(names) == ("paper", augment, size - 8)
+
+
+@pytest.mark.parametrize(("augment", "size"), [(True, 20), (False, 12)])
+def test_the_rate_aware_layout_adds_the_applied_actuation_and_is_the_default(augment, size):
+    names = observation_names(augment)
+    assert DEFAULT_LAYOUT == "rate_aware" and len(names) == size and names[:8] == PAPER_LAYOUT
+    assert names[8:12] == ("doi_main_applied", "p2m_applied", "soi_main_applied", "doi_h2_applied")
+    assert layout_of(names) == ("rate_aware", augment, size - 12)
+
+
+def test_the_applied_actuation_is_observed_scaled_onto_its_bounds():
+    builder = ObservationBuilder(augment=False)
+    cycle = np.array([[6.0, 500.0, 0.3, 5.0]])
+    builder.reset(cycle, np.array([6.5]))
+    observation = builder.observe(cycle, np.array([6.5]), applied=np.array([[0.17, 1400.0, 0.0, 3.0]]))[0]
+    np.testing.assert_allclose(observation[8:], [-1.0, 1.0, 0.0, 0.2], rtol=1e-12, atol=1e-12)
+    offset, scale = observation_scaling(augment=False)
+    np.testing.assert_allclose((np.array([0.17, 1400.0, 0.0, 3.0]) - offset[8:]) / scale[8:], [-1.0, 1.0, 0.0, 0.2],
+                               rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="reads the applied actuation"):
+        builder.observe(cycle, np.array([6.5]))
+
+
+def test_an_unknown_layout_is_refused_by_name():
+    with pytest.raises(ValueError, match="layout 'papers' is not one of paper, rate_aware"):
+        ObservationBuilder(layout="papers")
+    with pytest.raises(ValueError, match="none of the layouts"):
+        layout_of(("imep", "nox"))
 
 
 def test_entries_are_scaled_measurements_changes_and_references():
-    builder = ObservationBuilder(augment=False)
+    builder = ObservationBuilder(augment=False, layout="paper")
     before, now = np.array([[6.0, 500.0, 0.3, 5.0]]), np.array([[6.4, 560.0, 0.2, 6.0]])
     builder.reset(before, np.array([6.8]))
     observation = builder.observe(now, np.array([7.2]))[0]
@@ -44,13 +73,13 @@ def test_entries_are_scaled_measurements_changes_and_references():
                 (7.2 - imep.scale_mean) / imep.scale_std, (6.8 - imep.scale_mean) / imep.scale_std,
                 DIFFERENCE_GAIN * (6.8 - 6.4) / imep.scale_std]
     np.testing.assert_allclose(observation, expected, rtol=1e-12, atol=1e-15)
-    offset, scale = observation_scaling(augment=False)
+    offset, scale = observation_scaling(augment=False, layout="paper")
     raw = [6.4, 560.0, 6.0, 0.4, 60.0, 7.2, 6.8, 0.4]
     np.testing.assert_allclose(observation, (np.array(raw) - offset) / scale, rtol=1e-12, atol=1e-15)
 
 
 def test_the_builder_remembers_the_last_cycle_and_reset_shows_no_change():
-    builder = ObservationBuilder(augment=False)
+    builder = ObservationBuilder(augment=False, layout="paper")
     first, second = np.array([[6.0, 500.0, 0.3, 5.0]]), np.array([[6.5, 530.0, 0.3, 5.5]])
     builder.reset(first, np.array([6.6]))
     at_reset = builder.observe(first, np.array([6.6]))[0]
@@ -66,20 +95,22 @@ def test_batched_engines_are_observed_as_each_alone():
     cycles = rng.uniform([4, 300, 0.1, 2], [9, 900, 0.6, 9], size=(4, 3, 4))   # cycle, engine, output
     references = rng.uniform(4.5, 8.8, size=(4, 3))
     hidden = rng.uniform(-1, 1, size=(4, 3, 8))
+    applied = rng.uniform([0.2, 500, -5, 2], [0.45, 1300, 5, 3.8], size=(4, 3, 4))
     batch = ObservationBuilder(n=3)
     singles = [ObservationBuilder(n=1) for _ in range(3)]
     batch.reset(cycles[0], references[0])
     for i, single in enumerate(singles):
         single.reset(cycles[0, i:i + 1], references[0, i:i + 1])
     for k in range(1, 4):
-        observed = batch.observe(cycles[k], references[k], hidden[k])
+        observed = batch.observe(cycles[k], references[k], hidden[k], applied[k])
         for i, single in enumerate(singles):
             np.testing.assert_allclose(observed[i], single.observe(cycles[k, i:i + 1], references[k, i:i + 1],
-                                                                   hidden[k, i:i + 1])[0], rtol=1e-12)
+                                                                   hidden[k, i:i + 1], applied[k, i:i + 1])[0],
+                                       rtol=1e-12)
 
 
 def test_each_observation_is_a_new_array():
-    builder = ObservationBuilder(augment=False)
+    builder = ObservationBuilder(augment=False, layout="paper")
     cycle = np.array([[6.0, 500.0, 0.3, 5.0]])
     builder.reset(cycle, np.array([6.5]))
     first = builder.observe(cycle, np.array([6.5]))
@@ -93,7 +124,7 @@ def test_each_observation_is_a_new_array():
     (False, np.zeros((1, 8)), "augment=False, hidden given"),
 ])
 def test_the_hidden_state_goes_with_augmentation(augment, hidden, message):
-    builder = ObservationBuilder(augment=augment)
+    builder = ObservationBuilder(augment=augment, layout="paper")
     builder.reset(np.ones((1, 4)), np.ones(1))
     with pytest.raises(ValueError, match=message):
         builder.observe(np.ones((1, 4)), np.ones(1), hidden)

@@ -1,4 +1,4 @@
-"""The selector core: the order rule, rejections that fall through to the next candidate or the fallback within
+"""The selector core: the arbitration by predicted cost, the order rule, rejections that fall through to the next candidate or the fallback within
 the same cycle, force, the shield on every output, stale input, holding without a request, reasons filled."""
 
 from __future__ import annotations
@@ -8,22 +8,23 @@ import dataclasses
 import numpy as np
 import pytest
 from h2df_agent.fallback_map import load_fallback_map
+from h2df_agent.objective import Objective
 from h2df_agent.observation import GruObserver
-from h2df_agent.selector import (FALLBACK, HOLD, NEAR_LIMIT, STEADY, TRANSIENT, EngineInput, Selector, SelectorConfig,
-                                 operating_state)
+from h2df_agent.selector import (FALLBACK, HOLD, NEAR_LIMIT, STEADY, TRANSIENT, Decision, EngineInput, Selector,
+                                 SelectorConfig, operating_state)
 from h2df_plant import signals
 from h2df_plant.bag import message_class
 from h2df_plant.gru import load_plant
 from h2df_plant.plant_core import GruPlantSimulation
-from hypothesis import given, settings
+from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays
 
 Actuation = message_class("h2df_msgs/msg/Actuation")
 STEP = signals.ACTUATOR_MAX_STEP
-CONFIG = SelectorConfig(agents=("ppo", "td3"), steady_order=("ppo", "td3"), transient_order=("td3", "ppo"),
-                        near_limit_order=("ppo", "td3"))
-"""Orders fixed here, so that the tests do not depend on the measured defaults."""
+CONFIG = SelectorConfig(agents=("ppo", "td3"), arbitration="operating_state", steady_order=("ppo", "td3"),
+                        transient_order=("td3", "ppo"), near_limit_order=("ppo", "td3"))
+"""Orders by operating state, fixed here, so that the cascade's mechanics are tested apart from the arbitration."""
 
 
 @pytest.fixture(scope="module")
@@ -265,3 +266,54 @@ def test_every_decision_is_finite_inside_the_bounds_and_rate_limits(plant, fallb
         assert np.all((u >= signals.ACTUATOR_LOWER) & (u <= signals.ACTUATOR_UPPER))
         assert np.all(np.abs(u - previous) <= STEP * (1 + 1e-12))
         assert decision.reason and len(decision.rejections) == len(decision.candidates)
+
+
+def cheapest_passing(decision: Decision) -> str:
+    """The agent with the lowest predicted cost among those the decision did not reject."""
+    passing = {name: cost for name, cost, why in zip(decision.candidates, decision.costs, decision.rejections)
+               if not why}
+    return min(passing, key=passing.get)
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(steps=arrays(np.float64, (3, 4), elements=st.floats(-1.0, 1.0)), request_bar=st.floats(3.0, 9.0))
+def test_the_cheapest_candidate_that_passes_the_shield_is_applied(plant, fallback, engine, steps, request_bar):
+    selector = Selector(SelectorConfig(agents=("ppo", "td3", "mpc")), plant, fallback)
+    candidates = dict(zip(("ppo", "td3", "mpc"), engine.applied + steps * STEP))
+    decision = selector.decide(engine, request_bar, candidates)
+    assert decision.source == Actuation.SOURCE_AGENT and decision.chosen == cheapest_passing(decision)
+    assert list(decision.costs) == sorted(decision.costs)          # tried cheapest first
+    assert decision.leader == decision.candidates[0]
+
+
+def test_predicted_costs_rank_the_agents_and_explain_the_choice(plant, fallback, engine):
+    selector = Selector(SelectorConfig(), plant, fallback)
+    request = float(engine.outputs[0]) + 1.0    # more load: the candidate with more fuel tracks better
+    more, less = near(engine, np.ones(4)), near(engine, -np.ones(4))
+    decision = selector.decide(engine, request, {"ppo": less, "td3": more})
+    assert decision.candidates == ("td3", "ppo") and decision.chosen == "td3"
+    assert decision.costs[0] < decision.costs[1]
+    observer = GruObserver(plant)
+    observer.resync(engine.applied[None], engine.outputs[:1])
+    predicted = np.concatenate([observer.predict(more[None]), observer.predict(less[None])])
+    terms = Objective()(np.full(2, request), predicted, np.array([more, less]), engine.applied[None])
+    np.testing.assert_allclose(decision.costs, terms["staging"] - terms.total, rtol=1e-9)
+
+
+def test_a_cheaper_candidate_predicted_to_violate_is_still_rejected(plant, fallback, engine):
+    more, less = near(engine, np.ones(4)), near(engine, -np.ones(4))
+    imep_more, imep_less = (predicted_imep(Selector(CONFIG, plant, fallback), engine, u) for u in (more, less))
+    ceiling = (imep_more + imep_less) / 2
+    margin = 1.0 - ceiling / signals.output("imep").hard_limit
+    selector = Selector(SelectorConfig(margin=margin), plant, fallback)
+    decision = selector.decide(engine, float(engine.outputs[0]) + 2.0, {"ppo": less, "td3": more})
+    assert decision.candidates[0] == "td3" and decision.rejections[0].startswith("predicted imep")
+    assert decision.chosen == "ppo" and decision.shield_flags == Actuation.SHIELD_PREDICTED_VIOLATION
+    assert decision.costs[0] < decision.costs[1]     # the cheaper one, refused all the same
+
+
+def test_an_agent_without_a_finite_candidate_is_ranked_last(plant, fallback, engine):
+    selector = Selector(SelectorConfig(), plant, fallback)
+    decision = selector.decide(engine, steady_request(engine), {"ppo": np.full(4, np.nan), "td3": engine.applied})
+    assert decision.candidates == ("td3", "ppo") and decision.chosen == "td3"
+    assert np.isfinite(decision.costs[0]) and np.isnan(decision.costs[1])

@@ -6,6 +6,9 @@ import argparse
 import dataclasses
 import pathlib
 
+from h2df_agent.observation import LAYOUTS
+from h2df_agent.shield import ACTION_MODES
+
 from h2df_training.cli import UserError, refuse_existing
 from h2df_training.config import load_config
 from h2df_training.config import overridden
@@ -33,9 +36,17 @@ def add_train(commands: argparse._SubParsersAction) -> None:
                     "the best evaluation) and sb3_model.zip (the last).")
     parser.add_argument("--algo", choices=("ppo", "td3"), required=True, help="the algorithm")
     parser.add_argument("--no-augment", action="store_true",
-                        help="observe without the GRU's hidden states (8 values instead of 16)")
+                        help="observe without the GRU's hidden states (8 fewer values)")
+    parser.add_argument("--observation", choices=LAYOUTS, default=None,
+                        help="observation layout: rate_aware (with the applied actuation; the default) or the "
+                             "paper's")
+    parser.add_argument("--action-mode", choices=ACTION_MODES, default=None,
+                        help="increment (steps of at most the rate limit; the default) or the paper's absolute")
     parser.add_argument("--plant", type=pathlib.Path, default=None, metavar="PLANT",
                         help="GRU plant artifact directory (default: the one shipped with h2df_plant)")
+    parser.add_argument("--training-plant", type=pathlib.Path, action="append", default=None, metavar="PLANT",
+                        help="another GRU plant artifact to train on beside --plant (repeatable; the engines are "
+                             "dealt out over all of them)")
     parser.add_argument("--seed", type=int, default=None, help="seed (default 0, or the config file's)")
     parser.add_argument("--out", type=pathlib.Path, required=True, metavar="RUN_DIR",
                         help="run directory to create (must not exist)")
@@ -59,8 +70,11 @@ def train_command(args: argparse.Namespace) -> int:
     cli = {"algo": args.algo, "seed": args.seed, "timesteps": args.timesteps, "time_limit_s": args.time_limit}
     try:
         config = overridden(config, {k: v for k, v in cli.items() if v is not None}, "command line")
-        if args.no_augment:
-            config = dataclasses.replace(config, env=config.env.replace(augment=False))
+        env = {"augment": False if args.no_augment else None, "observation": args.observation,
+               "action": args.action_mode}
+        config = overridden(config, {"env": {k: v for k, v in env.items() if v is not None}}, "command line")
+        if args.training_plant:
+            config = dataclasses.replace(config, training_plants=tuple(str(p) for p in args.training_plant))
         metrics = train_agent(args.plant or DEFAULT_PLANT_DIR, config, args.out, tensorboard=args.tensorboard)
     except ModuleNotFoundError as error:
         raise UserError(str(error)) from None

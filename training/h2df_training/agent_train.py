@@ -186,6 +186,10 @@ class TrainConfig:
     """Stop after this much wall time (``None``: no limit)."""
     timesteps: int | None = None
     """Environment steps to train for; ``None`` takes the algorithm's (``ppo.timesteps`` or ``td3.timesteps``)."""
+    training_plants: tuple[str, ...] = ()
+    """GRU plant artifacts trained on beside the plant given to :func:`train_agent` (which observes and is
+    evaluated on): the engines are dealt out over all of them in turn, so that the policy does not learn one
+    model's quirks (for example other fits of the same data, or the published MATLAB model)."""
     env: EnvConfig = field(default_factory=EnvConfig)
     """The training episodes (and the evaluation episodes): plant start, noise, reference, reward weights,
     state augmentation (``env.augment``)."""
@@ -200,6 +204,12 @@ class TrainConfig:
         if isinstance(self.net_arch, (str, int)) or not all(whole_number(1)(n) for n in self.net_arch):
             raise ValueError(f"net_arch must be a list of layer sizes, each at least 1, got {self.net_arch!r}")
         object.__setattr__(self, "net_arch", tuple(self.net_arch))
+        if isinstance(self.training_plants, str) or not all(isinstance(p, str) and p for p in self.training_plants):
+            raise ValueError(f"training_plants must be a list of GRU plant artifact paths, got {self.training_plants!r}")
+        object.__setattr__(self, "training_plants", tuple(self.training_plants))
+        if self.n_envs < 1 + len(self.training_plants):
+            raise ValueError(f"n_envs ({self.n_envs}) must be at least the number of plants trained on "
+                             f"({1 + len(self.training_plants)})")
         require(self, ("n_envs", "eval_every", "eval_episodes", "checkpoint_every", "threads", "buffer_size"),
                 AT_LEAST_1, whole_number(1))
         require(self, ("timesteps",), AT_LEAST_1 + " or empty (the algorithm's)",
@@ -360,7 +370,8 @@ def train_agent(plant: str | pathlib.Path, config: TrainConfig, run_dir: str | p
     model_plant = load_plant(plant_dir)
     torch.set_num_threads(config.threads)
 
-    env = H2dfVecEnv(config.n_envs, model_plant, config.env)   # all of it made before the run directory
+    plants = [model_plant, *(load_plant(path) for path in config.training_plants)]
+    env = H2dfVecEnv(config.n_envs, plants, config.env, observer=model_plant)   # all made before the run directory
     env.seed(config.seed)
     evaluator = Evaluator(model_plant, config)
     model = make_model(config, env, run_dir / "tensorboard" if tensorboard else None)
@@ -374,18 +385,19 @@ def train_agent(plant: str | pathlib.Path, config: TrainConfig, run_dir: str | p
     model.save(run_dir / "sb3_model.zip")
 
     random_baseline = summarise(evaluator.random_policy(config.seed))
-    resolved = {"plant": str(plant_dir), **dataclasses.asdict(config), "total_timesteps": config.total_timesteps}
+    resolved = {"plant": str(plant_dir), **dataclasses.asdict(config), "total_timesteps": config.total_timesteps,
+                "training_plant_sha256": [plant_sha256(path) for path in (plant_dir, *config.training_plants)]}
     metrics = {"algorithm": config.algo, "augment": config.env.augment, "seed": config.seed,
                "env_steps": int(model.num_timesteps), "training_s": training_s,
                "stopped_because": monitor.stopped_because, "final_evaluation": monitor.curve[-1],
                "selected_evaluation": monitor.best, "random_policy": random_baseline}
     best = ALGORITHMS[config.algo].load(run_dir / "best_model.zip", device="cpu")
     export_policy(best, run_dir / POLICY_DIR, env.observation_names,
-                  *observation_scaling(config.env.augment, model_plant.hidden_size),
+                  *observation_scaling(config.env.augment, model_plant.hidden_size, config.env.observation),
                   {"path": str(plant_dir), "sha256": plant_sha256(plant_dir)},
                   provenance({"plant": plant_sha256(plant_dir)}, resolved, config.seed,
                              trainer="h2df agent train", algorithm=config.algo),
-                  metrics=metrics)
+                  metrics=metrics, action_mode=config.env.action)
 
     # The exported NumPy policy on the evaluation episodes: the run's recorded episodes, and a check of the export.
     policy = load_policy(run_dir / POLICY_DIR)

@@ -13,8 +13,12 @@ NMPC at its default formulation, then writes::
     RUN_DIR/comparison_limits.png        NOx and MPRR of each controller with their hard and soft limits
     RUN_DIR/config.json                  what was compared
 
-The table, per controller: IMEP RMSE, cycles above any hard and any soft
-limit, the means of NOx, soot and MPRR, the hydrogen energy share and the fuel
+The table, per controller: IMEP RMSE, in steady state (the request
+unchanged for 20 cycles), in transients and per load band, the variability
+floor (what a perfect controller would still see from the plant's
+cycle-to-cycle variability: zero on the GRU), the mean change per cycle of
+each actuator (DOI H2 in ms, each as a share of its rate limit), cycles
+above any hard and any soft limit, the means of NOx, soot and MPRR, the hydrogen energy share and the fuel
 (the mean injection durations; the injected masses and the share where the
 plant models them: the virtual engine), and the compute time per cycle (median,
 p99) as the closed loop timed each controller call (:data:`COMPUTE_TIME_COVERS`).
@@ -67,8 +71,27 @@ class Column:
     """Decimals printed."""
 
 
+def _band(name: str) -> Callable[[dict], float | None]:
+    return lambda m: m["imep_rmse_by_band_bar"][name]
+
+
+def _travel(actuator: str, key: str) -> Callable[[dict], float]:
+    return lambda m: m["actuator_travel"][actuator][key]
+
+
 COLUMNS = (
     Column("imep_rmse_bar", "IMEP RMSE [bar]", lambda m: m["imep_rmse_bar"], 3),
+    Column("imep_rmse_steady_bar", "in steady state [bar]", lambda m: m["imep_rmse_steady_bar"], 3),
+    Column("imep_rmse_transient_bar", "in transients [bar]", lambda m: m["imep_rmse_transient_bar"], 3),
+    *(Column(f"imep_rmse_{name}", f"{label} [bar]", _band(name), 3)
+      for name, label in (("below_4_5_bar", "below 4.5 bar"), ("4_5_to_7_bar", "4.5 to 7 bar"),
+                          ("above_7_bar", "above 7 bar"))),
+    Column("variability_floor_bar", "variability floor [bar]", lambda m: m["variability_floor"]["imep_rmse_bar"], 3),
+    Column("variability_floor_steady_bar", "floor in steady state [bar]",
+           lambda m: m["variability_floor"]["imep_rmse_steady_bar"], 3),
+    Column("doi_h2_change_ms", "DOI H2 change per cycle [ms]", _travel("doi_h2", "mean_abs_change_per_cycle"), 4),
+    *(Column(f"{a.name}_change_share", f"{a.name} change / rate limit", _travel(a.name, "share_of_rate_limit"), 3)
+      for a in signals.ACTUATORS),
     Column("cycles_above_hard", "cycles above a hard limit", lambda m: m["cycles_above_any_hard_limit"], 0),
     Column("cycles_above_soft", "cycles above a soft limit", lambda m: m["cycles_above_any_soft_limit"], 0),
     Column("nox_ppm_mean", "NOx mean [ppm]", lambda m: m["nox_ppm_mean"], 0),
@@ -94,12 +117,31 @@ def validate_controller(name: str, plant: str | pathlib.Path, reference: str | p
     return validate(shipped_policy(name), plant, reference, config, run_dir, progress=progress)
 
 
+GOAL_STEADY_RMSE_BAR = 0.06
+"""The cascade's steady-state IMEP RMSE on a GRU plant (where the NMPC's model is exact) at most this [bar]."""
+GOAL_FLOOR_FACTOR = 1.25
+"""On a plant with cycle-to-cycle variability: the steady-state RMSE at most this times the variability floor."""
+GOAL_DOI_H2_CHANGE_MS = 0.03
+"""Every shipped policy and the cascade: the mean absolute change of DOI H2 per cycle at most this [ms]."""
+GOAL_CASCADE_OVER_BEST_BAR = 0.01
+"""The cascade's IMEP RMSE at most its best member's plus this [bar]."""
+
+
 def cascade_goals(rows: dict[str, dict]) -> dict[str, bool]:
-    """The issue's goals for the cascade against the NMPC on this load cycle and plant."""
+    """The control-quality goals on this load cycle and plant: the cascade against the NMPC and its members, the
+    steady state against its limit, the actuator travel of every agent."""
     cascade, mpc = rows["cascade"], rows["mpc"]
+    members = [rows[name] for name in ("ppo", "td3")]
+    varies = cascade["variability_floor_bar"] > 0.0
+    steady_limit = (GOAL_FLOOR_FACTOR * cascade["variability_floor_steady_bar"] if varies
+                    else GOAL_STEADY_RMSE_BAR)
     return {"imep_rmse_at_most_the_nmpcs": cascade["imep_rmse_bar"] <= mpc["imep_rmse_bar"],
-            "zero_cycles_above_a_hard_limit": cascade["cycles_above_hard"] == 0,
-            "lower_mean_nox_than_the_nmpc": cascade["nox_ppm_mean"] < mpc["nox_ppm_mean"]}
+            "steady_state_rmse_within_its_limit": (cascade["imep_rmse_steady_bar"] or 0.0) <= steady_limit,
+            "at_most_the_best_member_plus_0_01_bar":
+                cascade["imep_rmse_bar"] <= min(m["imep_rmse_bar"] for m in members) + GOAL_CASCADE_OVER_BEST_BAR,
+            "doi_h2_change_at_most_0_03_ms": all(row["doi_h2_change_ms"] <= GOAL_DOI_H2_CHANGE_MS
+                                                 for row in (*members, cascade)),
+            "zero_cycles_above_a_hard_limit": all(row["cycles_above_hard"] == 0 for row in rows.values())}
 
 
 def compare(plant: str | pathlib.Path, reference: str | pathlib.Path, config: ValidationConfig,
@@ -142,15 +184,21 @@ def _cell(value: float | int | None, digits: int) -> str:
     return "n/a" if value is None else f"{value:,.{digits}f}"
 
 
+SECOND_TABLE_FROM = "cycles_above_hard"
+"""The key of the first column of the second table: the columns before it (tracking, actuator travel) form the first."""
+
+
 def markdown_table(comparison: dict) -> str:
-    """``comparison.md``: one line saying what ran, the table with a row per controller, the cascade's sources."""
+    """``comparison.md``: one line saying what ran, two tables with a row per controller (tracking and actuator
+    travel; limits, emissions, fuel and compute), the cascade's sources."""
     columns = [c for c in COLUMNS if any(row[c.key] is not None for row in comparison["controllers"].values())]
     lines = [f"{comparison['cycles']:,} cycles of the {comparison['reference']} load cycle on "
-             f"{plant_name(comparison['plant'])}; n/a: not modelled by this plant.", "",
-             "| controller | " + " | ".join(c.header for c in columns) + " |",
-             "|---|" + "---|" * len(columns)]
-    for name, row in comparison["controllers"].items():
-        lines.append(f"| {LABELS[name]} | " + " | ".join(_cell(row[c.key], c.digits) for c in columns) + " |")
+             f"{plant_name(comparison['plant'])}; n/a: not modelled by this plant."]
+    split = [c.key for c in columns].index(SECOND_TABLE_FROM)
+    for part in (columns[:split], columns[split:]):
+        lines += ["", "| controller | " + " | ".join(c.header for c in part) + " |", "|---|" + "---|" * len(part)]
+        for name, row in comparison["controllers"].items():
+            lines.append(f"| {LABELS[name]} | " + " | ".join(_cell(row[c.key], c.digits) for c in part) + " |")
     shares = ", ".join(f"{source} {share:.1%}" for source, share in comparison["cascade_share_per_source"].items())
     lines += ["", f"The cascade applied: {shares}.", "", f"Compute time per cycle: {COMPUTE_TIME_COVERS}"]
     return "\n".join(lines) + "\n"

@@ -2,9 +2,20 @@
 
 One step is one engine cycle (0.08 s)::
 
-    action in [-1, 1]^4 --shield (bounds, rate limits)--> applied actuation --plant core--> true outputs
-    true outputs + Gaussian noise = measured outputs --> GRU observer, observation builder --> observation
-    reference, true outputs, applied actuation --> objective --> reward (each term in ``info``)
+    action in [-1, 1]^4 --action mode, shield (bounds, rate limits)--> applied actuation --plant core--> outputs
+    outputs + Gaussian noise = measured outputs --> GRU observer, observation builder --> observation
+    reference, outputs, applied actuation and its change --> objective --> reward (each term in ``info``)
+
+The action mode (``EnvConfig.action``: ``increment`` by default, or the
+paper's ``absolute``) and the observation layout (``EnvConfig.observation``:
+``rate_aware`` or ``paper``) are those of ``h2df_agent.shield`` and
+``h2df_agent.observation``, so that the agent node runs a policy as it was trained.
+
+Cycle-to-cycle variability. A real engine does not repeat a cycle: on the GRU
+plant each output is multiplied by ``exp(v - s^2 / 2)``, ``v`` an AR(1)
+process per output (``EnvConfig.variability_rel`` s, ``variability_autocorrelation``),
+and the GRU's previous-IMEP input is the IMEP so varied, as on the engine.
+The virtual engine has its own variability and takes none from the env.
 
 An episode is ``EnvConfig.episode_cycles`` (625) cycles with a random load
 reference of steps and ramps (``h2df_agent.reference``); it starts at
@@ -12,8 +23,10 @@ reference of steps and ramps (``h2df_agent.reference``); it starts at
 ends by truncation (no terminal states: limits are penalised, not ended).
 
 Plant cores. Anything with the :class:`PlantCore` API runs the env: the GRU
-plant artifact (:class:`GruPlantCore`, the default) or the virtual engine
-(:class:`VirtualEngineCore`). ``plant`` is an artifact path, a ``GruPlant``,
+plant artifact (:class:`GruPlantCore`, the default), several GRU plants side
+by side (:class:`MultiPlantCore`: a list of artifacts, the engines dealt out
+in turn, so that a policy does not learn one model's quirks) or the virtual
+engine (:class:`VirtualEngineCore`). ``plant`` is an artifact path, a ``GruPlant``,
 ``"virtual"``, ``VirtualEngineParams`` or a :class:`PlantCore`. With state
 augmentation the observer is a GRU plant model: the plant's own model on the
 GRU, ``observer`` (default :data:`DEFAULT_PLANT_DIR`) otherwise.
@@ -44,9 +57,10 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.utils.seeding import np_random
 from h2df_agent.objective import Objective, ObjectiveConfig, RewardTerms
-from h2df_agent.observation import GruObserver, ObservationBuilder
+from h2df_agent.observation import DEFAULT_LAYOUT, GruObserver, ObservationBuilder, check_layout
+from h2df_agent.policy import Policy, policy_layout
 from h2df_agent.reference import ReferenceConfig, generate_load_reference
-from h2df_agent.shield import action_to_actuation, bound_and_rate_limit
+from h2df_agent.shield import ACTION_MODES, DEFAULT_ACTION_MODE, bound_and_rate_limit, to_actuation
 from h2df_plant import signals
 from h2df_plant.gru import DEFAULT_PLANT_DIR, GruPlant, load_plant
 from h2df_plant.plant_core import WARMUP_START_IMEP_BAR
@@ -71,8 +85,12 @@ class PlantCore(Protocol):
         ``rngs`` (one per engine) seed whatever the plant draws at random.
         """
 
-    def step(self, actuation: np.ndarray) -> np.ndarray:
-        """Run one cycle with ``actuation`` (n, 4) within the bounds; return its outputs (n, 4)."""
+    def step(self, actuation: np.ndarray, variability: np.ndarray | None = None) -> np.ndarray:
+        """Run one cycle with ``actuation`` (n, 4) within the bounds; return its outputs (n, 4).
+
+        ``variability`` (n, 4) multiplies the outputs of a plant without its
+        own cycle-to-cycle variability (the GRU); ``None``: none.
+        """
 
 
 class GruPlantCore:
@@ -102,14 +120,16 @@ class GruPlantCore:
         self._imep = outputs[:, 0]
         return outputs.copy()
 
-    def step(self, actuation: np.ndarray) -> np.ndarray:
-        """See :meth:`PlantCore.step`."""
+    def step(self, actuation: np.ndarray, variability: np.ndarray | None = None) -> np.ndarray:
+        """See :meth:`PlantCore.step`; the varied IMEP is the next cycle's previous-IMEP input."""
         outputs, self.hidden = self.plant.step(actuation, self._imep, self.hidden)
+        if variability is not None:
+            outputs *= variability
         self._imep = outputs[:, 0]
         return outputs
 
-    def step_with_observer(self, actuation: np.ndarray, observer: GruObserver
-                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def step_with_observer(self, actuation: np.ndarray, observer: GruObserver,
+                           variability: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`step`, with the observer's step (same model) in the same batched call.
 
         Returns the outputs (n, 4) and what ``observer.plant.step(actuation,
@@ -119,8 +139,41 @@ class GruPlantCore:
         outputs, hidden = self.plant.step(np.concatenate([actuation, actuation]),
                                           np.concatenate([self._imep, observer.imep_prev]),
                                           np.concatenate([self.hidden, observer.hidden]))
-        self.hidden, self._imep = hidden[:n], outputs[:n, 0]
-        return outputs[:n], outputs[n:], hidden[n:]
+        plant_outputs = outputs[:n] if variability is None else outputs[:n] * variability
+        self.hidden, self._imep = hidden[:n], plant_outputs[:, 0]
+        return plant_outputs, outputs[n:], hidden[n:]
+
+
+class MultiPlantCore:
+    """Several GRU plant models side by side as one core of n engines: engine i runs model ``i % len(models)``.
+
+    Each model's engines are one :class:`GruPlantCore`; a step runs every
+    model once on its engines.
+    """
+
+    def __init__(self, models: Sequence[GruPlant], n: int, warmup_cycles: int = 50) -> None:
+        if not models:
+            raise ValueError("a multi-plant core needs at least one GRU plant model")
+        self.n, self.models = n, tuple(models)
+        self.h2_energy_share_pct = None
+        self._rows = [np.arange(i, n, len(models)) for i in range(len(models))]
+        if any(len(rows) == 0 for rows in self._rows):
+            raise ValueError(f"{len(models)} plant models need at least as many engines, got {n}")
+        self.cores = [GruPlantCore(model, len(rows), warmup_cycles) for model, rows in zip(models, self._rows)]
+
+    def reset(self, actuation: np.ndarray, rngs: Sequence[np.random.Generator]) -> np.ndarray:
+        """See :meth:`PlantCore.reset`."""
+        outputs = np.empty((self.n, len(signals.OUTPUTS)))
+        for core, rows in zip(self.cores, self._rows):
+            outputs[rows] = core.reset(actuation[rows], [rngs[i] for i in rows])
+        return outputs
+
+    def step(self, actuation: np.ndarray, variability: np.ndarray | None = None) -> np.ndarray:
+        """See :meth:`PlantCore.step`."""
+        outputs = np.empty((self.n, len(signals.OUTPUTS)))
+        for core, rows in zip(self.cores, self._rows):
+            outputs[rows] = core.step(actuation[rows], None if variability is None else variability[rows])
+        return outputs
 
 
 class VirtualEngineCore:
@@ -141,8 +194,10 @@ class VirtualEngineCore:
         self.engine.reset(seed=int(rngs[0].integers(2 ** 63)), actuation=actuation)
         return self.step(actuation)
 
-    def step(self, actuation: np.ndarray) -> np.ndarray:
-        """See :meth:`PlantCore.step`."""
+    def step(self, actuation: np.ndarray, variability: np.ndarray | None = None) -> np.ndarray:
+        """See :meth:`PlantCore.step`; the engine's own variability applies, and ``variability`` must be ``None``."""
+        if variability is not None:
+            raise ValueError("the virtual engine has its own cycle-to-cycle variability; give it none")
         state = self.engine.step_batch(actuation)
         self.h2_energy_share_pct = state.h2_energy_share_pct
         return state.outputs
@@ -164,10 +219,17 @@ def make_plant_core(plant: Any, n: int, augment: bool, observer: Any = None,
 
     ``plant``: ``None`` (:data:`DEFAULT_PLANT_DIR`), an artifact path or a
     ``GruPlant`` (the GRU; its model observes unless ``observer`` is given),
-    ``"virtual"`` or ``VirtualEngineParams`` (the virtual engine), or a
-    :class:`PlantCore` of n engines. ``observer``: a ``GruPlant`` or artifact
-    path; default the GRU plant's own model, else :data:`DEFAULT_PLANT_DIR`.
+    a list of those (:class:`MultiPlantCore`; the first one's model observes
+    unless ``observer`` is given), ``"virtual"`` or ``VirtualEngineParams``
+    (the virtual engine), or a :class:`PlantCore` of n engines. ``observer``:
+    a ``GruPlant`` or artifact path; default the GRU plant's own model, else
+    :data:`DEFAULT_PLANT_DIR`.
     """
+    if isinstance(plant, (list, tuple)):
+        models = [_gru(model) for model in plant]
+        core = models[0] if len(models) == 1 else MultiPlantCore(models, n, warmup_cycles)
+        return make_plant_core(core, n, augment, observer if observer is not None or len(models) == 1 else models[0],
+                               warmup_cycles)
     if isinstance(plant, PlantCore):
         if plant.n != n:
             raise ValueError(f"the plant core runs {plant.n} engines, the env needs {n}")
@@ -189,10 +251,23 @@ class EnvConfig:
     episode_cycles: int = 625
     """Cycles per episode (the paper's 625, 50 s)."""
     augment: bool = True
-    """State augmentation: the GRU observer's 8 hidden states in the observation (16 values, else 8)."""
+    """State augmentation: the GRU observer's 8 hidden states in the observation."""
+    observation: str = DEFAULT_LAYOUT
+    """The observation layout (``h2df_agent.observation.LAYOUTS``): ``rate_aware`` (with the applied actuation)
+    or the paper's ``paper``."""
+    action: str = DEFAULT_ACTION_MODE
+    """The action mode (``h2df_agent.shield.ACTION_MODES``): ``increment`` (steps of at most the rate limit from
+    the applied actuation) or the paper's ``absolute`` (the action spans the bounds)."""
     noise_std: tuple[float, float, float, float] = (0.1, 20.0, 0.02, 0.5)
     """Standard deviation of the Gaussian noise on the measured [IMEP bar, NOx ppm, soot mg/m^3, MPRR bar/deg]
     the agent sees (and the observer is fed): about 2 to 6 % of each output's 5th..95th percentile span."""
+    variability_rel: tuple[float, float, float, float] = (0.02, 0.05, 0.15, 0.15)
+    """Cycle-to-cycle variability of the GRU plant's [IMEP, NOx, soot, MPRR]: the standard deviation of the
+    log-normal factor on each (0.12 bar at 6 bar IMEP); zeros: none. About half what the virtual engine has
+    (fitted to Test_502's residuals), so that the policy learns to live with it without the virtual engine's
+    own statistics."""
+    variability_autocorrelation: tuple[float, float, float, float] = (0.75, 0.9, 0.7, 0.5)
+    """Lag-one autocorrelation of that variability, per output."""
     start_actuation: tuple[float, float, float, float] = tuple(signals.BASE_CALIBRATION)
     """The actuation each episode starts settled at (message units); the shield's first 'last applied'."""
     warmup_cycles: int = 50
@@ -203,13 +278,19 @@ class EnvConfig:
     """The reward's weights."""
 
     def __post_init__(self) -> None:
-        for name in ("noise_std", "start_actuation"):
+        for name in ("noise_std", "start_actuation", "variability_rel", "variability_autocorrelation"):
             values = tuple(float(v) for v in getattr(self, name))
             if len(values) != 4 or not all(np.isfinite(values)):
                 raise ValueError(f"{name} needs 4 finite values, got {getattr(self, name)}")
             object.__setattr__(self, name, values)
-        if min(self.noise_std) < 0.0:
-            raise ValueError(f"noise_std must not be negative, got {self.noise_std}")
+        for name in ("noise_std", "variability_rel"):
+            if min(getattr(self, name)) < 0.0:
+                raise ValueError(f"{name} must not be negative, got {getattr(self, name)}")
+        if not all(-1.0 < phi < 1.0 for phi in self.variability_autocorrelation):
+            raise ValueError(f"variability_autocorrelation must lie in (-1, 1), got {self.variability_autocorrelation}")
+        check_layout(self.observation)
+        if self.action not in ACTION_MODES:
+            raise ValueError(f"action is {self.action!r}; choose one of {', '.join(ACTION_MODES)}")
         start = np.array(self.start_actuation)
         if np.any(signals.clip_to_bounds(start) != start):
             raise ValueError(f"start_actuation {self.start_actuation} lies outside the actuator bounds "
@@ -228,6 +309,12 @@ class EnvConfig:
         return dataclasses.replace(self, **overrides)
 
 
+def policy_env_config(policy: Policy, **fields) -> EnvConfig:
+    """The env config that runs ``policy`` as it was trained to act: its observation layout and action mode,
+    and ``fields`` (any other :class:`EnvConfig` field)."""
+    return EnvConfig(observation=policy_layout(policy), action=policy.action_mode, **fields)
+
+
 class H2dfBatch:
     """n engines running ``H2DF-v0`` episodes in lockstep: the env's dynamics without the Gymnasium API.
 
@@ -242,7 +329,7 @@ class H2dfBatch:
             raise ValueError("state augmentation needs a GRU model for the observer")
         self.core, self.config, self.n = core, config, core.n
         hidden_size = observer_model.hidden_size if observer_model is not None else 0
-        self.builder = ObservationBuilder(self.n, config.augment, hidden_size)
+        self.builder = ObservationBuilder(self.n, config.augment, hidden_size, config.observation)
         self.observer = GruObserver(observer_model, self.n) if config.augment else None
         self.stacked = config.augment and isinstance(core, GruPlantCore) and core.plant is observer_model
         """Whether the observer's step runs in the plant's batched call (the GRU plant observing itself)."""
@@ -253,6 +340,10 @@ class H2dfBatch:
         self.reference = np.empty((self.n, cycles + 1))
         """(n, cycles + 1) the load request of each cycle [bar]; the last is the final observation's 'now'."""
         self._noise = np.empty((self.n, cycles + 1, len(signals.OUTPUTS)))
+        varied = np.array(config.variability_rel)
+        self._varies = bool(varied.any()) and not isinstance(core, VirtualEngineCore)
+        self._variability = np.ones((self.n, cycles + 1, len(signals.OUTPUTS)))
+        """(n, cycles + 1, 4) the factor of each cycle's outputs (ones where the plant does not vary)."""
         self.t = 0
         """Cycles run in this episode."""
 
@@ -280,6 +371,9 @@ class H2dfBatch:
             if reference is None:
                 self.reference[i] = generate_load_reference(cycles + 1, rng, self.config.reference)
             self._noise[i] = rng.standard_normal((cycles + 1, len(signals.OUTPUTS)))
+            if self._varies:
+                self._variability[i] = variability_factors(rng, cycles + 1, self.config.variability_rel,
+                                                           self.config.variability_autocorrelation)
         self._noise *= self._noise_std
         self.t = 0
         self.applied = self._start.copy()
@@ -290,26 +384,28 @@ class H2dfBatch:
         if self.observer is not None:
             hidden = self.observer.resync(self.applied, self.measured[:, 0], self.config.warmup_cycles)
         self.builder.reset(self.measured, self.reference[:, 0])
-        return self.builder.observe(self.measured, self.reference[:, 0], hidden)
+        return self.builder.observe(self.measured, self.reference[:, 0], hidden, self.applied)
 
     def step(self, action: np.ndarray) -> np.ndarray:
         """Run one cycle with the policy's ``action`` (n, 4) in [-1, 1]; the observations (n, d) after it."""
-        shielded = bound_and_rate_limit(action_to_actuation(action), self.applied)
+        previous = self.applied
+        shielded = bound_and_rate_limit(to_actuation(self.config.action, action, previous), previous)
         self.applied, self.shield_flags = shielded.actuation, shielded.flags
         t = self.t
+        variability = self._variability[:, t + 1] if self._varies else None
         if self.stacked:
-            self.outputs, prediction, hidden = self.core.step_with_observer(self.applied, self.observer)
+            self.outputs, prediction, hidden = self.core.step_with_observer(self.applied, self.observer, variability)
         else:
-            self.outputs = self.core.step(self.applied)
+            self.outputs = self.core.step(self.applied, variability)
         self.measured = self.outputs + self._noise[:, t + 1]
         if self.stacked:
             self.observer.accept(prediction, hidden, self.measured[:, 0])
         elif self.observer is not None:
             self.observer.step(self.applied, self.measured[:, 0])
-        self.terms: RewardTerms = self.objective(self.reference[:, t], self.outputs, self.applied)
+        self.terms: RewardTerms = self.objective(self.reference[:, t], self.outputs, self.applied, previous)
         self.t = t + 1
         return self.builder.observe(self.measured, self.reference[:, t + 1],
-                                    self.observer.hidden if self.observer is not None else None)
+                                    self.observer.hidden if self.observer is not None else None, self.applied)
 
     def cycle_info(self, index: int) -> dict[str, Any]:
         """What engine ``index`` did in the last cycle (new objects), as the env's ``info`` gives it."""
@@ -326,6 +422,20 @@ class H2dfBatch:
         if self.t > 0:
             info["reward_terms"] = self.terms.as_dict(index)
         return info
+
+
+def variability_factors(rng: np.random.Generator, cycles: int, relative: Sequence[float],
+                        autocorrelation: Sequence[float]) -> np.ndarray:
+    """(cycles, 4) factors ``exp(v - s^2 / 2)`` of stationary AR(1) processes ``v`` with standard deviation
+    ``relative`` (s) and lag-one ``autocorrelation`` per output: log-normal, mean one, always positive."""
+    s, phi = np.asarray(relative, float), np.asarray(autocorrelation, float)
+    shocks = rng.standard_normal((cycles, len(s)))
+    v = np.empty_like(shocks)
+    v[0] = shocks[0] * s
+    innovation = np.sqrt(1.0 - phi ** 2) * s
+    for t in range(1, cycles):
+        v[t] = phi * v[t - 1] + innovation * shocks[t]
+    return np.exp(v - 0.5 * s ** 2)
 
 
 def observation_space(builder: ObservationBuilder) -> spaces.Box:

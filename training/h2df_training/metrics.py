@@ -3,14 +3,15 @@
 Fit metrics (plant model, virtual engine, published model): RMSE in physical
 units; RMSPE as the paper and the public code define it, 100 * RMSE / (max -
 min of the training targets); R^2. Closed-loop metrics (validation and the
-report of any run's bag): tracking, limits, emissions, fuel, shield activity.
+report of any run's bag): tracking, overall and in steady state, in transients
+and per load band, limits, emissions, fuel, actuator travel, shield activity.
 """
 
 from __future__ import annotations
 
 import numpy as np
 from h2df_plant.bag import message_class
-from h2df_plant.signals import OUTPUT_HARD_LIMITS, OUTPUT_SOFT_LIMITS, OUTPUTS
+from h2df_plant.signals import ACTUATOR_MAX_STEP, ACTUATORS, OUTPUT_HARD_LIMITS, OUTPUT_SOFT_LIMITS, OUTPUTS
 
 
 def fit_metrics(predicted: np.ndarray, measured: np.ndarray, train_range: np.ndarray) -> dict[str, dict[str, float]]:
@@ -53,6 +54,68 @@ SHIELD_BITS = {
 """Key in the metrics -> the ``Actuation.SHIELD_*`` bit it counts cycles of."""
 
 
+STEADY_CYCLES = 20
+"""A cycle is in steady state when the load request has not changed for this many cycles before it (it
+included); every other tracked cycle is in a transient."""
+LOAD_BANDS: tuple[tuple[str, float, float], ...] = (("below_4_5_bar", -np.inf, 4.5), ("4_5_to_7_bar", 4.5, 7.0),
+                                                    ("above_7_bar", 7.0, np.inf))
+"""The load bands of the tracking figures: name, lowest request (included), highest request (excluded) [bar]."""
+
+
+def steady_cycles(reference: np.ndarray, hold: int = STEADY_CYCLES) -> np.ndarray:
+    """(T,) bool: the cycles whose request equals that of each of the ``hold`` cycles before (a NaN breaks it)."""
+    reference = np.asarray(reference, float)
+    same = np.concatenate([[False], reference[1:] == reference[:-1]])
+    run = np.zeros(len(reference), int)   # how many cycles in a row the request has been the same
+    for t in range(1, len(reference)):
+        run[t] = run[t - 1] + 1 if same[t] else 0
+    return run >= hold
+
+
+def rmse(error: np.ndarray) -> float | None:
+    """Root mean square of ``error`` (``None`` when empty)."""
+    return float(np.sqrt(np.mean(np.square(error)))) if np.size(error) else None
+
+
+def tracking_metrics(reference: np.ndarray, imep: np.ndarray) -> dict:
+    """IMEP RMSE [bar] over the tracked cycles, in steady state, in transients and per load band, and how many
+    cycles each covers. ``reference`` (T,) is NaN where nothing was requested."""
+    reference, imep = np.asarray(reference, float), np.asarray(imep, float)
+    tracked = np.isfinite(reference)
+    steady = steady_cycles(reference) & tracked
+    error = imep - reference
+    bands = {name: tracked & (reference >= low) & (reference < high) for name, low, high in LOAD_BANDS}
+    return {"imep_rmse_steady_bar": rmse(error[steady]), "imep_rmse_transient_bar": rmse(error[tracked & ~steady]),
+            "steady_cycles": int(steady.sum()),
+            "imep_rmse_by_band_bar": {name: rmse(error[mask]) for name, mask in bands.items()},
+            "cycles_by_band": {name: int(mask.sum()) for name, mask in bands.items()}}
+
+
+def actuator_travel(applied: np.ndarray) -> dict:
+    """Per actuator: the mean absolute change per cycle (message units) and as a share of its rate limit."""
+    change = np.abs(np.diff(np.asarray(applied, float), axis=0))
+    mean = change.mean(axis=0) if len(change) else np.zeros(len(ACTUATORS))
+    return {a.name: {"mean_abs_change_per_cycle": float(m), "unit": a.unit,
+                     "share_of_rate_limit": float(m / step)}
+            for a, m, step in zip(ACTUATORS, mean, ACTUATOR_MAX_STEP)}
+
+
+def variability_floor(reference: np.ndarray, imep: np.ndarray, imep_mean_response: np.ndarray) -> dict:
+    """The tracking a perfect controller would still see from the cycle-to-cycle variability alone.
+
+    ``imep_mean_response`` (T,) is what the plant gives for the same actuation
+    without its variability: a controller that put it exactly on the request
+    would be left with ``imep - imep_mean_response``. Its RMSE overall, in
+    steady state and per band, as :func:`tracking_metrics` gives them for the controller.
+    """
+    reference = np.asarray(reference, float)
+    tracked = np.isfinite(reference)
+    deviation = np.asarray(imep, float) - np.asarray(imep_mean_response, float)
+    floor = tracking_metrics(reference, reference + deviation)
+    return {"imep_rmse_bar": rmse(deviation[tracked]), "imep_rmse_steady_bar": floor["imep_rmse_steady_bar"],
+            "imep_rmse_by_band_bar": floor["imep_rmse_by_band_bar"]}
+
+
 def closed_loop_metrics(reference: np.ndarray, outputs: np.ndarray, applied: np.ndarray,
                         shield_flags: np.ndarray | None = None,
                         h2_energy_share_pct: np.ndarray | None = None) -> dict:
@@ -83,7 +146,8 @@ def closed_loop_metrics(reference: np.ndarray, outputs: np.ndarray, applied: np.
     metrics = {
         "cycles": len(outputs),
         "tracked_cycles": int(tracked.sum()),
-        "imep_rmse_bar": float(np.sqrt(np.mean(error ** 2))) if error.size else None,
+        "imep_rmse_bar": rmse(error),
+        **tracking_metrics(reference, outputs[:, 0]),
         "imep_max_abs_error_bar": float(np.max(np.abs(error))) if error.size else None,
         "imep_mean_abs_error_bar": float(np.mean(np.abs(error))) if error.size else None,
         "cycles_above_any_hard_limit": int(np.count_nonzero(np.any(outputs > OUTPUT_HARD_LIMITS, axis=1))),
@@ -93,6 +157,7 @@ def closed_loop_metrics(reference: np.ndarray, outputs: np.ndarray, applied: np.
         "mprr_bar_per_deg_mean": limits["mprr"]["mean"],
         "h2_energy_share_pct_mean": share,
         "fuel": {"doi_main_ms_mean": float(applied[:, 0].mean()), "doi_h2_ms_mean": float(applied[:, 3].mean())},
+        "actuator_travel": actuator_travel(applied),
     }
     if shield_flags is not None:
         actuation = message_class("h2df_msgs/msg/Actuation")

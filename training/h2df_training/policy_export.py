@@ -20,6 +20,7 @@ from collections.abc import Mapping, Sequence
 
 import numpy as np
 from h2df_agent.policy import layer_keys, policy_spec, save_policy
+from h2df_agent.shield import ABSOLUTE
 from stable_baselines3 import PPO, TD3
 from stable_baselines3.common.torch_layers import FlattenExtractor
 from torch import nn
@@ -64,12 +65,12 @@ def actor_layers(model: PPO | TD3) -> tuple[list[int], list[str], dict[str, np.n
 
 def export_policy(model: PPO | TD3, path: str | pathlib.Path, observation_names: Sequence[str],
                   observation_offset, observation_scale, plant: Mapping, provenance: Mapping,
-                  metrics: Mapping | None = None) -> pathlib.Path:
+                  metrics: Mapping | None = None, action_mode: str = ABSOLUTE) -> pathlib.Path:
     """Write the deterministic actor of ``model`` as a policy artifact at ``path`` (must not exist); return it.
 
     ``observation_names``, ``observation_offset`` and ``observation_scale``
-    are the observation builder's layout and scaling; ``plant`` and
-    ``provenance`` as for :func:`h2df_agent.policy.policy_spec`.
+    are the observation builder's layout and scaling; ``plant``,
+    ``provenance`` and ``action_mode`` as for :func:`h2df_agent.policy.policy_spec`.
     """
     space = model.action_space
     if space.shape != (4,) or not (np.all(space.low == -1.0) and np.all(space.high == 1.0)):
@@ -78,5 +79,5 @@ def export_policy(model: PPO | TD3, path: str | pathlib.Path, observation_names:
     if sizes[0] != len(observation_names):
         raise ValueError(f"the actor reads {sizes[0]} observations, but the layout names {len(observation_names)}")
     spec = policy_spec(model.__class__.__name__.lower(), sizes, activations, observation_names, observation_offset,
-                       observation_scale, plant, provenance, metrics)
+                       observation_scale, plant, provenance, metrics, action_mode)
     return save_policy(path, weights, spec)

@@ -42,20 +42,20 @@ from h2df_agent.fallback_map import load_fallback_map
 from h2df_agent.nmpc import GruNmpc, NmpcConfig
 from h2df_agent.objective import RewardTerms
 from h2df_agent.observation import observation_scaling
-from h2df_agent.policy import load_policy, observer_model, plant_sha256
+from h2df_agent.policy import load_policy, observer_model, plant_sha256, policy_layout
 from h2df_agent.reference import ReferenceConfig, generate_load_reference, read_load_cycle_csv
 from h2df_agent.selector import FALLBACK, HOLD, OPERATING_STATES, Decision, EngineInput, Selector, SelectorConfig
-from h2df_agent.shield import actuation_to_action
+from h2df_agent.shield import ABSOLUTE, actuation_to_action
 from h2df_plant import signals
 from h2df_plant.bag import BagWriter, message_class
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 from h2df_plant.stamps import stamp_from_ns
 from h2df_plant.topics import ACTUATION_TOPIC, BAG_DIR, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC
-from h2df_plant.virtual_engine import fuel_energy
+from h2df_plant.virtual_engine import fuel_energy, open_loop
 from tqdm import tqdm
 
-from h2df_training.env import EnvConfig, H2dfBatch, VirtualEngineCore, make_plant_core
-from h2df_training.metrics import closed_loop_metrics, percentile_summary
+from h2df_training.env import EnvConfig, H2dfBatch, VirtualEngineCore, make_plant_core, policy_env_config
+from h2df_training.metrics import closed_loop_metrics, percentile_summary, variability_floor
 
 matplotlib.use("Agg")
 from matplotlib import pyplot as plt  # noqa: E402  (after choosing the non-interactive backend)
@@ -179,6 +179,18 @@ def episode_metrics(rollout: Rollout, index: int = 0, fuel_params=None) -> dict:
             "reward_terms": dict(zip(RewardTerms.NAMES, rollout.reward_terms[index].sum(axis=0).tolist()))}
 
 
+def plant_variability_floor(rollout: Rollout, virtual_engine=None, index: int = 0) -> dict:
+    """:func:`h2df_training.metrics.variability_floor` of episode ``index``: the IMEP the plant gave against its
+    mean response to the same actuation (the virtual engine's without variability, for ``virtual_engine``
+    its parameters; a plant without variability is its own mean response: the floor is zero)."""
+    imep = rollout.outputs[index, :, 0]
+    mean_response = imep
+    if virtual_engine is not None:
+        actuation = np.concatenate([rollout.start_applied[index][None], rollout.applied[index]])
+        mean_response = open_loop(virtual_engine, actuation)[0][1:, 0]
+    return variability_floor(rollout.reference[index], imep, mean_response)
+
+
 def declare_episode_topics(bag: BagWriter) -> None:
     """Declare the three topics :func:`write_episode` writes."""
     for topic in (REFERENCE_TOPIC, ENGINE_CYCLE_TOPIC, ACTUATION_TOPIC):
@@ -264,6 +276,18 @@ def validation_reference(reference: str | pathlib.Path, config: ValidationConfig
     return read_load_cycle_csv(reference), LoadReference.ORIGIN_CSV
 
 
+NO_VARIABILITY = (0.0, 0.0, 0.0, 0.0)
+"""Validation adds no variability: the plant node's GRU has none, the virtual engine has its own."""
+
+
+def actuation_loop(plant: str | pathlib.Path, cycles: int, config: ValidationConfig) -> H2dfBatch:
+    """The closed loop of one engine on ``plant`` for a controller that gives actuation (absolute actions)."""
+    env_config = EnvConfig(episode_cycles=cycles, noise_std=config.noise_std, variability_rel=NO_VARIABILITY,
+                           augment=False, action=ABSOLUTE)
+    core, _ = make_plant_core("virtual" if str(plant) == "virtual" else load_plant(plant), 1, augment=False)
+    return H2dfBatch(core, env_config, None)
+
+
 def validate(policy_dir: str | pathlib.Path, plant: str | pathlib.Path, reference: str | pathlib.Path,
              config: ValidationConfig, run_dir: str | pathlib.Path, observer: str | pathlib.Path | None = None,
              progress: bool = True) -> dict:
@@ -283,13 +307,17 @@ def validate(policy_dir: str | pathlib.Path, plant: str | pathlib.Path, referenc
     plant_arg = "virtual" if virtual else load_plant(plant)
     if not virtual and model is not None and plant_sha256(plant) == policy.spec["plant"]["sha256"]:
         plant_arg = model   # the trained-on plant: its model observes itself, stepped in one call
-    env_config = EnvConfig(episode_cycles=len(load_cycle), augment=model is not None, noise_std=config.noise_std)
+    layout = policy_layout(policy)
+    env_config = policy_env_config(policy, episode_cycles=len(load_cycle), noise_std=config.noise_std,
+                                   variability_rel=NO_VARIABILITY, augment=model is not None)
     core, own_model = make_plant_core(plant_arg, 1, env_config.augment, None if plant_arg is model else model)
     batch = H2dfBatch(core, env_config, own_model)
-    policy.require_layout(batch.builder.names, *observation_scaling(env_config.augment, batch.builder.hidden_size))
+    policy.require_layout(batch.builder.names,
+                          *observation_scaling(env_config.augment, batch.builder.hidden_size, layout))
 
     head = {"controller": "policy", "policy": str(policy_dir), "algorithm": policy.algorithm, "plant": str(plant),
-            "reference": str(reference), "augment": env_config.augment}
+            "reference": str(reference), "augment": env_config.augment, "observation": layout,
+            "action_mode": policy.action_mode}
     resolved = {"validation": dataclasses.asdict(config), "policy": str(policy_dir), "plant": str(plant),
                 "reference": str(reference), "observer": str(observer) if observer else policy.spec["plant"]["path"],
                 "env": dataclasses.asdict(env_config)}
@@ -346,15 +374,13 @@ def validate_mpc(plant: str | pathlib.Path, reference: str | pathlib.Path, confi
     load_cycle, origin = validation_reference(reference, config)
     model = pathlib.Path(model) if model is not None else DEFAULT_PLANT_DIR
     nmpc = GruNmpc(load_plant(model), nmpc_config)
-    env_config = EnvConfig(episode_cycles=len(load_cycle), augment=False, noise_std=config.noise_std)
-    core, _ = make_plant_core("virtual" if str(plant) == "virtual" else load_plant(plant), 1, augment=False)
-    batch = H2dfBatch(core, env_config, None)
+    batch = actuation_loop(plant, len(load_cycle), config)
     actor = NmpcActor(nmpc, batch)
 
     head = {"controller": "mpc", "model": str(model), "plant": str(plant), "reference": str(reference)}
     resolved = {"validation": dataclasses.asdict(config), "nmpc": dataclasses.asdict(nmpc_config),
                 "model": str(model), "plant": str(plant), "reference": str(reference),
-                "env": dataclasses.asdict(env_config)}
+                "env": dataclasses.asdict(batch.config)}
     return _run_validation(actor, batch, load_cycle, origin, config, run_dir, "mpc", head, resolved, progress,
                            extra=actor.summary)
 
@@ -416,12 +442,13 @@ class CascadeActor:
 
 def validate_cascade(plant: str | pathlib.Path, reference: str | pathlib.Path, config: ValidationConfig,
                      run_dir: str | pathlib.Path, selector_config: SelectorConfig = SelectorConfig(),
-                     model: str | pathlib.Path | None = None, progress: bool = True) -> dict:
+                     model: str | pathlib.Path | None = None, progress: bool = True,
+                     policies: dict[str, str | pathlib.Path] | None = None) -> dict:
     """Validate the cascade over the shipped policies on ``plant`` (a GRU artifact or ``"virtual"``) as
     :func:`validate` does a policy.
 
-    The agents are ``selector_config.agents`` with their shipped policies
-    (``h2df_agent.agent_core.shipped_policy``), each observing with the plant it
+    The agents are ``selector_config.agents`` with the policy artifacts ``policies`` names for them (default:
+    their shipped policies, ``h2df_agent.agent_core.shipped_policy``), each observing with the plant it
     was trained on; the selector predicts with the GRU artifact ``model``
     (default: the shipped plant) and falls back to the shipped fallback map.
     The metrics add :meth:`CascadeActor.summary` under ``"cascade"``, and the
@@ -431,19 +458,17 @@ def validate_cascade(plant: str | pathlib.Path, reference: str | pathlib.Path, c
     run_dir = _new_run_dir(run_dir)
     load_cycle, origin = validation_reference(reference, config)
     model = pathlib.Path(model) if model is not None else DEFAULT_PLANT_DIR
-    policies = {name: shipped_policy(name) for name in selector_config.agents}
+    policies = {name: (policies or {}).get(name) or shipped_policy(name) for name in selector_config.agents}
     agents = {name: AgentCore(PolicyController(load_policy(path))) for name, path in policies.items()}
     selector = Selector(selector_config, load_plant(model), load_fallback_map())
-    env_config = EnvConfig(episode_cycles=len(load_cycle), augment=False, noise_std=config.noise_std)
-    core, _ = make_plant_core("virtual" if str(plant) == "virtual" else load_plant(plant), 1, augment=False)
-    batch = H2dfBatch(core, env_config, None)
+    batch = actuation_loop(plant, len(load_cycle), config)
     actor = CascadeActor(agents, selector, batch)
 
     head = {"controller": "cascade", "agents": {name: str(path) for name, path in policies.items()},
             "model": str(model), "plant": str(plant), "reference": str(reference)}
     resolved = {"validation": dataclasses.asdict(config), "selector": dataclasses.asdict(selector_config),
                 "agents": head["agents"], "model": str(model), "plant": str(plant), "reference": str(reference),
-                "env": dataclasses.asdict(env_config)}
+                "env": dataclasses.asdict(batch.config)}
     return _run_validation(actor, batch, load_cycle, origin, config, run_dir, "cascade", head, resolved, progress,
                            extra=actor.summary, decisions=actor.decisions)
 
@@ -475,6 +500,7 @@ def _run_validation(act: Callable[[np.ndarray], np.ndarray], batch: H2dfBatch, l
     core = batch.core
     virtual = isinstance(core, VirtualEngineCore)
     metrics = {**head, **episode_metrics(rollout, 0, core.engine.params if virtual else None),
+               "variability_floor": plant_variability_floor(rollout, core.engine.params if virtual else None),
                "compute_time_us": percentile_summary(1e6 * rollout.compute_s)}
     if extra is not None:
         metrics[agent] = extra()

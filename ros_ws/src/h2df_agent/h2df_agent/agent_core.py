@@ -9,7 +9,7 @@ keeps the cycles in sequence and times the controller; the controller (any
 
     EngineCycle k (outputs measured in k, actuation applied in k)  +  LoadReference k+1
         --GRU observer, stepped with the applied actuation and the measured IMEP-->  hidden state after k
-        --observation builder-->  observation after k  --policy-->  action  --action_to_actuation-->  candidate k+1
+        --observation builder-->  observation after k  --policy-->  action  --its action mode-->  candidate k+1
 
 - :class:`NmpcController`, the GRU NMPC (``h2df_agent.nmpc.GruNmpc``, with its
   own GRU observer) solving for the next cycle.
@@ -48,8 +48,8 @@ import numpy as np
 from h2df_plant.signals import ACTUATORS, OUTPUTS
 
 from h2df_agent.observation import GruObserver, ObservationBuilder, observation_scaling
-from h2df_agent.policy import Policy, observer_model
-from h2df_agent.shield import action_to_actuation
+from h2df_agent.policy import Policy, observer_model, policy_layout
+from h2df_agent.shield import to_actuation
 
 if TYPE_CHECKING:   # the NMPC needs CasADi: the policy agents do without it
     from h2df_agent.nmpc import GruNmpc, NmpcResult
@@ -102,14 +102,15 @@ class PolicyController:
     def __init__(self, policy: Policy, observer: str | pathlib.Path | None = None) -> None:
         self.policy = policy
         self.observer_model = observer_model(policy, observer)
+        layout = policy_layout(policy)
         augment = self.observer_model is not None
         hidden_size = self.observer_model.hidden_size if augment else 0
-        self.builder = ObservationBuilder(1, augment, hidden_size)
-        policy.require_layout(self.builder.names, *observation_scaling(augment, hidden_size))
+        self.builder = ObservationBuilder(1, augment, hidden_size, layout)
+        policy.require_layout(self.builder.names, *observation_scaling(augment, hidden_size, layout))
         self.observer = GruObserver(self.observer_model, 1) if augment else None
 
     def act(self, measured: np.ndarray, applied: np.ndarray, reference: float, resync: bool) -> np.ndarray:
-        """See :meth:`Controller.act`: observer step, observation, policy, ``action_to_actuation``."""
+        """See :meth:`Controller.act`: observer step, observation, policy, the policy's action mode."""
         measured, applied, reference = measured[None], applied[None], np.array([reference])
         if resync:
             self.builder.reset(measured, reference)
@@ -117,8 +118,8 @@ class PolicyController:
         if self.observer is not None:
             step = self.observer.resync if resync else self.observer.step
             hidden = step(applied, measured[:, 0])
-        observation = self.builder.observe(measured, reference, hidden)
-        return action_to_actuation(self.policy.act(observation[0]))
+        observation = self.builder.observe(measured, reference, hidden, applied)
+        return to_actuation(self.policy.action_mode, self.policy.act(observation[0]), applied[0])
 
     def diagnostics(self) -> dict[str, object]:
         """The policy's algorithm and the hash of its observer's plant (``None`` without state augmentation)."""

@@ -5,13 +5,21 @@ MPRR] and applied actuation ``u`` (message units), with ``s(.)`` the published
 scaling of ``h2df_plant.signals``, ``(x - scale_mean) / scale_std``, and
 differences divided by ``scale_std``::
 
-    tracking  = -alpha * q_tracking  * ((ref - IMEP) / std_imep)^2
+    tracking  = -alpha * (q_tracking * e^2 + q_tracking_abs * |e|),  e = (ref - IMEP) / std_imep
     mprr      = -alpha * q_mprr      * s(MPRR)^2
     emissions = -alpha * q_emissions * (s(NOx)^2 + s(soot)^2)
     effort    = -beta  * sum_i r_i * s(u_i)^2
+    change    = -sum_i c_i * ((u_i - u_prev_i) / max_step_i)^2
     staging   = +staging_gain * 10^floor(5 - log10(max(|ref - IMEP|, floor) [Pa]))
     violation = -zeta  * sum_j max(0, y_j - hard_limit_j) / std_j
-    total     = the sum of the six
+    total     = the sum of the seven
+
+The change term is not the paper's: it weighs the change of each actuator
+from the cycle before in units of its per-cycle rate limit, so that holding
+still pays nothing and a swing between the rate limits pays ``c_i`` per cycle,
+the most there is. The public NMPC weighs actuation changes in its cost in
+the same way; without the term, a policy that swings the injectors
+every cycle loses nothing in reward, and injectors and emissions pay for it.
 
 Reading of the staging term. The paper writes
 ``R^-_t = -0.0025 * 10^floor(5 - log10(dIMEP_t))``, ``dIMEP = |ref - IMEP|`` in
@@ -33,7 +41,7 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-from h2df_plant.signals import ACTUATORS, OUTPUT_HARD_LIMITS, OUTPUTS
+from h2df_plant.signals import ACTUATOR_MAX_STEP, ACTUATORS, OUTPUT_HARD_LIMITS, OUTPUTS
 
 PA_PER_BAR = 1e5
 
@@ -56,6 +64,10 @@ class ObjectiveConfig:
     """Weight of the output term (tracking, MPRR, emissions) as a whole."""
     q_tracking: float = 100.0
     """Q weight of the squared scaled tracking error: a 1 bar error costs 0.65 per cycle, 0.2 bar 0.026."""
+    q_tracking_abs: float = 2.0
+    """Weight of the absolute scaled tracking error, beside the paper's square: the square goes flat near zero
+    (0.05 bar costs 0.0016), so alone it leaves a policy content with a steady offset of tenths of a bar; the
+    absolute term keeps a pull of 0.16 per bar all the way in (0.05 bar costs 0.008 more)."""
     q_mprr: float = 10.0
     """Q weight of squared scaled MPRR: 8 bar/deg costs 0.028, 12 bar/deg 0.068; one bar/deg more at
     8 bar/deg costs as much as going from 0.2 to 0.23 bar tracking error."""
@@ -69,6 +81,11 @@ class ObjectiveConfig:
     """R weights of the squared scaled actuators [doi_main, p2m, soi_main, doi_h2]; scaled actuators lie in
     about 0..1, so effort costs at most about 0.04 per cycle: a mild preference for less fuel and lower
     settings that never outweighs tracking."""
+    c_change: tuple[float, float, float, float] = (0.05, 0.01, 0.01, 0.05)
+    """C weights of the squared change of each actuator per cycle in units of its rate limit [doi_main, p2m,
+    soi_main, doi_h2]. A full-rate swing of both injection durations costs 0.1 per cycle, as much as a 0.4 bar
+    tracking error: more than a swing could gain in tracking, little beside the cost of a load step not yet
+    met (a 1 bar error costs 0.65). The two timings barely move the load and cost less to move."""
     staging_gain: float = 0.0025
     """The paper's constant: the bonus for tracking errors of 0.1 to 1 bar; tenfold per decade below."""
     staging_error_floor_bar: float = 0.01
@@ -78,10 +95,11 @@ class ObjectiveConfig:
     15 costs 0.73 per cycle, 0.1 bar IMEP above 10 costs 0.81, 100 ppm NOx above 1800 costs 6.7."""
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "r_actuators", tuple(float(r) for r in self.r_actuators))
-        if len(self.r_actuators) != len(ACTUATORS):
-            raise ValueError(f"r_actuators needs {len(ACTUATORS)} weights (doi_main, p2m, soi_main, doi_h2), "
-                             f"got {len(self.r_actuators)}")
+        for name in ("r_actuators", "c_change"):
+            object.__setattr__(self, name, tuple(float(r) for r in getattr(self, name)))
+            if len(getattr(self, name)) != len(ACTUATORS):
+                raise ValueError(f"{name} needs {len(ACTUATORS)} weights (doi_main, p2m, soi_main, doi_h2), "
+                                 f"got {len(getattr(self, name))}")
         for field in dataclasses.fields(self):
             values = getattr(self, field.name)
             if any(not np.isfinite(v) or v < 0.0 for v in np.atleast_1d(values)):
@@ -114,7 +132,7 @@ class RewardTerms:
     values: np.ndarray
     """(len(NAMES), n) the terms, row by row."""
 
-    NAMES = ("tracking", "mprr", "emissions", "effort", "staging", "violation", "total")
+    NAMES = ("tracking", "mprr", "emissions", "effort", "staging", "violation", "change", "total")
     """The term names, in order; ``total`` is the sum of the others."""
 
     def __getitem__(self, name: str) -> np.ndarray:
@@ -145,18 +163,28 @@ class Objective:
         self._quadratic_weights[1:3, 2] = -alpha * config.q_emissions
         self._quadratic_weights[4:, 3] = -beta * np.array(config.r_actuators)
         self._violation_weight = -config.zeta / _OUTPUT_STD
+        self._tracking_abs_weight = alpha * config.q_tracking_abs
+        self._change_weight = -np.array(config.c_change) / ACTUATOR_MAX_STEP ** 2
 
-    def __call__(self, reference: np.ndarray, outputs: np.ndarray, actuation: np.ndarray) -> RewardTerms:
+    def __call__(self, reference: np.ndarray, outputs: np.ndarray, actuation: np.ndarray,
+                 previous: np.ndarray | None = None) -> RewardTerms:
         """The terms for load requests ``reference`` (n,) [bar], ``outputs`` (n, 4) and ``actuation`` (n, 4).
 
         All in message units; ``outputs`` are the engine's (in the env: the
-        true ones, without measurement noise).
+        true ones, without measurement noise). ``previous`` (n, 4) is the
+        actuation of the cycle before (``None``: no change is charged).
         """
         values = np.empty((len(RewardTerms.NAMES), len(outputs)))
         error = reference - outputs[:, 0]
         scaled = (np.concatenate([error[:, None], outputs[:, 1:], actuation], axis=1) - _SCALE_MEAN) / _SCALE_STD
         values[:4] = ((scaled * scaled) @ self._quadratic_weights).T
+        values[0] -= self._tracking_abs_weight * np.abs(scaled[:, 0])
         values[4] = staging_bonus(error, self.config.staging_gain, self.config.staging_error_floor_bar)
         np.dot(np.maximum(outputs - OUTPUT_HARD_LIMITS, 0.0), self._violation_weight, out=values[5])
+        if previous is None:
+            values[6] = 0.0
+        else:
+            change = actuation - previous
+            np.dot(change * change, self._change_weight, out=values[6])
         np.add.reduce(values[:-1], axis=0, out=values[-1])
         return RewardTerms(values)

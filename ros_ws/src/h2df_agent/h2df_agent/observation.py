@@ -7,9 +7,23 @@ The observation after engine cycle k, in the order of :func:`observation_names`:
     imep_ref               the load request for the coming cycle k+1 ("reference now")
     imep_ref_prev          the load request of cycle k ("reference last cycle")
     imep_error_prev        imep_ref_prev - imep: the tracking error of cycle k
+    doi_main_applied ..    with the ``rate_aware`` layout: the actuation applied in cycle k, the four
+    doi_h2_applied         actuators in signal order, each scaled onto [-1, 1] over its bounds
+    imep_error_mean        with the ``rate_aware`` layout: the tracking error averaged over the last cycles
+                           (an exponential mean with time constant :data:`ERROR_MEAN_CYCLES`)
     gru_hidden_0..7        with state augmentation: the GRU observer's hidden state after cycle k
 
-8 values without augmentation, 16 with it (the paper's layout).
+Two layouts (:data:`LAYOUTS`). ``paper``: the first 8 entries, 16 with
+augmentation (the paper's layout, kept for the ablation). ``rate_aware`` (the
+default, :data:`DEFAULT_LAYOUT`): the paper's entries, the applied
+actuation and the mean tracking error, 13 values, 21 with augmentation. A
+rate-limited actuator does not go where the policy asks but where the shield
+lets it; without the applied actuation the policy cannot tell where that is,
+and with actions as increments (``h2df_agent.shield.ACTION_MODES``) it needs
+it to know where it is going. The mean error is the integral action of a
+tracking controller: a steady offset of a few hundredths of a bar drowns in
+one cycle's measurement noise and variability, but not in their mean over a
+dozen cycles, so the policy can see it and remove it.
 
 Scaling. Levels use the published scaling of ``h2df_plant.signals``,
 ``(x - scale_mean) / scale_std`` (about 0..1 over the data); the references
@@ -34,9 +48,11 @@ out-of-order cycles on the rig).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 from h2df_plant.gru import GruPlant
-from h2df_plant.signals import OUTPUT_NAMES, output
+from h2df_plant.signals import ACTUATOR_LOWER, ACTUATOR_NAMES, ACTUATOR_UPPER, OUTPUT_NAMES, output
 
 DIFFERENCE_GAIN = 10.0
 """Factor on the changes and the tracking error after dividing by the published ``scale_std``."""
@@ -44,9 +60,15 @@ DIFFERENCE_GAIN = 10.0
 RESYNC_CYCLES = 50
 """Cycles :meth:`GruObserver.resync` holds a measured cycle for; the GRU's state settles to about 1e-3 in them."""
 
-INPUTS: tuple[str, ...] = (*OUTPUT_NAMES, *(f"{name}_before" for name in OUTPUT_NAMES), "reference", "reference_before")
+APPLIED_NAMES: tuple[str, ...] = tuple(f"{name}_applied" for name in ACTUATOR_NAMES)
+"""The entries of the applied actuation (``rate_aware`` layout), in signal order."""
+ERROR_MEAN_CYCLES = 12.0
+"""Time constant of the mean tracking error [cycles]: each cycle's error enters with weight 1/12."""
+
+INPUTS: tuple[str, ...] = (*OUTPUT_NAMES, *(f"{name}_before" for name in OUTPUT_NAMES), "reference", "reference_before",
+                           *APPLIED_NAMES, "error_mean")
 """What the base entries are made of: the outputs measured in cycle k, those of cycle k-1, the load request for
-cycle k+1 and that of cycle k."""
+cycle k+1 and that of cycle k, the actuation applied in cycle k, the mean tracking error up to cycle k [bar]."""
 
 BASE_ENTRIES: dict[str, dict[str, float]] = {
     "imep": {"imep": 1.0},
@@ -57,11 +79,26 @@ BASE_ENTRIES: dict[str, dict[str, float]] = {
     "imep_ref": {"reference": 1.0},
     "imep_ref_prev": {"reference_before": 1.0},
     "imep_error_prev": {"reference_before": 1.0, "imep": -1.0},
+    **{name: {name: 1.0} for name in APPLIED_NAMES},
+    "imep_error_mean": {"error_mean": 1.0},
 }
-"""Each entry without augmentation, in order, as a weighted sum of :data:`INPUTS` (before scaling)."""
+"""Every entry but the hidden states, as a weighted sum of :data:`INPUTS` (before scaling)."""
 
-BASE_NAMES: tuple[str, ...] = tuple(BASE_ENTRIES)
-"""The observation entries without state augmentation, in order."""
+BASE_NAMES: tuple[str, ...] = tuple(BASE_ENTRIES)[:8]
+"""The paper's observation entries without state augmentation, in order."""
+
+LAYOUTS: dict[str, tuple[str, ...]] = {"paper": BASE_NAMES,
+                                       "rate_aware": BASE_NAMES + APPLIED_NAMES + ("imep_error_mean",)}
+"""Each layout's entries before the hidden states, in order."""
+DEFAULT_LAYOUT = "rate_aware"
+"""The layout the shipped policies read."""
+
+
+def check_layout(layout: str) -> str:
+    """``layout`` if it is one of :data:`LAYOUTS`; else ``ValueError`` naming them."""
+    if layout not in LAYOUTS:
+        raise ValueError(f"observation layout {layout!r} is not one of {', '.join(LAYOUTS)}")
+    return layout
 
 
 def hidden_names(hidden_size: int = 8) -> tuple[str, ...]:
@@ -69,22 +106,41 @@ def hidden_names(hidden_size: int = 8) -> tuple[str, ...]:
     return tuple(f"gru_hidden_{i}" for i in range(hidden_size))
 
 
-def observation_names(augment: bool, hidden_size: int = 8) -> tuple[str, ...]:
-    """The observation layout: entry names in order, with or without the GRU's hidden states."""
-    return BASE_NAMES + (hidden_names(hidden_size) if augment else ())
+def observation_names(augment: bool, hidden_size: int = 8, layout: str = DEFAULT_LAYOUT) -> tuple[str, ...]:
+    """The entry names of ``layout`` in order, with or without the GRU's hidden states."""
+    return LAYOUTS[check_layout(layout)] + (hidden_names(hidden_size) if augment else ())
 
 
-def observation_scaling(augment: bool, hidden_size: int = 8) -> tuple[np.ndarray, np.ndarray]:
+def layout_of(names: Sequence[str]) -> tuple[str, bool, int]:
+    """``(layout, augment, hidden_size)`` of an observation laid out as ``names`` (a policy's, say).
+
+    Raises ``ValueError`` when ``names`` are no layout of this module.
+    """
+    names = tuple(names)
+    for layout, base in LAYOUTS.items():
+        hidden = len(names) - len(base)
+        if names[:len(base)] == base and names[len(base):] == hidden_names(hidden):
+            return layout, hidden > 0, hidden
+    raise ValueError(f"the observation {list(names)} is none of the layouts {', '.join(LAYOUTS)} "
+                     "(with or without the GRU's hidden states)")
+
+
+def observation_scaling(augment: bool, hidden_size: int = 8, layout: str = DEFAULT_LAYOUT
+                        ) -> tuple[np.ndarray, np.ndarray]:
     """``(offset, scale)`` per entry of the layout: ``observation = (raw - offset) / scale``.
 
-    ``raw`` is in message units (bar, ppm, bar/deg) for the base entries and
-    the hidden state itself for the augmentation (offset 0, scale 1).
+    ``raw`` is in message units (bar, ppm, bar/deg, the actuators' units) for
+    the base entries and the hidden state itself for the augmentation (offset
+    0, scale 1). An applied actuator maps its bounds onto -1 and +1.
     """
     imep, nox, mprr = output("imep"), output("nox"), output("mprr")
     imep_diff, nox_diff = imep.scale_std / DIFFERENCE_GAIN, nox.scale_std / DIFFERENCE_GAIN
     offset = [imep.scale_mean, nox.scale_mean, mprr.scale_mean, 0.0, 0.0, imep.scale_mean, imep.scale_mean, 0.0]
     scale = [imep.scale_std, nox.scale_std, mprr.scale_std, imep_diff, nox_diff, imep.scale_std, imep.scale_std,
              imep_diff]
+    if LAYOUTS[check_layout(layout)] != BASE_NAMES:
+        offset += ((ACTUATOR_UPPER + ACTUATOR_LOWER) / 2.0).tolist() + [0.0]
+        scale += ((ACTUATOR_UPPER - ACTUATOR_LOWER) / 2.0).tolist() + [imep_diff]
     extra = hidden_size if augment else 0
     return np.array(offset + [0.0] * extra), np.array(scale + [1.0] * extra)
 
@@ -97,51 +153,67 @@ class ObservationBuilder:
     must set them before the first :meth:`observe`.
     """
 
-    def __init__(self, n: int = 1, augment: bool = True, hidden_size: int = 8) -> None:
-        self.n, self.augment, self.hidden_size = n, augment, hidden_size
-        self.names = observation_names(augment, hidden_size)
+    def __init__(self, n: int = 1, augment: bool = True, hidden_size: int = 8, layout: str = DEFAULT_LAYOUT
+                 ) -> None:
+        self.n, self.augment, self.hidden_size, self.layout = n, augment, hidden_size, check_layout(layout)
+        self.names = observation_names(augment, hidden_size, layout)
         """The layout, entry names in order."""
         self.size = len(self.names)
+        self.reads_applied = LAYOUTS[layout] != BASE_NAMES
+        """Whether :meth:`observe` needs the applied actuation."""
         # The base entries as one linear map of the inputs, scaling included: inputs @ map - offset / scale.
-        offset, scale = observation_scaling(augment, hidden_size)
-        weights = np.zeros((len(INPUTS), len(BASE_NAMES)))
-        for column, terms in enumerate(BASE_ENTRIES.values()):
-            for name, weight in terms.items():
-                weights[INPUTS.index(name), column] = weight
-        self._map = weights / scale[:len(BASE_NAMES)]
-        self._shift = offset[:len(BASE_NAMES)] / scale[:len(BASE_NAMES)]
-        self._inputs = np.full((n, len(INPUTS)), np.nan)
+        base = LAYOUTS[layout]
+        offset, scale = observation_scaling(augment, hidden_size, layout)
+        weights = np.zeros((len(INPUTS), len(base)))
+        for column, name in enumerate(base):
+            for term, weight in BASE_ENTRIES[name].items():
+                weights[INPUTS.index(term), column] = weight
+        self._map = weights / scale[:len(base)]
+        self._shift = offset[:len(base)] / scale[:len(base)]
+        self._inputs = np.zeros((n, len(INPUTS)))   # the rate-aware inputs stay 0 where the layout has none
         outputs = len(OUTPUT_NAMES)
+        self._inputs[:, :2 * outputs + 2] = np.nan
         self._now, self._before = self._inputs[:, :outputs], self._inputs[:, outputs:2 * outputs]
-        self._reference, self._reference_before = self._inputs[:, -2], self._inputs[:, -1]
+        self._reference, self._reference_before = self._inputs[:, 2 * outputs], self._inputs[:, 2 * outputs + 1]
+        self._applied = self._inputs[:, 2 * outputs + 2:2 * outputs + 6]
+        self._error_mean = self._inputs[:, 2 * outputs + 6]
 
     def reset(self, measured: np.ndarray, reference: np.ndarray) -> None:
         """Restart from one measured cycle: as if the cycle before it had the same outputs and load request.
 
         ``measured`` (n, 4) are the outputs of that cycle in message units,
         ``reference`` (n,) its load request [bar]; the next :meth:`observe` of
-        the same cycle then shows no change.
+        the same cycle then shows no change, and the mean error starts from zero.
         """
         self._before[...] = measured
         self._reference_before[...] = reference
+        self._error_mean[...] = 0.0
 
-    def observe(self, measured: np.ndarray, reference_now: np.ndarray, hidden: np.ndarray | None = None
-                ) -> np.ndarray:
+    def observe(self, measured: np.ndarray, reference_now: np.ndarray, hidden: np.ndarray | None = None,
+                applied: np.ndarray | None = None) -> np.ndarray:
         """The observation (n, size), a new array, after a cycle with outputs ``measured`` (n, 4).
 
         ``reference_now`` (n,) is the load request for the coming cycle [bar];
         ``hidden`` (n, hidden_size) the observer's state after the cycle (with
-        augmentation only). Remembers ``measured`` and ``reference_now`` for
+        augmentation only); ``applied`` (n, 4) the actuation applied in the
+        cycle, message units (needed by the ``rate_aware`` layout, ignored by
+        the ``paper`` one). Remembers ``measured`` and ``reference_now`` for
         the next cycle.
         """
         if (hidden is not None) != self.augment:
             raise ValueError("the GRU observer's hidden state is needed with state augmentation and only then: "
                              f"augment={self.augment}, hidden {'given' if hidden is not None else 'missing'}")
+        if self.reads_applied:
+            if applied is None:
+                raise ValueError(f"the {self.layout} layout reads the applied actuation: pass applied=(n, 4)")
+            self._applied[...] = applied
+            self._error_mean += (self._reference_before - measured[:, 0] - self._error_mean) / ERROR_MEAN_CYCLES
         self._now[...] = measured
         self._reference[...] = reference_now
         base = self._inputs @ self._map
         base -= self._shift
-        self.reset(measured, reference_now)
+        self._before[...] = measured
+        self._reference_before[...] = reference_now
         return base if hidden is None else np.concatenate([base, hidden], axis=1)
 
 

@@ -4,13 +4,14 @@ An artifact is a directory with ``weights.npz`` (one weight matrix and bias
 per layer: ``layers.0.weight`` (out, in), ``layers.0.bias`` (out,), ...) and
 ``spec.json``::
 
-    format, version      "h2df-policy", 1
+    format, version      "h2df-policy", 2 (version 1, without an action mode, is read as mode "absolute")
     algorithm            "ppo" or "td3"
     network              layer_sizes [n_obs, ..., 4], activations per layer ("tanh", "relu", "identity")
     observation          names (the observation builder's layout, in order) and the builder's scaling
                          (offset, scale: observation = (raw - offset) / scale, as
                          ``h2df_agent.observation.observation_scaling`` gives it)
-    action               the four actuators with name, unit, lower, upper, and the mapping in words
+    action               the four actuators with name, unit, lower, upper, the action mode
+                         (``h2df_agent.shield.ACTION_MODES``) and its mapping in words
     plant                the GRU plant artifact it was trained on (and whose model is its state observer):
                          path, sha256 (see :func:`plant_sha256`)
     provenance           config, seed, git revision, creation time (``h2df_plant.artifact.provenance``)
@@ -24,10 +25,12 @@ The action is deterministic, for an observation x as the builder makes it::
 which is SB3's deterministic ``predict`` for both algorithms: PPO's Gaussian
 mean clipped to the action space (its last activation is the identity), and
 TD3's actor (its last activation is tanh, so the clip changes nothing). The
-action in ``[-1, 1]^4`` maps onto the actuator bounds as
-``lower + (action + 1) / 2 * (upper - lower)``; the spec records the bounds it
-was trained with, and loading refuses a policy whose bounds differ from
-``h2df_plant.signals`` (its actions would mean other actuations). The
+action in ``[-1, 1]^4`` becomes an actuation by the spec's action mode
+(``h2df_agent.shield.to_actuation``): ``absolute``, onto the actuator bounds as
+``lower + (action + 1) / 2 * (upper - lower)``, or ``increment``, a step of at
+most the rate limit from the last applied actuation; the spec records the
+bounds it was trained with, and loading refuses a policy whose bounds differ
+from ``h2df_plant.signals`` (its actions would mean other actuations). The
 observation's scaling is recorded, not applied: the builder applies it, and
 :meth:`Policy.require_layout` refuses a builder whose layout or scaling differ.
 
@@ -48,15 +51,19 @@ from h2df_plant.artifact import (SPEC_FILE, WEIGHTS_FILE, check_spec_header, che
 from h2df_plant.gru import DEFAULT_PLANT_DIR, GruPlant, load_plant
 from h2df_plant.signals import ACTUATORS
 
-from h2df_agent.observation import BASE_NAMES
+from h2df_agent.observation import layout_of
+from h2df_agent.shield import ABSOLUTE, ACTION_MODES, INCREMENT
 
 FORMAT = "h2df-policy"
 """The ``format`` field of every policy spec."""
-FORMAT_VERSION = 1
-"""The spec version this module writes and reads."""
+FORMAT_VERSION = 2
+"""The spec version this module writes."""
+READ_VERSIONS = (1, 2)
+"""The spec versions this module reads (1: before action modes, always ``absolute``)."""
 ALGORITHMS = ("ppo", "td3")
 ACTIVATIONS = ("tanh", "relu", "identity")
-ACTION_MAPPING = "actuation = lower + (action + 1) / 2 * (upper - lower), action in [-1, 1]"
+ACTION_MAPPINGS = {ABSOLUTE: "actuation = lower + (action + 1) / 2 * (upper - lower), action in [-1, 1]",
+                   INCREMENT: "actuation = last applied actuation + action * max_step, action in [-1, 1]"}
 
 REMEDY = "re-export the policy with `h2df agent train` (it writes RUN_DIR/policy/)"
 
@@ -92,7 +99,7 @@ def layer_keys(index: int) -> tuple[str, str]:
 
 def policy_spec(algorithm: str, layer_sizes: Sequence[int], activations: Sequence[str],
                 observation_names: Sequence[str], observation_offset, observation_scale, plant: Mapping,
-                provenance: Mapping, metrics: Mapping | None = None) -> dict:
+                provenance: Mapping, metrics: Mapping | None = None, action_mode: str = ABSOLUTE) -> dict:
     """A policy spec (see the module docstring).
 
     ``observation_offset`` and ``observation_scale`` are the builder's
@@ -108,7 +115,7 @@ def policy_spec(algorithm: str, layer_sizes: Sequence[int], activations: Sequenc
         "observation": {"names": list(observation_names),
                         "offset": np.asarray(observation_offset, float).tolist(),
                         "scale": np.asarray(observation_scale, float).tolist()},
-        "action": {"signals": action_signals(), "mapping": ACTION_MAPPING},
+        "action": {"signals": action_signals(), "mode": action_mode, "mapping": ACTION_MAPPINGS[action_mode]},
         "plant": dict(plant),
         "provenance": dict(provenance),
         "metrics": dict(metrics or {}),
@@ -124,7 +131,7 @@ def _check_spec(spec, where: str) -> None:
         return (isinstance(value, list) and len(value) == length
                 and all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value))
 
-    check_spec_header(spec, FORMAT, FORMAT_VERSION, "an h2df policy artifact", fail)
+    check_spec_header(spec, FORMAT, READ_VERSIONS, "an h2df policy artifact", fail)
     if spec.get("algorithm") not in ALGORITHMS:
         fail(f"'algorithm' is {spec.get('algorithm')!r}, expected one of {', '.join(ALGORITHMS)}")
 
@@ -156,6 +163,9 @@ def _check_spec(spec, where: str) -> None:
         found = action.get("signals") if isinstance(action, dict) else action
         fail(f"'action.signals' is {found!r}, but the actuators of h2df_plant.signals are {action_signals()} "
              "(a policy trained for other bounds maps its actions onto other actuations)")
+    mode = action.get("mode", ABSOLUTE if spec["version"] == 1 else None)
+    if mode not in ACTION_MODES:
+        fail(f"'action.mode' is {mode!r}, expected one of {', '.join(ACTION_MODES)}")
     if sizes[-1] != len(ACTUATORS):
         fail(f"the network's output size is {sizes[-1]}, expected one action per actuator ({len(ACTUATORS)})")
 
@@ -193,6 +203,8 @@ class Policy:
         self.spec = spec
         self.algorithm: str = spec["algorithm"]
         self.observation_names: tuple[str, ...] = tuple(spec["observation"]["names"])
+        self.action_mode: str = spec["action"].get("mode", ABSOLUTE)
+        """How an action becomes an actuation (``h2df_agent.shield.to_actuation``)."""
         self.source = source
         self.observation_offset = np.array(spec["observation"]["offset"], dtype=float)
         """The builder's offset of each entry the policy was trained with (applied by the builder)."""
@@ -268,6 +280,15 @@ def load_policy(path: str | pathlib.Path) -> Policy:
     return Policy(weights, spec, source=pathlib.Path(path))
 
 
+def policy_layout(policy: Policy) -> str:
+    """The observation layout (``h2df_agent.observation.LAYOUTS``) ``policy`` reads; :class:`PolicyArtifactError`
+    if it reads none of them."""
+    try:
+        return layout_of(policy.observation_names)[0]
+    except ValueError as error:
+        raise PolicyArtifactError(f"{policy.source or 'this policy'}: {error}; {REMEDY}") from None
+
+
 def observer_model(policy: Policy, observer: str | pathlib.Path | None = None) -> GruPlant | None:
     """The GRU model that observes for ``policy``: the plant artifact it was trained on, checked by its hash.
 
@@ -276,7 +297,8 @@ def observer_model(policy: Policy, observer: str | pathlib.Path | None = None) -
     if it is the same artifact. Returns ``None`` for a policy without state
     augmentation; raises :class:`PolicyArtifactError` when no such model is found.
     """
-    if len(policy.observation_names) == len(BASE_NAMES):
+    policy_layout(policy)
+    if not layout_of(policy.observation_names)[1]:
         return None
     trained = policy.spec["plant"]
     if observer is not None:

@@ -24,16 +24,22 @@ CSV_COLUMN = "imep_ref_bar"
 class ReferenceConfig:
     """How generated load references look."""
 
-    imep_min_bar: float = 4.5
-    """Lowest requested IMEP (inside the data's 5th..95th percentile, 4.2..9.1 bar)."""
-    imep_max_bar: float = 8.8
-    """Highest requested IMEP."""
-    hold_cycles: tuple[int, int] = (40, 160)
-    """Range of the number of cycles a level is held."""
-    ramp_cycles: tuple[int, int] = (15, 80)
-    """Range of a ramp's length in cycles."""
-    ramp_probability: float = 0.5
+    imep_min_bar: float = 3.0
+    """Lowest requested IMEP: the bottom of a bench's load cycle (Test_502 has 0.5 % of its cycles below 4 bar; the
+    GRU plant reaches 2.8 bar at the lowest injection durations)."""
+    imep_max_bar: float = 9.0
+    """Highest requested IMEP: the data's 99th percentile (9.07 bar), under the 9.5 bar soft limit."""
+    hold_cycles: tuple[int, int] = (20, 250)
+    """Range of the number of cycles a level is held (1.6 to 20 s)."""
+    ramp_cycles: tuple[int, int] = (10, 400)
+    """Range of a ramp's length in cycles (0.8 to 32 s: short ramps and a bench's slow ones)."""
+    ramp_probability: float = 0.4
     """Chance that a change of level is a ramp rather than a step."""
+    small_change_probability: float = 0.3
+    """Chance that the next level lies within ``small_change_bar`` of the last (else anywhere in the range):
+    steps of any size, the small ones as often as a bench makes them."""
+    small_change_bar: float = 0.8
+    """Largest small change of level [bar]."""
 
 
 def generate_load_reference(n_cycles: int, rng: np.random.Generator,
@@ -46,13 +52,17 @@ def generate_load_reference(n_cycles: int, rng: np.random.Generator,
     if n_cycles < 1:
         raise ValueError(f"n_cycles must be at least 1, got {n_cycles}")
     reference = np.empty(n_cycles)
-    level = rng.uniform(config.imep_min_bar, config.imep_max_bar)
+    low, high = config.imep_min_bar, config.imep_max_bar
+    level = rng.uniform(low, high)
     k = 0
     while k < n_cycles:
         hold = int(rng.integers(config.hold_cycles[0], config.hold_cycles[1] + 1))
         reference[k:k + hold] = level
         k += hold
-        target = rng.uniform(config.imep_min_bar, config.imep_max_bar)
+        if rng.random() < config.small_change_probability:
+            target = float(np.clip(level + rng.uniform(-config.small_change_bar, config.small_change_bar), low, high))
+        else:
+            target = rng.uniform(low, high)
         if k < n_cycles and rng.random() < config.ramp_probability:
             ramp = int(rng.integers(config.ramp_cycles[0], config.ramp_cycles[1] + 1))
             reference[k:k + ramp] = np.linspace(level, target, ramp + 1)[1:][: n_cycles - k]

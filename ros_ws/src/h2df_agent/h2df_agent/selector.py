@@ -6,12 +6,14 @@ stale), the load request for k+1, and the candidates that arrived for k+1 in
 time (agent name -> actuation (4,)), and returns the one actuation to apply in
 k+1 with everything that explains it (:class:`Decision`)::
 
-    operating state (steady | transient | near_limit)  -->  the agents' order for this cycle
+    every candidate: bounds and rate limits from the last applied actuation (h2df_agent.shield),
+                     then the GRU's one-step prediction of k+1 and its predicted cost
+    the agents' order for this cycle: by predicted cost, cheapest first (arbitration "predicted_cost"),
+                                      or by the operating state's order (arbitration "operating_state")
     for each agent in that order:
         a candidate for k+1 that arrived in time?          else "late"        (SHIELD_LATE)
         finite?                                            else "non-finite"  (SHIELD_NON_FINITE)
-        bounds and rate limits from the last applied actuation (h2df_agent.shield)
-        the GRU's one-step prediction of k+1 keeps every output <= (1 - margin) x hard limit
+        the prediction keeps every output <= (1 - margin) x hard limit
                                                            else "predicted ..." (SHIELD_PREDICTED_VIOLATION)
         -> applied
     none passed: the fallback map's actuation for the request, through the same shield and check
@@ -27,6 +29,23 @@ k+1 with everything that explains it (:class:`Decision`)::
   source (``SHIELD_FORCED``); the shield and the prediction still apply, and a
   forced agent that fails goes to the fallback.
 
+The arbitration ranks what the agents offer by what the plant model says it
+will do, so the cascade follows whichever agent is better in this cycle
+rather than a fixed rule of which agent is better where: the predicted cost
+of a candidate is the negative of the training reward (``h2df_agent.objective``,
+without the staging bonus, a step function that would make ties jumpy)
+for the request of k+1 and the GRU's one-step prediction under it: the
+tracking error, MPRR, emissions, effort and its change from the applied
+actuation. The prediction is corrected for what the model got wrong in the
+cycle just measured (measured minus predicted outputs of k, added to every
+candidate's prediction of k+1, as an offset-free MPC estimates its
+disturbance), so that a plant the model does not match exactly is ranked on
+where it is, not where the model thinks it is; the limit check uses the
+uncorrected prediction, as before. The shield and the fallback are the same for either arbitration:
+the ranking only decides which passing candidate is applied, never whether an
+unsafe one is. ``Decision.costs`` carries each agent's cost, so that every
+choice can be checked from the bag.
+
 The prediction. A :class:`~h2df_agent.observation.GruObserver` runs beside
 the engine: each valid cycle it is stepped with the applied actuation and the
 measured IMEP, and it resynchronises (``GruObserver.resync``) after a gap in
@@ -35,7 +54,8 @@ last one held, the fallback's, each finite candidate's after the shield) is
 predicted from the observer's state in one batched call of its model, which is
 what ``GruObserver.predict`` does for one.
 
-The operating state (:func:`operating_state`), in this priority:
+The operating state (:func:`operating_state`), in this priority, reported in
+every decision and, with the ``operating_state`` arbitration, choosing the order:
 
 - ``near_limit``: an output measured in k, or predicted for k+1 with the last
   actuation held, above ``near_limit_fraction`` x its soft limit;
@@ -43,28 +63,8 @@ The operating state (:func:`operating_state`), in this priority:
   or is not met, ``|ref(k+1) - imep(k)| > transient_error_bar``;
 - ``steady`` otherwise.
 
-Each state has its order of agents in :class:`SelectorConfig`. The defaults
-come from running the shipped PPO and TD3 policies in this cascade on the
-shipped GRU plant (``bench/bench_selector.py``; the tables in ``docs/selector.md``),
-chosen on a tuning load cycle (seed 1) and confirmed on the validation cycle
-of ``h2df agent validate`` (seed 2024), IMEP RMSE in bar:
-
-- PPO tracks better in steady state (alone: 0.125 against TD3's 0.189 over
-  the steady cycles of the tuning cycle) and near the limits (0.148 against
-  0.324, with its NOx peak at 47 % of the soft limit against TD3's 76 %):
-  PPO leads there.
-- TD3 answers large steps better: leading only in transients (PPO elsewhere)
-  gives 0.281 / 0.191 (tuning / validation) against 0.287 / 0.195 for PPO
-  everywhere and 0.297 / 0.233 for TD3 everywhere; the best of all eight
-  leader combinations.
-- The transient thresholds decide how long TD3 keeps the lead: with a step
-  of 0.05 bar and an error of 0.3 bar it also takes ramps and settling and
-  the cascade gets worse (0.290 / 0.207); 0.2 bar per cycle (steps and steep
-  ramps, not the usual ramps of the load cycles) and 0.6 bar (about four times
-  the plant model's one-step IMEP error) lie in a flat optimum.
-- ``near_limit_fraction`` 0.9 marks the top of the load range (IMEP above
-  8.55 bar) and any NOx above 1080 ppm, soot above 0.72 mg/m^3 or MPRR above
-  10.8 bar/deg.
+Each state has its order of agents in :class:`SelectorConfig`; ``docs/selector.md``
+has the measurements behind the default orders and thresholds.
 """
 
 from __future__ import annotations
@@ -79,6 +79,7 @@ from h2df_plant.gru import GruPlant
 from h2df_plant.signals import BASE_CALIBRATION, OUTPUT_HARD_LIMITS, OUTPUT_SOFT_LIMITS, OUTPUTS, clip_to_bounds
 
 from h2df_agent.fallback_map import FallbackMap
+from h2df_agent.objective import Objective, ObjectiveConfig
 from h2df_agent.observation import GruObserver
 from h2df_agent.shield import bound_and_rate_limit
 
@@ -93,6 +94,10 @@ MEASURED_ORDERS = {STEADY: ("ppo", "td3"), TRANSIENT: ("td3", "ppo"), NEAR_LIMIT
 configured agents."""
 FALLBACK, HOLD = "fallback", "hold"
 """The ``chosen`` names of the two sources that are not agents; no agent may be called so."""
+
+PREDICTED_COST, OPERATING_STATE = "predicted_cost", "operating_state"
+ARBITRATIONS = (PREDICTED_COST, OPERATING_STATE)
+"""How the cascade orders the agents each cycle (see the module docstring)."""
 
 DEFAULT_MARGIN = 0.1
 """Default margin: a predicted output must stay at most 90 % of its hard limit."""
@@ -109,6 +114,9 @@ class SelectorConfig:
 
     agents: tuple[str, ...] = ("ppo", "td3")
     """The agents whose candidates are expected every cycle (the order of those no state order names)."""
+    arbitration: str = PREDICTED_COST
+    """``predicted_cost``: the agents in order of their candidates' predicted cost, cheapest first;
+    ``operating_state``: in the order of the operating state (below)."""
     steady_order: tuple[str, ...] | None = None
     """Order of the agents in steady state; ``None``: PPO, TD3 (PPO tracks better there), cut to ``agents``.
     Agents it does not name follow in ``agents`` order; a name that is not in ``agents`` is refused. So for
@@ -150,6 +158,8 @@ class SelectorConfig:
             if unknown := [a for a in getattr(self, f"{state}_order") if a not in self.agents]:
                 raise ValueError(f"{state}_order names {', '.join(unknown)}, which is not among the agents "
                                  f"[{', '.join(self.agents)}]: name configured agents only, or add it to agents")
+        if self.arbitration not in ARBITRATIONS:
+            raise ValueError(f"arbitration is {self.arbitration!r}; choose one of {', '.join(ARBITRATIONS)}")
         if not (math.isfinite(self.margin) and 0.0 <= self.margin < 1.0):
             raise ValueError(f"margin must be in [0, 1), got {self.margin}")
         for name in ("transient_step_bar", "transient_error_bar", "near_limit_fraction"):
@@ -217,6 +227,8 @@ class Decision:
     """Shield interventions in this cycle: rejected candidates, plus a clip and a rate limit of the applied."""
     reference_bar: float
     """The load request for k+1 the decision was made for (NaN for a hold without one)."""
+    costs: tuple[float, ...] = ()
+    """Per agent in ``candidates``: the predicted cost of its candidate (NaN: none offered, or not finite)."""
     agent: str = field(init=False)
     """The chosen agent's name, ``""`` unless ``source`` is ``SOURCE_AGENT`` (the ``Actuation.agent`` field)."""
 
@@ -249,19 +261,23 @@ class Selector:
     """The cascade over ``config.agents`` with the shield, the GRU's one-step check and the fallback map.
 
     ``observer_model`` is the GRU plant model that predicts; ``fallback_map``
-    the safe map. One instance follows one engine: call :meth:`decide` once
-    per engine cycle, in cycle order.
+    the safe map; ``objective`` the weights of the predicted cost (the
+    agents' training reward). One instance follows one engine: call
+    :meth:`decide` once per engine cycle, in cycle order.
     """
 
-    def __init__(self, config: SelectorConfig, observer_model: GruPlant, fallback_map: FallbackMap) -> None:
+    def __init__(self, config: SelectorConfig, observer_model: GruPlant, fallback_map: FallbackMap,
+                 objective: ObjectiveConfig = ObjectiveConfig()) -> None:
         self.config = config
         self.fallback_map = fallback_map
         self.observer = GruObserver(observer_model, 1)
+        self._objective = Objective(objective)
         self._ceiling = output_ceiling(config.margin)
         self._force = ""
         self._synced_cycle: int | None = None         # the engine cycle the observer was last stepped with
         self._last_actuation: np.ndarray | None = None  # what the last decision applied
         self._last_reference: float | None = None     # the request of the last decision
+        self._offset = np.zeros(len(OUTPUTS))          # measured minus predicted outputs of the last cycle
 
     @property
     def force(self) -> str:
@@ -311,8 +327,10 @@ class Selector:
         applied, imep = np.asarray(engine.applied, dtype=float)[None], np.array([engine.outputs[0]], dtype=float)
         if self._synced_cycle is not None and engine.cycle == self._synced_cycle + 1:
             self.observer.step(applied, imep)
+            self._offset = np.asarray(engine.outputs, dtype=float) - self.observer.prediction[0]
         else:
             self.observer.resync(applied, imep)
+            self._offset = np.zeros(len(OUTPUTS))
         self._synced_cycle = engine.cycle
 
     def _predict(self, actuation: np.ndarray) -> np.ndarray:
@@ -367,9 +385,15 @@ class Selector:
         predicted = self._predict(shielded.actuation)
         row = {name: 2 + i for i, name in enumerate(finite)}
 
+        terms = self._objective(np.full(len(wanted), reference), predicted + self._offset, shielded.actuation,
+                                base[None])
+        cost = {name: float(terms["staging"][i] - terms.total[i]) for name, i in row.items()}
+
         state = operating_state(self.config, engine.outputs, predicted[0], reference, reference_now)
         if self._force:
             order = () if self._force == FALLBACK else (self._force,)
+        elif self.config.arbitration == PREDICTED_COST:   # cheapest first; those without a finite candidate last
+            order = tuple(sorted(self.config.agents, key=lambda name: cost.get(name, math.inf)))
         else:
             order = self.config.order(state)
 
@@ -413,4 +437,5 @@ class Selector:
                         source=source, chosen=chosen, leader=order[0] if order else FALLBACK,
                         reason="; ".join(notes), operating_state=state, candidates=tuple(order),
                         rejections=tuple(rejections), predicted=predicted[index], shield_flags=flags,
-                        interventions=interventions, reference_bar=reference)
+                        interventions=interventions, reference_bar=reference,
+                        costs=tuple(cost.get(name, math.nan) for name in order))

@@ -1,10 +1,19 @@
 """The bounds-and-rate-limit stage of the safety shield, shared by the Gymnasium env and the selector node.
 
-A policy acts in ``[-1, 1]^4``; :func:`action_to_actuation` maps that
-linearly onto the actuator bounds of ``h2df_plant.signals``
-(``lower + (action + 1) / 2 * (upper - lower)``), and :func:`actuation_to_action`
-back (for a controller that gives actuation, such as the NMPC, in a loop that
-takes actions). :func:`bound_and_rate_limit`
+A policy acts in ``[-1, 1]^4``, in one of two action modes (:data:`ACTION_MODES`):
+
+- ``absolute`` (the paper's): :func:`action_to_actuation` maps the action
+  linearly onto the actuator bounds of ``h2df_plant.signals``
+  (``lower + (action + 1) / 2 * (upper - lower)``), and :func:`actuation_to_action`
+  back (for a controller that gives actuation, such as the NMPC, in a loop
+  that takes actions);
+- ``increment``: :func:`increment_to_actuation` adds the action times the
+  per-cycle step to the last applied actuation (``last + action * max_step``):
+  +1 is the largest step the rate limit allows, 0 holds. A policy acting so
+  can neither ask for more than the actuator does in one cycle nor swing
+  across its range, and holding still is its simplest action.
+
+:func:`to_actuation` maps either. :func:`bound_and_rate_limit`
 then makes a candidate actuation safe to apply after the last applied one:
 
 1. a candidate with any non-finite value is rejected: the last applied
@@ -38,6 +47,16 @@ NON_FINITE = np.uint32(Actuation.SHIELD_NON_FINITE)
 
 _HALF_RANGE = (ACTUATOR_UPPER - ACTUATOR_LOWER) / 2.0
 
+_FLAGGED_STEP = ACTUATOR_MAX_STEP * (1.0 + 1e-9)
+"""A change is flagged as rate-limited above this: a full-step increment, last + 1.0 * max_step, differs from
+max_step in the last bits and is no intervention."""
+
+ABSOLUTE, INCREMENT = "absolute", "increment"
+ACTION_MODES = (ABSOLUTE, INCREMENT)
+"""How a policy's action in [-1, 1]^4 becomes an actuation (see the module docstring)."""
+DEFAULT_ACTION_MODE = INCREMENT
+"""The action mode of the shipped policies."""
+
 
 def action_to_actuation(action: np.ndarray) -> np.ndarray:
     """A policy's action (..., 4) in [-1, 1] as actuation in message units: -1 the lower bound, +1 the upper.
@@ -46,6 +65,36 @@ def action_to_actuation(action: np.ndarray) -> np.ndarray:
     outside the bounds (the shield clips them). A new float64 array.
     """
     return ACTUATOR_LOWER + (np.asarray(action, dtype=float) + 1.0) * _HALF_RANGE
+
+
+def increment_to_actuation(action: np.ndarray, last_applied: np.ndarray) -> np.ndarray:
+    """A policy's action (..., 4) in [-1, 1] as a step from ``last_applied`` (..., 4): ``last + action * max_step``.
+
+    Values outside [-1, 1] step further than the rate limit (the shield limits
+    them). A new float64 array, message units.
+    """
+    return np.asarray(last_applied, dtype=float) + np.asarray(action, dtype=float) * ACTUATOR_MAX_STEP
+
+
+def to_actuation(mode: str, action: np.ndarray, last_applied: np.ndarray) -> np.ndarray:
+    """The actuation (..., 4) that ``action`` in action mode ``mode`` asks for after ``last_applied``."""
+    if mode == ABSOLUTE:
+        return action_to_actuation(action)
+    if mode == INCREMENT:
+        return increment_to_actuation(action, last_applied)
+    raise ValueError(f"action mode {mode!r} is not one of {', '.join(ACTION_MODES)}")
+
+
+def to_action(mode: str, actuation: np.ndarray, last_applied: np.ndarray) -> np.ndarray:
+    """The action in ``mode`` that :func:`to_actuation` maps onto ``actuation`` after ``last_applied``.
+
+    For controllers that give actuation (the NMPC, the cascade) in a loop that takes actions.
+    """
+    if mode == ABSOLUTE:
+        return actuation_to_action(actuation)
+    if mode == INCREMENT:
+        return (np.asarray(actuation, dtype=float) - np.asarray(last_applied, dtype=float)) / ACTUATOR_MAX_STEP
+    raise ValueError(f"action mode {mode!r} is not one of {', '.join(ACTION_MODES)}")
 
 
 def actuation_to_action(actuation: np.ndarray) -> np.ndarray:
@@ -86,7 +135,7 @@ def bound_and_rate_limit(candidate: np.ndarray, last_applied: np.ndarray) -> Shi
         wanted = np.where(finite[..., None], candidate, last_applied)
     bounded = clip_to_bounds(wanted)
     clipped = (bounded != wanted).any(axis=-1)
-    too_fast = (np.abs(bounded - last_applied) > ACTUATOR_MAX_STEP).any(axis=-1)
+    too_fast = (np.abs(bounded - last_applied) > _FLAGGED_STEP).any(axis=-1)
     flags = clipped * CLIPPED_BOUNDS
     flags |= too_fast * RATE_LIMITED
     if not all_finite:

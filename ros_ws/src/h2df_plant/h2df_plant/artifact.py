@@ -108,18 +108,20 @@ def read_artifact(path: str | pathlib.Path, kind: str, remedy: str,
     return weights, spec
 
 
-def check_spec_header(spec, expected_format: str, version: int, what: str, fail) -> None:
-    """Nothing if ``spec`` is a JSON object with ``format`` ``expected_format`` and ``version``; else ``fail(problem)``.
+def check_spec_header(spec, expected_format: str, version: int | tuple[int, ...], what: str, fail) -> None:
+    """Nothing if ``spec`` is a JSON object with ``format`` ``expected_format`` and a ``version`` this h2df reads
+    (``version``: one, or a tuple of them); else ``fail(problem)``.
 
     ``what`` names the artifact kind in the hint ("an h2df policy artifact");
     ``fail`` raises the caller's error with its file and remedy.
     """
+    versions = version if isinstance(version, tuple) else (version,)
     if not isinstance(spec, dict):
         fail(f"expected a JSON object, found {type(spec).__name__}")
     if spec.get("format") != expected_format:
         fail(f"'format' is {spec.get('format')!r}, expected {expected_format!r} (is this {what}?)")
-    if spec.get("version") != version:
-        fail(f"'version' is {spec.get('version')!r}; this h2df reads version {version}")
+    if spec.get("version") not in versions:
+        fail(f"'version' is {spec.get('version')!r}; this h2df reads version {' or '.join(map(str, versions))}")
 
 
 def check_weights(weights: Mapping, expected: Mapping[str, tuple[int, ...]], where: str, layout: str,
