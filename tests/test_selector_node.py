@@ -155,8 +155,8 @@ def test_candidates_are_chosen_or_rejected_with_the_reason_and_force_switches_at
 
     cycles = 250
     order = ["ppo", "td3"]
-    parameters = {"agents": order, "steady_order": order, "transient_order": order, "near_limit_order": order,
-                  "deadline_s": 1.0}
+    parameters = {"agents": order, "arbitration": "operating_state", "steady_order": order, "transient_order": order,
+                  "near_limit_order": order, "deadline_s": 1.0}
     probe = run_graph(parameters, {"ppo": ppo, "td3": td3}, cycles, tmp_path, force_fallback_midway)
     assert_contiguous_and_explained(probe, cycles)
     assert not refusals[0].successful and "neither a configured agent" in refusals[0].reason
