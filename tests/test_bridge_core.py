@@ -109,7 +109,7 @@ def test_the_actuation_goes_out_as_a_command_and_non_finite_values_ask_for_the_f
 def test_the_loop_serves_the_virtual_mabx_in_lockstep_every_cycle_answered():
     cycles = 40
     server = VirtualMabx(VirtualMabxConfig(port=0, clock="lockstep", deadline_s=5.0, cycles=cycles))
-    core = BridgeCore(BridgeConfig(mabx_port=server.address[1], local_port=0, deadline_s=5.0))
+    core = BridgeCore(BridgeConfig(mabx_port=server.address[1], local_port=0, timeout_s=30.0, deadline_s=5.0))
     received, healths = [], []
 
     def answer(cycle_report: CycleReport) -> None:      # a host that holds the applied actuation
