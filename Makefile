@@ -15,16 +15,19 @@ BUILD_STAMP := ros_ws/install/.h2df-built
 # (the symlink install links them), so editing a module costs no rebuild.
 WORKSPACE_SOURCES := $(shell find ros_ws/src -type f -not -path 'ros_ws/src/*/h2df_*/*' -not -name '*.pyc' 2>/dev/null)
 
-.PHONY: setup demo test bench plant-model policies fallback-map clean help
+.PHONY: setup demo test bench plant-model policies sample-efficiency fallback-map clean help
 
 help:
 	@echo "make setup  - create .venv, install pinned dependencies, build ros_ws (idempotent)"
 	@echo "make demo   - set up if needed, then run the main end-to-end job (DEMO_QUICK=1: a few hundred cycles a step)"
 	@echo "make test   - set up if needed, then run the whole test suite"
-	@echo "make bench  - measure every figure (bench/run_all.py) and compare the controllers on both plants (about 6 min);"
+	@echo "make bench  - measure every figure (bench/run_all.py) and compare the controllers on both plants and both"
+	@echo "              validation cycles (generated, bench-shaped; about 8 min);"
 	@echo "              keep the run in docs/bench/ and docs/comparison/ and rewrite the README's results"
 	@echo "make plant-model - re-fit the shipped GRU plant on Test_502 (about 10 minutes) and ship it"
-	@echo "make policies - re-train the shipped PPO and TD3 policies on the shipped plant (about 15 minutes) and ship them"
+	@echo "make policies - re-train the shipped PPO and TD3 policies on the shipped plant and the published model"
+	@echo "              (about 15 minutes) and ship them"
+	@echo "make sample-efficiency - learning curves, 3 seeds, with the rate-aware and the paper's observation (about 40 min)"
 	@echo "make fallback-map - re-fit the shipped fallback map on Test_502 against the shipped plant (seconds) and ship it"
 	@echo "make clean  - remove .venv and the workspace build"
 
@@ -64,16 +67,20 @@ SHIPPED_PLANT := ros_ws/src/h2df_plant/h2df_plant/data/plant_test502
 
 # bench/results.{json,md} are the latest run's (not committed); docs/bench/ and docs/comparison/ keep the full
 # run's, and the README's results are written from them.
+BENCH_CYCLE := docs/load_cycles/bench_cycle.csv
+
 bench: setup
 	source env.sh && run=runs/bench-$$(date +%Y%m%d-%H%M%S) && \
 	python bench/run_all.py && \
 	h2df agent compare --plant $(SHIPPED_PLANT) --reference generated --out $$run/compare-gru && \
+	h2df agent compare --plant $(SHIPPED_PLANT) --reference $(BENCH_CYCLE) --out $$run/compare-gru_bench && \
 	h2df agent compare --plant virtual --reference generated --out $$run/compare-virtual && \
-	mkdir -p docs/bench docs/comparison/gru docs/comparison/virtual && \
-	cp bench/results.json bench/results.md docs/bench/ && \
-	for plant in gru virtual; do \
-	    cp $$run/compare-$$plant/comparison.json $$run/compare-$$plant/comparison.md \
-	       $$run/compare-$$plant/comparison_imep.png $$run/compare-$$plant/comparison_limits.png docs/comparison/$$plant/; \
+	h2df agent compare --plant virtual --reference $(BENCH_CYCLE) --out $$run/compare-virtual_bench && \
+	mkdir -p docs/bench && cp bench/results.json bench/results.md docs/bench/ && \
+	for name in gru gru_bench virtual virtual_bench; do \
+	    mkdir -p docs/comparison/$$name && \
+	    cp $$run/compare-$$name/comparison.json $$run/compare-$$name/comparison.md \
+	       $$run/compare-$$name/comparison_imep.png $$run/compare-$$name/comparison_limits.png docs/comparison/$$name/; \
 	done && \
 	python bench/readme_results.py && echo "kept the run in docs/bench/ and docs/comparison/ (runs: $$run)"
 
@@ -87,14 +94,33 @@ plant-model: setup
 
 SHIPPED_FALLBACK_MAP := ros_ws/src/h2df_agent/h2df_agent/data/fallback_map
 SHIPPED_POLICIES := ros_ws/src/h2df_agent/h2df_agent/data/policies
+# The policies train on the shipped plant and the published MATLAB model (imported from the data), each engine of the
+# batch on one of them in turn; the shipped plant observes. PPO about 5 minutes, TD3 about 8 on an idle 2-core machine.
+PUBLISHED_MODEL = $$H2DF_DATA_DIR/matlab_reference_model
 policies: setup
 	source env.sh && run=runs/policies-$$(date +%Y%m%d-%H%M%S) && \
-	h2df agent train --algo ppo --seed 0 --time-limit 840 --out $$run/ppo && \
-	h2df agent train --algo td3 --seed 0 --time-limit 840 --out $$run/td3 && \
+	h2df plant import-matlab $(PUBLISHED_MODEL)/Par_2024_0008_0008_0271.mat \
+	    $(PUBLISHED_MODEL)/2024_480_to_507_GRU_normalized_post.mat --out $$run/published_plant && \
+	for algo in ppo td3; do \
+	    h2df agent train --algo $$algo --seed 0 --training-plant $$run/published_plant --out $$run/$$algo || exit 1; \
+	done && \
 	for algo in ppo td3; do \
 	    rm -rf $(SHIPPED_POLICIES)/$$algo && cp -r $$run/$$algo/policy $(SHIPPED_POLICIES)/$$algo && \
+	    mkdir -p docs/policies/$$algo && \
 	    cp $$run/$$algo/learning_curve.* $$run/$$algo/metrics.json $$run/$$algo/config.json docs/policies/$$algo/; \
 	done && echo "shipped the policies of $$run"
+
+# Sample efficiency: 3 seeds of short runs with the rate-aware observation and with the paper's, on the shipped plant.
+sample-efficiency: setup
+	source env.sh && run=runs/sample-efficiency-$$(date +%Y%m%d-%H%M%S) && \
+	for algo in ppo td3; do for layout in rate_aware paper; do for seed in 0 1 2; do \
+	    h2df agent train --algo $$algo --seed $$seed --observation $$layout \
+	        --config docs/policies/sample_efficiency/$$algo.yaml --out $$run/$$algo-$$layout-$$seed || exit 1; \
+	done; done; done && \
+	h2df agent curves $$run/ppo-* $$run/td3-* --out docs/policies/sample_efficiency/curves_all.png && \
+	h2df agent curves $$run/ppo-* --out docs/policies/sample_efficiency/curves_ppo.png && \
+	h2df agent curves $$run/td3-* --out docs/policies/sample_efficiency/curves_td3.png && \
+	echo "wrote docs/policies/sample_efficiency/ (runs: $$run)"
 
 fallback-map: setup
 	source env.sh && run=runs/fallback-map-$$(date +%Y%m%d-%H%M%S) && \

@@ -104,8 +104,9 @@ def test_curves_groups_runs_by_algorithm_and_augmentation(ppo_run, tmp_path):
     figure = tmp_path / "curves.png"
     assert cli.main(["agent", "curves", str(run_dir), str(run_dir), "--out", str(figure)]) == 0
     summary = json.loads(figure.with_suffix(".json").read_text())
-    assert list(summary) == ["PPO with augmentation"]
-    group = summary["PPO with augmentation"]
+    label = "PPO rate_aware observation, increment actions, with augmentation"
+    assert list(summary) == [label]
+    group = summary[label]
     assert group["seeds"] == [0, 0] and group["env_steps"] == [0, 4096, 8192]
     np.testing.assert_allclose(group["mean_return"], group["min_return"])
     assert figure.stat().st_size > 0

@@ -405,6 +405,7 @@ def train_agent(plant: str | pathlib.Path, config: TrainConfig, run_dir: str | p
     metrics["numpy_policy_evaluation"] = summarise(rollout)
     write_training_bag(run_dir / BAG_DIR, monitor.curve, rollout, config, plant_dir)
     write_json(run_dir / "learning_curve.json", {"algorithm": config.algo, "augment": config.env.augment,
+                                                 "observation": config.env.observation, "action": config.env.action,
                                                  "seed": config.seed, "random_policy": random_baseline,
                                                  "points": monitor.curve})
     write_json(run_dir / "metrics.json", metrics)
@@ -465,7 +466,8 @@ def plot_learning_curve(path: pathlib.Path, curve: list[dict], random_return: fl
 
 
 def plot_curves(run_dirs: list[pathlib.Path], path: pathlib.Path) -> dict:
-    """Mean return against environment steps of several runs, grouped by algorithm and state augmentation.
+    """Mean return against environment steps of several runs, grouped by algorithm, observation layout, action mode
+    and state augmentation.
 
     Each group's line is the mean over its runs (seeds) at the evaluation
     points they share, the band their minimum to maximum. Returns the plotted
@@ -477,7 +479,8 @@ def plot_curves(run_dirs: list[pathlib.Path], path: pathlib.Path) -> dict:
         if not curve_file.is_file():
             raise FileNotFoundError(f"{curve_file} does not exist; pass run directories of `h2df agent train`")
         curve = json.loads(curve_file.read_text())
-        label = f"{curve['algorithm'].upper()} {'with' if curve['augment'] else 'without'} augmentation"
+        label = (f"{curve['algorithm'].upper()} {curve.get('observation', 'paper')} observation, "
+                 f"{curve.get('action', 'absolute')} actions, {'with' if curve['augment'] else 'without'} augmentation")
         groups.setdefault(label, []).append(curve)
 
     summary = {}

@@ -310,6 +310,13 @@ def format_summary(metrics: dict) -> str:
              f"{metrics['cycles_above_any_hard_limit']}, above a soft limit {metrics['cycles_above_any_soft_limit']}, "
              f"plant fallback cycles {metrics['plant_fallback_cycles']}",
              "sources: " + ", ".join(f"{name} {s['share']:.1%}" for name, s in metrics["sources"].items())]
+    if rmse is not None:
+        steady, transient = metrics["imep_rmse_steady_bar"], metrics["imep_rmse_transient_bar"]
+        h2 = metrics["actuator_travel"]["doi_h2"]
+        lines.append(f"IMEP RMSE in steady state {'n/a' if steady is None else f'{steady:.3f} bar'}, in transients "
+                     f"{'n/a' if transient is None else f'{transient:.3f} bar'}; DOI H2 moved "
+                     f"{h2['mean_abs_change_per_cycle']:.4f} ms per cycle ({h2['share_of_rate_limit']:.0%} of its "
+                     "rate limit)")
     latency = metrics["latency"]
     for agent, figures in (latency["agents"] or {}).items():
         lines.append(f"agent {agent}: turnaround p99 {figures['turnaround_us']['p99']:.0f} us, "
