@@ -9,6 +9,7 @@ import re
 import shutil
 import struct
 
+import numpy as np
 import pytest
 from h2df_plant.bag import BagWriter, bag_custom_data, message_class, read_messages, typestore
 from h2df_plant.yaml12 import read_yaml, read_yaml_file
@@ -40,7 +41,10 @@ def selector_status(k: int):
     return message_class(SELECTOR_STATUS)(
         header=Header(stamp=Time(sec=k, nanosec=0), frame_id=""), cycle=k + 1, answers_cycle=k, source=0,
         chosen="ppo", leader="ppo", reason="ppo passed", operating_state="steady",
-        candidates=["ppo", "td3"], rejections=["", ""],
+        candidates=["ppo", "td3"], rejections=["", ""], offered=np.array([True, k % 2 == 0]),
+        predicted_costs=np.array([-1.5 - 0.01 * k, math.nan if k % 2 else -2.0]), reference_imep_bar=6.0 + 0.01 * k,
+        chosen_answers_cycle=k, chosen_doi_main_ms=0.36, chosen_p2m_us=1010.0, chosen_soi_main_deg=-2.5,
+        chosen_doi_h2_ms=3.1,
         predicted_imep_bar=6.1, predicted_nox_ppm=610.0, predicted_soot_mg_m3=0.3, predicted_mprr_bar_per_deg=4.4,
         shield_flags=0, interventions=0, turnaround_us=250.0, loop_latency_us=900.0)
 
@@ -64,6 +68,8 @@ def fields_equal(a, b) -> bool:
         return all(fields_equal(getattr(a, n), getattr(b, n)) for n in names)
     if isinstance(a, float) and math.isnan(a):
         return isinstance(b, float) and math.isnan(b)
+    if isinstance(a, np.ndarray):
+        return a.dtype == np.asarray(b).dtype and np.array_equal(a, b, equal_nan=a.dtype.kind == "f")
     if isinstance(a, (list, tuple)):
         return len(a) == len(b) and all(fields_equal(x, y) for x, y in zip(a, b))
     return a == b
@@ -137,8 +143,14 @@ def test_mcap_reader_decodes_the_same_messages(bag):
         assert math.isnan(m.ca50_deg)
         assert m.load_request_valid == expected.load_request_valid
         assert m.header.frame_id == "virtual_rig"
-    status = next(m for topic, _, m in decoded if topic == "/h2df/selector_status")
-    assert list(status.candidates) == ["ppo", "td3"] and status.reason == "ppo passed"
+    statuses = [m for topic, _, m in decoded if topic == "/h2df/selector_status"]
+    assert list(statuses[0].candidates) == ["ppo", "td3"] and statuses[0].reason == "ppo passed"
+    for k, status in enumerate(statuses[:2]):   # what a decision acted on decodes as written
+        expected = selector_status(k)
+        assert list(status.offered) == expected.offered.tolist()
+        np.testing.assert_array_equal(status.predicted_costs, expected.predicted_costs)
+        assert (status.reference_imep_bar, status.chosen_answers_cycle, status.chosen_doi_h2_ms) == (
+            expected.reference_imep_bar, k, 3.1)
 
 
 def test_writer_never_overwrites_a_bag(bag):

@@ -10,6 +10,7 @@ import re
 import shutil
 from importlib.resources import files
 
+import numpy as np
 import pytest
 from h2df_plant.bag import BagWriter, message_class
 from h2df_plant.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC,
@@ -46,10 +47,17 @@ def actuation(k: int, source: int, agent: str, flags: int) -> Actuation:
                      p2m_us=900.0, soi_main_deg=-3.0, doi_h2_ms=3.0, shield_flags=flags)
 
 
-def status(k: int, chosen: str, interventions: int, turnaround_us: float) -> SelectorStatus:
-    """The selector's status for cycle k; its loop latency is its turnaround + 1,000 us (the agents' part)."""
+def status(k: int, chosen: str, interventions: int, turnaround_us: float, offered: tuple[bool, bool] = (True, True),
+           reference_bar: float = 6.0) -> SelectorStatus:
+    """The selector's status for cycle k, ppo's and td3's candidates ``offered``, for request ``reference_bar``; its
+    loop latency is its turnaround + 1,000 us (the agents' part)."""
+    agent = chosen in ("ppo", "td3")
     return SelectorStatus(header=header(), cycle=k, answers_cycle=k - 1, source=0, chosen=chosen, leader="ppo",
                           reason="test", operating_state="steady", candidates=["ppo", "td3"], rejections=["", ""],
+                          offered=np.array(offered), predicted_costs=np.array([1.0, 2.0]), reference_imep_bar=reference_bar,
+                          chosen_answers_cycle=k - 1 if agent else 0, chosen_doi_main_ms=0.3 if agent else NAN,
+                          chosen_p2m_us=900.0 if agent else NAN, chosen_soi_main_deg=-3.0 if agent else NAN,
+                          chosen_doi_h2_ms=3.0 if agent else NAN,
                           predicted_imep_bar=NAN, predicted_nox_ppm=NAN, predicted_soot_mg_m3=NAN,
                           predicted_mprr_bar_per_deg=NAN, shield_flags=0, interventions=interventions,
                           turnaround_us=turnaround_us, loop_latency_us=turnaround_us + 1000.0)
@@ -61,7 +69,8 @@ def candidate(k: int, agent: str, received_us: int, turnaround_us: int, compute_
                         received_stamp=stamp(received_us))
 
 
-# A graph run of cycles 0..5 with cycle 3 lost and cycle 2 repeated; the selector commands cycles 1, 2, 4, 5.
+# A graph run of cycles 0..5 with cycle 3 lost and cycle 2 repeated; the selector commands cycles 1, 2, 4, 5. The bag
+# lacks two inputs of decisions: td3's candidate for cycle 2, which the selector chose, and engine cycle 3.
 SYNTHETIC_RUN = [
     (ENGINE_CYCLE_TOPIC, engine_cycle(0, 5.0, 500.0, 0.37, NAN)),   # the plant's start: before the loop
     (REFERENCE_TOPIC, LoadReference(header=header(), cycle=1, origin=0, imep_ref_bar=6.0)),
@@ -79,11 +88,11 @@ SYNTHETIC_RUN = [
     (ENGINE_CYCLE_TOPIC, engine_cycle(2, 99.0, 9999.0, 0.4, NAN)),   # a repeat: the first one counts
     (REFERENCE_TOPIC, LoadReference(header=header(), cycle=4, origin=0, imep_ref_bar=6.0)),
     (ACTUATION_TOPIC, actuation(4, Actuation.SOURCE_FALLBACK, "", 0)),
-    (SELECTOR_STATUS_TOPIC, status(4, "fallback", 0, 900.0)),
+    (SELECTOR_STATUS_TOPIC, status(4, "fallback", 0, 900.0, offered=(False, False))),
     (ENGINE_CYCLE_TOPIC, engine_cycle(4, 6.0, 500.0, 0.3, 50.0, EngineCycle.STATUS_FALLBACK_APPLIED)),
     (REFERENCE_TOPIC, LoadReference(header=header(), cycle=5, origin=0, imep_ref_bar=6.0)),
     (ACTUATION_TOPIC, actuation(5, Actuation.SOURCE_HOLD, "", Actuation.SHIELD_LATE)),
-    (SELECTOR_STATUS_TOPIC, status(5, "hold", 1, 1100.0)),
+    (SELECTOR_STATUS_TOPIC, status(5, "hold", 1, 1100.0, offered=(False, False), reference_bar=NAN)),
     (ENGINE_CYCLE_TOPIC, engine_cycle(5, 10.5, 1900.0, 0.4, NAN)),
 ]
 
@@ -109,7 +118,7 @@ def synthetic_run(tmp_path):
 
 
 def test_metrics_of_a_synthetic_run_are_those_worked_out_by_hand(synthetic_run, tmp_path):
-    assert cli.main(["report", str(synthetic_run), "--json", str(tmp_path / "copy.json")]) == 0
+    assert cli.main(["report", str(synthetic_run), "--json", str(tmp_path / "copy.json")]) == 1   # inputs missing
     m = json.loads((synthetic_run / "metrics.json").read_text())
     assert json.loads((tmp_path / "copy.json").read_text()) == m
 
@@ -145,6 +154,49 @@ def test_metrics_of_a_synthetic_run_are_those_worked_out_by_hand(synthetic_run, 
                                                                     "p99.9": 900 + 0.997 * 200, "max": 1100.0})
     assert m["latency"]["loop_latency_us"] == pytest.approx({"median": 1800.0, "p99": 1900 + 0.97 * 200,
                                                              "p99.9": 1900 + 0.997 * 200, "max": 2100.0})
+    assert m["decisions_with_missing_inputs"] == 2
+    assert m["missing_inputs"] == {"2": ["td3's candidate for cycle 2 (on record in the status)"],
+                                   "4": ["engine cycle 3"]}
+
+
+def complete_decision(k: int, decided_for_bar: float | None = None) -> list[tuple[str, object]]:
+    """Engine cycle k - 1, the request for k (5 + k / 2 bar), both candidates for k, and the decision for k, made for
+    that request (or ``decided_for_bar``): nothing missing."""
+    request = 5.0 + k / 2
+    return [(ENGINE_CYCLE_TOPIC, engine_cycle(k - 1, 6.0, 500.0, 0.3, NAN)),
+            (REFERENCE_TOPIC, LoadReference(header=header(), cycle=k, origin=0, imep_ref_bar=request)),
+            (CANDIDATE_TOPIC, candidate(k, "ppo", 1_000_000 * k, 300, 40.0)),
+            (CANDIDATE_TOPIC, candidate(k, "td3", 1_000_000 * k, 400, 50.0)),
+            (ACTUATION_TOPIC, actuation(k, Actuation.SOURCE_AGENT, "ppo", 0)),
+            (SELECTOR_STATUS_TOPIC, status(k, "ppo", 0, 500.0, reference_bar=decided_for_bar or request))]
+
+
+@pytest.mark.parametrize("drop, flagged", [
+    (None, {}),
+    ((CANDIDATE_TOPIC, 3, "td3"), {"3": ["td3's candidate for cycle 3"]}),
+    ((CANDIDATE_TOPIC, 3, "ppo"), {"3": ["ppo's candidate for cycle 3 (on record in the status)"]}),
+    ((REFERENCE_TOPIC, 3, None), {"3": ["the load request for cycle 3 (6.5 bar)"]}),
+    ((ENGINE_CYCLE_TOPIC, 2, None), {"3": ["engine cycle 2"]}),
+])
+def test_the_report_flags_each_decision_whose_inputs_the_bag_lacks(drop, flagged, tmp_path, capsys):
+    """Decisions 1..5 with all their inputs, but for the one message ``drop`` (topic, cycle, agent) left out."""
+    def dropped(topic: str, message) -> bool:
+        return drop is not None and (topic, message.cycle, getattr(message, "agent", None)) == drop
+    messages = [(t, m) for k in range(1, 6) for t, m in complete_decision(k) if not dropped(t, m)]
+    write_bag(tmp_path / "run" / "bag", messages)
+    assert cli.main(["report", str(tmp_path / "run")]) == (1 if flagged else 0)
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["missing_inputs"] == flagged and metrics["decisions_with_missing_inputs"] == len(flagged)
+    said = capsys.readouterr().out
+    assert ("decisions whose inputs are missing from the bag: 1 (first: cycle 3" in said) == bool(flagged)
+
+
+def test_a_decision_that_repeats_the_last_request_lacks_nothing(tmp_path):
+    """No request for cycle 3 reached the selector either: it repeated the one for cycle 2, which the bag holds."""
+    messages = [(t, m) for k in range(1, 6) for t, m in complete_decision(k, 6.0 if k == 3 else None)
+                if not (t == REFERENCE_TOPIC and m.cycle == 3)]
+    write_bag(tmp_path / "run" / "bag", messages)
+    assert report_run(tmp_path / "run")["decisions_with_missing_inputs"] == 0
 
 
 def test_report_draws_the_run_and_its_latencies(synthetic_run):
@@ -189,7 +241,7 @@ def test_a_bag_torn_by_a_killed_recorder_is_recovered_and_reported(tmp_path, cap
     with open(tmp_path / "killed" / "bag" / mcap_file.name, "r+b") as stream:   # killed inside the second flush:
         stream.truncate(first_flush_end + 50)                                   # its chunk is torn
 
-    assert cli.main(["report", str(tmp_path / "killed")]) == 0
+    assert cli.main(["report", str(tmp_path / "killed")]) == 1   # 1: decision 2 lacks td3's candidate, as before
     assert "recovered the bag: cut" in capsys.readouterr().out
     metrics = json.loads((tmp_path / "killed" / "metrics.json").read_text())
     assert metrics["recovered_bytes"] > 0 and (metrics["first_cycle"], metrics["last_cycle"]) == (0, 2)

@@ -1,15 +1,19 @@
 """The selector node's core, without ROS: which inputs each decision gets, when it is made (as soon as everything
-is in, else at the cycle's deadline, never later for an agent that is gone), and what is counted."""
+is in, else at the cycle's deadline, never later for an agent that is gone, and without waiting once it fell
+silent), what is counted, and what each decision puts on record."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
 from h2df_agent.fallback_map import load_fallback_map
 from h2df_agent.selector import FALLBACK, EngineInput, Selector, SelectorConfig
-from h2df_agent.selector_core import WINDOW, SelectorCore
+from h2df_agent.selector_core import WINDOW, SelectorCore, inputs_record
 from h2df_plant.diagnostics import OK, WARN
 from h2df_plant.gru import load_plant
+from h2df_plant.signals import ACTUATOR_FIELDS
 from h2df_plant.plant_core import GruPlantSimulation
 
 DEADLINE_S = 0.04
@@ -68,25 +72,89 @@ def test_a_cycle_is_decided_when_its_last_input_arrives_in_any_order(core, engin
 
 
 def test_a_missing_agent_costs_no_wait_past_the_deadline(core, engine_cycles):
-    """td3 is gone: every cycle is decided at its own deadline, with ppo's candidate, and nothing moves it."""
+    """td3 is gone: the first cycle without it is decided at its own deadline, with ppo's candidate, and nothing
+    moves that deadline; every later cycle as soon as ppo's candidate and the request are in, without waiting."""
     for engine in engine_cycles[:50]:
         t = (engine.cycle + 1) * 80 * MS
         assert core.on_engine_cycle(engine, t) is None
         deadline_ns = core.deadline_ns
         assert deadline_ns == t + DEADLINE_NS
         assert core.on_reference(engine.cycle + 1, request(engine), t + 1 * MS) is None
-        assert core.on_candidate("ppo", engine.cycle + 1, engine.applied, t + 2 * MS) is None
-        assert core.on_reference(engine.cycle + 2, request(engine), t + 3 * MS) is None   # the next cycle's request
-        assert core.on_candidate("sac", engine.cycle + 1, engine.applied, t + 4 * MS) is None
-        assert core.deadline_ns == deadline_ns
-        assert core.on_deadline(deadline_ns - 1) is None
-        decided = core.on_deadline(deadline_ns)
-        assert decided is not None and decided.decision.cycle == engine.cycle + 1
-        assert decided.last_input_ns - decided.engine_received_ns == DEADLINE_NS
-        assert sorted(core.selector.given[-1][2]) == ["ppo"]
+        assert core.on_reference(engine.cycle + 2, request(engine), t + 2 * MS) is None   # the next cycle's request
+        assert core.on_candidate("sac", engine.cycle + 1, engine.applied, t + 3 * MS) is None
+        decided = core.on_candidate("ppo", engine.cycle + 1, engine.applied, t + 4 * MS)
+        if engine.cycle == 0:
+            assert decided is None and core.deadline_ns == deadline_ns
+            assert core.on_deadline(deadline_ns - 1) is None
+            decided = core.on_deadline(deadline_ns)
+            assert decided.last_input_ns - decided.engine_received_ns == DEADLINE_NS
+        else:   # td3 is silent: the decision comes with ppo's candidate, 4 ms after the engine cycle
+            assert decided is not None and decided.last_input_ns - decided.engine_received_ns == 4 * MS
+        assert decided.decision.cycle == engine.cycle + 1 and core.deadline_ns is None
+        assert sorted(core.selector.given[-1][2]) == ["ppo"] and sorted(decided.offered) == ["ppo"]
         assert "td3" in decided.decision.candidates and decided.decision.chosen != "td3"
-    assert core.counts["decisions"] == core.counts["decisions_at_deadline"] == 50
+        assert core.silent == {"td3"} and core.awaited() == ("ppo",)
+    assert (core.counts["decisions"], core.counts["decisions_at_deadline"], core.counts["silent_td3"]) == (50, 1, 1)
     assert core.counts["candidates_from_unknown_agent_sac"] == 50 and core.counts["dropped_decisions"] == 0
+    assert core.health().values["silent_agents"] == "td3"
+
+
+def test_no_agent_costs_more_than_one_deadline_in_a_row(core, engine_cycles):
+    """Both agents gone: the first cycle waits for its deadline, every later one is decided with its request."""
+    waits = []
+    for engine in engine_cycles[:10]:
+        t = engine.cycle * 80 * MS
+        core.on_engine_cycle(engine, t)
+        decided = core.on_reference(engine.cycle + 1, request(engine), t + 1 * MS) or core.on_deadline(
+            core.deadline_ns)
+        waits.append((decided.last_input_ns - t) // MS)
+        assert decided.decision.chosen == FALLBACK
+    assert waits == [DEADLINE_NS // MS] + [1] * 9 and core.silent == set(AGENTS)
+
+
+def test_a_silent_agent_is_awaited_again_from_its_next_candidate(core, engine_cycles):
+    """td3 misses cycle 1 and falls silent; its candidate for cycle 3, early, makes the decision for 3 wait for it."""
+    first, second, third = engine_cycles[:3]
+    core.on_engine_cycle(first, 0)
+    core.on_reference(1, request(first), 1 * MS)
+    core.on_candidate("ppo", 1, first.applied, 2 * MS)
+    core.on_deadline(DEADLINE_NS)
+    assert core.silent == {"td3"}
+    core.on_engine_cycle(second, 80 * MS)
+    core.on_reference(2, request(second), 81 * MS)
+    core.on_candidate("td3", 3, second.applied, 82 * MS)   # for the cycle after: heard again
+    assert core.silent == frozenset() and core.awaited() == AGENTS
+    assert core.on_candidate("ppo", 2, second.applied, 83 * MS) is None   # waits for td3 again
+    decided = core.on_deadline(80 * MS + DEADLINE_NS)                        # which never answered cycle 2
+    assert sorted(decided.offered) == ["ppo"] and core.silent == {"td3"}
+    core.on_engine_cycle(third, 160 * MS)
+    core.on_reference(3, request(third), 161 * MS)
+    decided = core.on_candidate("ppo", 3, third.applied, 162 * MS)         # td3's for 3 is in already
+    assert decided is not None and sorted(decided.offered) == ["ppo", "td3"] and core.silent == frozenset()
+
+
+def test_the_record_holds_what_the_decision_acted_on(core, engine_cycles):
+    engine = engine_cycles[0]
+    core.on_engine_cycle(engine, 0)
+    core.on_reference(1, 6.5, 1 * MS)
+    offered = {"ppo": engine.applied + 0.001, "td3": engine.applied - 0.001}
+    core.on_candidate("td3", 1, offered["td3"], 2 * MS, answers_cycle=0)
+    decided = core.on_candidate("ppo", 1, offered["ppo"], 3 * MS)
+    decision, record = decided.decision, inputs_record(decided)
+    assert decision.agent in AGENTS and record["offered"] == [True, True]
+    assert record["predicted_costs"] == list(decision.costs) and len(decision.costs) == 2
+    assert record["reference_imep_bar"] == 6.5 and record["chosen_answers_cycle"] == 0
+    assert [record[f"chosen_{name}"] for name in ACTUATOR_FIELDS] == offered[decision.agent].tolist()
+
+
+def test_the_record_of_a_decision_without_an_agent_has_nan_values(core, engine_cycles):
+    core.selector.force = FALLBACK
+    engine = engine_cycles[0]
+    core.on_engine_cycle(engine, 0)
+    record = inputs_record(core.on_reference(1, 6.5, 1 * MS))
+    assert record["chosen_answers_cycle"] == 0
+    assert all(math.isnan(record[f"chosen_{name}"]) for name in ACTUATOR_FIELDS)
+    assert record["offered"] == [] and record["predicted_costs"] == []
 
 
 def test_an_agent_that_comes_back_is_awaited_again_and_its_old_candidates_are_late(core, engine_cycles):

@@ -26,6 +26,11 @@ the same as validation's) and the shares of sources cover the cycles from
 there on; a bag without any ``Actuation`` is reported whole. Missing cycles
 are the gaps in the EngineCycle counters over the whole bag.
 
+Every decision is checked against the bag (:func:`missing_inputs`): the engine cycle it answers, the load
+request it decided for and each candidate that reached the selector in time must be in the bag, so that the
+decision can be reproduced from it; ``decisions_with_missing_inputs`` counts those that lack one (listed in
+``missing_inputs``), and ``h2df report`` exits with status 1 when there are any.
+
 Written into the run directory: ``metrics.json``, ``report.png`` (reference
 and IMEP, the four actuations with their bounds, NOx, soot and MPRR with
 their limits, the active source) and ``latency.png`` where there are
@@ -35,7 +40,9 @@ never replaced: the report's metrics then go to ``json_path`` only.
 
 from __future__ import annotations
 
+import bisect
 import json
+import math
 import pathlib
 from collections import defaultdict
 from dataclasses import dataclass
@@ -63,6 +70,8 @@ SOURCE_NAMES = {Actuation.SOURCE_FALLBACK: "fallback", Actuation.SOURCE_HOLD: "h
 """``Actuation.source`` -> the name of a source that is not an agent."""
 MAX_LISTED_GAPS = 20
 """Gaps in the cycle counters listed one by one in the metrics (all are counted)."""
+MAX_LISTED_DECISIONS = 20
+"""Decisions with missing inputs listed one by one in the metrics (all are counted)."""
 
 
 @dataclass
@@ -97,6 +106,8 @@ class RunRecord:
     """``SelectorStatus.turnaround_us`` of every decision (last awaited input received to Actuation published)."""
     loop_latency_us: np.ndarray
     """``SelectorStatus.loop_latency_us`` of every decision (engine cycle received to Actuation published)."""
+    missing_inputs: dict[int, list[str]]
+    """Decided cycle -> what its decision acted on that the bag lacks (:func:`missing_inputs`)."""
 
     @property
     def loop_start(self) -> int:
@@ -110,6 +121,7 @@ def read_run(bag: pathlib.Path) -> RunRecord:
     topics = (ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, ACTUATION_TOPIC, SELECTOR_STATUS_TOPIC, CANDIDATE_TOPIC)
     counts = bag_message_counts(bag)
     engine, reference, actuation, status = {}, {}, {}, {}
+    candidates: set[tuple[str, int]] = set()
     duplicates = 0
     turnaround, compute = defaultdict(list), defaultdict(list)
     for topic, _, m in tqdm(read_messages(bag, topics), desc="reading the bag", unit="msg",
@@ -124,6 +136,7 @@ def read_run(bag: pathlib.Path) -> RunRecord:
         elif topic == SELECTOR_STATUS_TOPIC:
             status[m.cycle] = m
         else:
+            candidates.add((m.agent, m.cycle))
             turnaround[m.agent].append((ns_from_stamp(m.header.stamp) - ns_from_stamp(m.received_stamp)) / 1e3)
             compute[m.agent].append(m.compute_time_us)
     if not engine:
@@ -155,7 +168,37 @@ def read_run(bag: pathlib.Path) -> RunRecord:
         agent_turnaround_us={a: np.array(v) for a, v in sorted(turnaround.items())},
         agent_compute_us={a: np.array(v) for a, v in sorted(compute.items())},
         selector_turnaround_us=np.array([s.turnaround_us for s in status.values()]),
-        loop_latency_us=np.array([s.loop_latency_us for s in status.values()]))
+        loop_latency_us=np.array([s.loop_latency_us for s in status.values()]),
+        missing_inputs=missing_inputs(status, set(engine), reference, candidates))
+
+
+def missing_inputs(statuses: dict[int, object], engine_cycles: set[int], references: dict[int, float],
+                   candidates: set[tuple[str, int]]) -> dict[int, list[str]]:
+    """Decided cycle -> what its decision acted on that the bag lacks, in words; decisions lacking nothing left out.
+
+    ``statuses`` maps each decided cycle k+1 to its ``SelectorStatus``; the bag holds the engine cycles
+    ``engine_cycles``, the requests ``references`` (cycle -> bar) and the candidates ``candidates`` ((agent,
+    cycle)). A decision acted on the engine cycle it answers, the request its ``reference_imep_bar`` names (the
+    LoadReference for k+1, or, when none came, the latest one before it with that value, which the selector
+    repeats), and the candidate for k+1 of each agent ``offered`` marks. A chosen candidate that the status holds on
+    record is still missing from the bag, and said so.
+    """
+    request_cycles = sorted(references)
+    missing: dict[int, list[str]] = {}
+    for cycle, status in sorted(statuses.items()):
+        lacks = [] if status.answers_cycle in engine_cycles else [f"engine cycle {status.answers_cycle}"]
+        request = status.reference_imep_bar
+        if math.isfinite(request) and cycle not in references:
+            before = bisect.bisect_left(request_cycles, cycle)
+            if before == 0 or references[request_cycles[before - 1]] != request:
+                lacks.append(f"the load request for cycle {cycle} ({request:.4g} bar)")
+        for agent, offered in zip(status.candidates, status.offered):
+            if offered and (agent, cycle) not in candidates:
+                kept = " (on record in the status)" if agent == status.chosen else ""
+                lacks.append(f"{agent}'s candidate for cycle {cycle}{kept}")
+        if lacks:
+            missing[cycle] = lacks
+    return missing
 
 
 def cycle_gaps(cycles: np.ndarray) -> list[tuple[int, int]]:
@@ -196,6 +239,9 @@ def run_metrics(run: RunRecord) -> dict:
                       "turnaround_us": latency_summary(run.agent_turnaround_us[agent]),
                       "compute_time_us": latency_summary(run.agent_compute_us[agent])}
               for agent in run.agent_turnaround_us}
+    metrics["decisions_with_missing_inputs"] = len(run.missing_inputs)
+    metrics["missing_inputs"] = {str(cycle): lacks for cycle, lacks in
+                                 list(run.missing_inputs.items())[:MAX_LISTED_DECISIONS]}
     metrics["latency"] = {"agents": agents or None,
                           "selector_turnaround_us": latency_summary(run.selector_turnaround_us),
                           "loop_latency_us": latency_summary(run.loop_latency_us)}
@@ -310,6 +356,10 @@ def format_summary(metrics: dict) -> str:
              f"{metrics['cycles_above_any_hard_limit']}, above a soft limit {metrics['cycles_above_any_soft_limit']}, "
              f"plant fallback cycles {metrics['plant_fallback_cycles']}",
              "sources: " + ", ".join(f"{name} {s['share']:.1%}" for name, s in metrics["sources"].items())]
+    if metrics["decisions_with_missing_inputs"]:
+        first, lacks = next(iter(metrics["missing_inputs"].items()))
+        lines.append(f"decisions whose inputs are missing from the bag: {metrics['decisions_with_missing_inputs']} "
+                     f"(first: cycle {first}, {'; '.join(lacks)}; all listed in metrics.json)")
     if rmse is not None:
         steady, transient = metrics["imep_rmse_steady_bar"], metrics["imep_rmse_transient_bar"]
         h2 = metrics["actuator_travel"]["doi_h2"]

@@ -11,7 +11,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.description = (
         "Read RUN_DIR/bag (a node-graph run, a validation run, any rosbag2 bag of h2df engine cycles) and write "
         "RUN_DIR/metrics.json (missing cycles, tracking, limits, emissions, fuel, share of cycles per source, "
-        "plant fallback cycles, shield interventions, agent and selector latencies) and RUN_DIR/report.png "
+        "plant fallback cycles, shield interventions, decisions whose inputs the bag lacks, agent and selector "
+        "latencies) and RUN_DIR/report.png "
         "(reference and IMEP, actuations, NOx, soot and MPRR against their limits, the active source), plus "
         "latency.png where the bag has latencies. A bag whose recorder was killed mid-write is recovered first.")
     parser.add_argument("run_dir", type=pathlib.Path, metavar="RUN_DIR", help="run directory holding bag/")
@@ -22,7 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def report_command(args: argparse.Namespace) -> int:
-    """Report the run and print a summary."""
+    """Report the run and print a summary; 1 if a decision's inputs are missing from the bag."""
     from h2df_training.report import format_summary, metrics_targets, report_run
 
     targets = metrics_targets(args.run_dir, args.json)
@@ -31,4 +32,4 @@ def report_command(args: argparse.Namespace) -> int:
         print(f"recovered the bag: cut {metrics['recovered_bytes']} bytes of a torn last write")
     print(format_summary(metrics))
     print(f"wrote {', '.join(str(t) for t in targets)} and the plots in {args.run_dir}")
-    return 0
+    return 1 if metrics["decisions_with_missing_inputs"] else 0

@@ -8,7 +8,10 @@ Engine cycle k (:meth:`SelectorCore.on_engine_cycle`) waits for the load request
 (:meth:`~SelectorCore.on_deadline`) with what arrived. The deadline (:attr:`~SelectorCore.deadline_ns`) is set
 when engine cycle k arrives, ``deadline_s`` later, and no input moves it: an agent that is gone or silent costs
 its cycle no wait past the deadline. The awaited agents are the configured ones, only the forced one, or none
-when the fallback is forced.
+when the fallback is forced, less the silent ones: an agent whose candidate was missing from a decision is
+silent, and no later decision waits for it, until a candidate of its own arrives again (in time or late). So an
+agent that died costs one cycle's wait to the deadline, and none after it; a late candidate is still taken if it
+comes before the decision.
 
 What does not fit is counted (:attr:`~SelectorCore.counts`, the values of :meth:`~SelectorCore.health`):
 
@@ -17,7 +20,8 @@ What does not fit is counted (:attr:`~SelectorCore.counts`, the values of :meth:
 - ``late_references``, ``late_candidates_<agent>``: an input for a cycle already decided;
 - ``candidates_from_unknown_agent_<agent>``: a candidate of an agent that is not configured;
 - ``decisions``, ``decisions_at_deadline``, ``cycles_<chosen>`` and ``rejected_<agent>_<reason>`` for what was
-  decided.
+  decided;
+- ``silent_<agent>``: the times ``agent`` fell silent (its candidate missing from a decision, none since).
 
 Requests and candidates are kept for at most :data:`WINDOW` cycles not yet decided. Times are monotonic
 nanoseconds, given by the caller.
@@ -27,10 +31,12 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 from h2df_plant.diagnostics import OK, WARN, Health
+from h2df_plant.signals import ACTUATOR_FIELDS
 
 from h2df_agent.selector import FALLBACK, Decision, EngineInput, Selector
 
@@ -39,10 +45,22 @@ WINDOW = 256
 
 
 @dataclass(frozen=True)
+class Offer:
+    """One agent's candidate for a cycle, as it arrived."""
+
+    actuation: np.ndarray
+    """(4,) the actuation offered, message units, before the shield."""
+    answers_cycle: int
+    """The engine cycle the agent computed it from."""
+
+
+@dataclass(frozen=True)
 class Decided:
-    """A decision for cycle k+1, with the times its two latencies are measured from."""
+    """A decision for cycle k+1, what it was given, and the times its two latencies are measured from."""
 
     decision: Decision
+    offered: Mapping[str, Offer]
+    """Agent -> its candidate for k+1 that arrived before the decision: all the decision saw of the agents."""
     engine_received_ns: int
     """When engine cycle k arrived: the start of the loop latency."""
     last_input_ns: int
@@ -75,19 +93,25 @@ class SelectorCore:
         self._last_engine_cycle: int | None = None
         self._decided: int | None = None                              # the last cycle (k+1) decided
         self._references: dict[int, float] = {}                       # cycle -> request [bar]
-        self._candidates: dict[int, dict[str, np.ndarray]] = {}       # cycle -> agent -> actuation
+        self._candidates: dict[int, dict[str, Offer]] = {}            # cycle -> agent -> its candidate
+        self._silent: set[str] = set()                                # agents not heard since a decision missed them
 
     @property
     def deadline_ns(self) -> int | None:
         """When the pending engine cycle is decided at the latest; ``None`` when none is pending."""
         return None if self._pending is None else self._pending.deadline_ns
 
+    @property
+    def silent(self) -> frozenset[str]:
+        """The agents no decision waits for: a decision missed their candidate, and none of theirs came since."""
+        return frozenset(self._silent)
+
     def awaited(self) -> tuple[str, ...]:
-        """The agents whose candidates a decision waits for."""
+        """The agents whose candidates a decision waits for (the silent ones left out)."""
         force = self.selector.force
         if force == FALLBACK:
             return ()
-        return (force,) if force else self.selector.config.agents
+        return tuple(a for a in ((force,) if force else self.selector.config.agents) if a not in self._silent)
 
     def on_engine_cycle(self, engine: EngineInput, now_ns: int) -> Decided | None:
         """Take engine cycle k; its decision if everything for k+1 is already in."""
@@ -109,15 +133,20 @@ class SelectorCore:
         _keep_newest(self._references)
         return self._decide_if_complete(now_ns)
 
-    def on_candidate(self, agent: str, cycle: int, actuation: np.ndarray, now_ns: int) -> Decided | None:
-        """Take ``agent``'s candidate actuation (4,) for ``cycle``; the pending decision if it completes it."""
+    def on_candidate(self, agent: str, cycle: int, actuation: np.ndarray, now_ns: int,
+                     answers_cycle: int | None = None) -> Decided | None:
+        """Take ``agent``'s candidate actuation (4,) for ``cycle``, computed from engine cycle ``answers_cycle``
+        (``None``: ``cycle - 1``); the pending decision if it completes it. Any candidate of a silent agent, late
+        ones too, makes it awaited again."""
         if agent not in self.selector.config.agents:
             self.counts[f"candidates_from_unknown_agent_{agent}"] += 1
             return None
+        self._silent.discard(agent)
         if self._decided is not None and cycle <= self._decided:
             self.counts[f"late_candidates_{agent}"] += 1
             return None
-        self._candidates.setdefault(cycle, {})[agent] = np.asarray(actuation, dtype=float)
+        offer = Offer(np.asarray(actuation, dtype=float), cycle - 1 if answers_cycle is None else answers_cycle)
+        self._candidates.setdefault(cycle, {})[agent] = offer
         _keep_newest(self._candidates)
         return self._decide_if_complete(now_ns)
 
@@ -138,6 +167,7 @@ class SelectorCore:
             text = f"cycle {last.cycle}: {last.chosen} ({last.reason})"
         return Health(level, text, {"force": self.selector.force, "last_cycle": last.cycle if last else None,
                                     "operating_state": last.operating_state if last else "",
+                                    "silent_agents": " ".join(sorted(self._silent)),
                                     **dict(sorted(self.counts.items()))})
 
     def _decide_if_complete(self, now_ns: int) -> Decided | None:
@@ -153,15 +183,22 @@ class SelectorCore:
     def _decide(self, last_input_ns: int) -> Decided:
         pending, self._pending = self._pending, None
         cycle = pending.engine.cycle + 1
-        decision = self.selector.decide(pending.engine, self._references.get(cycle), self._candidates.get(cycle, {}))
+        offered = self._candidates.get(cycle, {})
+        decision = self.selector.decide(pending.engine, self._references.get(cycle),
+                                        {agent: offer.actuation for agent, offer in offered.items()})
         self._decided = cycle
+        missed = [agent for agent in self.awaited() if agent not in offered]
+        self._silent.difference_update(offered)
+        self._silent.update(missed)
+        for agent in missed:
+            self.counts[f"silent_{agent}"] += 1
         for table in (self._references, self._candidates):
             for old in [c for c in table if c <= cycle]:
                 del table[old]
         switched = decision.chosen == FALLBACK and (self.last is None or self.last.chosen != FALLBACK)
         self._count(decision)
         self.last = decision
-        return Decided(decision, pending.received_ns, last_input_ns, switched)
+        return Decided(decision, offered, pending.received_ns, last_input_ns, switched)
 
     def _count(self, decision: Decision) -> None:
         counts = self.counts
@@ -170,6 +207,20 @@ class SelectorCore:
         for agent, why in zip(decision.candidates, decision.rejections):
             if why:
                 counts[f"rejected_{agent}_{why.split(' ')[0].replace('-', '_')}"] += 1
+
+
+def inputs_record(decided: Decided) -> dict[str, object]:
+    """The ``SelectorStatus`` fields that put on record what ``decided`` acted on besides the engine cycle: per
+    candidate whether it was ``offered`` and its ``predicted_costs``; the request (``reference_imep_bar``); the chosen
+    agent's candidate as it arrived (``chosen_answers_cycle``, ``chosen_<actuator>``; 0 and NaN unless an agent)."""
+    decision = decided.decision
+    costs = decision.costs or (math.nan,) * len(decision.candidates)
+    chosen = decided.offered.get(decision.agent)
+    values = chosen.actuation if chosen is not None else np.full(len(ACTUATOR_FIELDS), math.nan)
+    return {"offered": [agent in decided.offered for agent in decision.candidates],
+            "predicted_costs": [float(cost) for cost in costs], "reference_imep_bar": float(decision.reference_bar),
+            "chosen_answers_cycle": chosen.answers_cycle if chosen is not None else 0,
+            **{f"chosen_{name}": float(value) for name, value in zip(ACTUATOR_FIELDS, values)}}
 
 
 def _keep_newest(table: dict) -> None:

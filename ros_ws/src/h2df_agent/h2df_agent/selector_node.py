@@ -15,7 +15,8 @@
 Engine cycle k (``/h2df/engine_cycle``), its load request (``/h2df/reference``) and the ``PolicyAction``
 candidates for k+1 (``/h2df/candidates``) go to :class:`h2df_agent.selector_core.SelectorCore`, which pairs
 them and decides as soon as all are in, else at the deadline. Each decision is published as ``Actuation`` on
-``/h2df/actuation``, then ``SelectorStatus`` on ``/h2df/selector_status``, with two latencies (monotonic clock):
+``/h2df/actuation``, then ``SelectorStatus`` on ``/h2df/selector_status``, with what the decision acted on
+(:func:`~h2df_agent.selector_core.inputs_record`) and two latencies (monotonic clock):
 ``turnaround_us`` from the input that completed the decision (or the deadline) to the Actuation published, and
 ``loop_latency_us`` from engine cycle k received, which adds the agents and their DDS hops. ``/diagnostics``
 (``h2df_agent: selector``) once a second and at once on a switch to the fallback: the cycles per source, the
@@ -43,7 +44,7 @@ from rclpy.node import Node
 from h2df_agent.fallback_map import DEFAULT_FALLBACK_MAP_DIR, load_fallback_map
 from h2df_agent.policy import plant_sha256
 from h2df_agent.selector import OPERATING_STATES, EngineInput, Selector, SelectorConfig
-from h2df_agent.selector_core import Decided, SelectorCore
+from h2df_agent.selector_core import Decided, SelectorCore, inputs_record
 
 DEFAULT_DEADLINE_S = 0.04
 """Half an engine cycle (0.08 s)."""
@@ -137,7 +138,8 @@ class SelectorNode(Node):
 
     def _on_candidate(self, message: PolicyAction) -> None:
         actuation = np.array([getattr(message, f) for f in signals.ACTUATOR_FIELDS])
-        self._after(self._core.on_candidate(message.agent, message.cycle, actuation, time.monotonic_ns()))
+        self._after(self._core.on_candidate(message.agent, message.cycle, actuation, time.monotonic_ns(),
+                                            message.answers_cycle))
 
     def _on_deadline(self) -> None:
         self._armed_ns = None   # fired: arm again if the cycle is still pending (a timer that fired early)
@@ -173,7 +175,8 @@ class SelectorNode(Node):
                                 rejections=list(decision.rejections), shield_flags=decision.shield_flags,
                                 interventions=decision.interventions,
                                 turnaround_us=(published_ns - decided.last_input_ns) / 1e3,
-                                loop_latency_us=(published_ns - decided.engine_received_ns) / 1e3)
+                                loop_latency_us=(published_ns - decided.engine_received_ns) / 1e3,
+                                **inputs_record(decided))
         for name, value in zip(signals.OUTPUT_FIELDS, decision.predicted):
             setattr(status, f"predicted_{name}", float(value))
         status.header.stamp = stamp

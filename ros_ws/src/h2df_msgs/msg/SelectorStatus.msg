@@ -11,6 +11,17 @@ string operating_state          # the operating state that set the order (e.g. "
 
 string[] candidates             # agents considered, in cascade order
 string[] rejections             # for each candidate: "" if accepted or not reached, else why it was rejected
+bool[] offered                  # for each candidate: whether its candidate for this cycle arrived before the decision
+float64[] predicted_costs       # for each candidate: the predicted cost that ranked it (NaN: none offered, not finite)
+
+# What the decision acted on besides the engine cycle it answers, so that the bag alone reproduces it even when a
+# candidate or a request never reached the recorder (a dying agent's last one)
+float64 reference_imep_bar      # the load request for cycle k+1 it decided for, bar (NaN: none yet, a hold)
+uint64 chosen_answers_cycle     # the engine cycle the chosen agent's candidate was computed from (0 unless an agent)
+float64 chosen_doi_main_ms      # the chosen agent's candidate as it arrived, before the shield (NaN unless an agent)
+float64 chosen_p2m_us
+float64 chosen_soi_main_deg
+float64 chosen_doi_h2_ms
 
 # The GRU's one-step prediction of cycle k+1 under the applied command (NaN when unavailable)
 float64 predicted_imep_bar
