@@ -45,6 +45,10 @@ fi
 
 # DDS discovery stays on loopback: no packet leaves this machine.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
+# A process that died without a goodbye (SIGKILL, a crash) is dropped by the others after 2 s, not Fast DDS's 20 s,
+# before writing to it starts to cost every publish (ros_ws/src/h2df_bringup/config/fastdds.xml); a profile file of
+# the user's own wins.
+export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$H2DF_ROOT/ros_ws/src/h2df_bringup/config/fastdds.xml}"
 # The engine data folder, unless the user points elsewhere: the user folder that `h2df data fetch` fills if it
 # holds the data, else ../shared/data/h2df_engine beside the repository (h2df_training.data_files).
 export H2DF_DATA_DIR="${H2DF_DATA_DIR:-$(python -m h2df_training.data_files)}"

@@ -11,8 +11,8 @@ name it so; several agents run side by side, one process each) with parameters:
   policy names. Either way its hash must be the one in the policy's spec.
 - ``fault``, ``fault_delay_s``, ``fault_start_cycle``: the test rig's fault injection for the fault matrix
   (tests/test_fault_matrix.py). From candidate cycle ``fault_start_cycle`` on, ``fault:=nan`` or ``fault:=inf`` publishes every
-  actuation value as NaN or +infinity, and ``fault:=late`` waits ``fault_delay_s`` before publishing each
-  candidate. ``""`` (the default): no fault. On the command line quote the text (``-p 'fault:="nan"'``): a bare
+  actuation value as NaN or +infinity, and ``fault:=late`` publishes each candidate ``fault_delay_s`` after it was
+  computed (from a timer: the node goes on taking its input meanwhile). ``""`` (the default): no fault. On the command line quote the text (``-p 'fault:="nan"'``): a bare
   ``nan`` or ``inf`` reads as a number. Never set on a real engine: the selector must reject such candidates,
   which is what the fault matrix checks.
 
@@ -34,7 +34,6 @@ from __future__ import annotations
 
 import math
 import re
-import time
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -124,12 +123,24 @@ class AgentNode(Node):
             self._publish(candidate)
 
     def _publish(self, candidate: Candidate) -> None:
+        """Publish ``candidate``, with the fault injected from its cycle on: NaN or infinity in its values, or, for
+        ``late``, ``fault_delay_s`` later from a one-shot timer, so that no callback blocks meanwhile."""
         actuation = candidate.actuation
         if self._fault and candidate.cycle >= self._fault_start_cycle:
             if self._fault == "late":
-                time.sleep(self._fault_delay_s)
-            else:
-                actuation = np.full(len(signals.ACTUATORS), FAULT_VALUES[self._fault])
+                self._publish_later(candidate)
+                return
+            actuation = np.full(len(signals.ACTUATORS), FAULT_VALUES[self._fault])
+        self._send(candidate, actuation)
+
+    def _publish_later(self, candidate: Candidate) -> None:
+        def fire() -> None:
+            self.destroy_timer(timer)
+            self._send(candidate, candidate.actuation)
+
+        timer = self.create_timer(self._fault_delay_s, fire)
+
+    def _send(self, candidate: Candidate, actuation: np.ndarray) -> None:
         message = PolicyAction(cycle=candidate.cycle, answers_cycle=candidate.answers_cycle, agent=self._agent,
                                compute_time_us=candidate.compute_time_us,
                                received_stamp=stamp_from_ns(candidate.received_ns, Time))
