@@ -25,8 +25,9 @@ import numpy as np
 from h2df_agent.agent_core import AgentCore, PolicyController, shipped_agents, shipped_policy
 from h2df_agent.policy import load_policy
 from h2df_plant.gru import DEFAULT_PLANT_DIR
-from h2df_training.env import H2dfBatch, make_plant_core, policy_env_config
-from h2df_training.validation import run_closed_loop
+from h2df_training.env import H2dfBatch, policy_env_config
+from h2df_training.plant_cores import make_plant_core
+from h2df_training.rollout import run_closed_loop
 from timing import machine, write_result
 from tqdm import tqdm
 

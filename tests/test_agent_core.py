@@ -15,8 +15,9 @@ from h2df_agent.policy import PolicyArtifactError, load_policy, plant_sha256, po
 from h2df_agent.shield import to_actuation
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 
-from h2df_training.env import H2dfBatch, make_plant_core, policy_env_config
-from h2df_training.validation import run_closed_loop
+from h2df_training.env import H2dfBatch, policy_env_config
+from h2df_training.plant_cores import make_plant_core
+from h2df_training.rollout import run_closed_loop
 
 CYCLES = 200
 

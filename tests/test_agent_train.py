@@ -16,8 +16,9 @@ from h2df_plant.bag import read_messages
 
 from h2df_training import cli
 from h2df_training.agent_train import LEARNING_CURVE_TOPIC, PpoConfig, TrainConfig, Td3Config, train_agent
-from h2df_training.env import EnvConfig, H2dfBatch, make_plant_core
-from h2df_training.validation import run_closed_loop
+from h2df_training.env import EnvConfig, H2dfBatch
+from h2df_training.plant_cores import make_plant_core
+from h2df_training.rollout import run_closed_loop
 
 SMALL = {"n_envs": 16, "eval_episodes": 2}
 """The smallest setting that learns reliably: 16 engines, 2 evaluation episodes."""
@@ -53,7 +54,7 @@ def test_run_directory_has_policy_curve_bag_and_config(ppo_run, plant_dir):
     assert config["algo"] == "ppo" and config["learning_rate"] == 1e-4 and config["plant"] == str(plant_dir)
 
     policy = load_policy(run_dir / "policy")
-    assert policy.algorithm == "ppo" and len(policy.observation_names) == 20
+    assert policy.algorithm == "ppo" and len(policy.observation_names) == 21
     assert policy.action_mode == "increment" and policy_layout(policy) == "rate_aware"
     assert config["training_plant_sha256"] == [plant_sha256(plant_dir)] * 2
     assert policy.spec["provenance"]["seed"] == 0 and policy.spec["provenance"]["config"]["timesteps"] == 8192

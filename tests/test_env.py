@@ -16,7 +16,8 @@ from h2df_plant.gru import GruPlant, load_plant
 from h2df_plant.plant_core import GruPlantSimulation
 from h2df_plant.virtual_engine import VirtualEngineParams
 
-from h2df_training.env import ENV_ID, GruPlantCore, H2dfEnv, H2dfVecEnv, MultiPlantCore
+from h2df_training.env import ENV_ID, H2dfEnv, H2dfVecEnv
+from h2df_training.plant_cores import GruPlantCore, MultiPlantCore
 
 SHORT = 30
 """Cycles per episode where a test needs several episodes."""
@@ -49,7 +50,7 @@ def test_gymnasium_checker_passes(plant_dir, augment):
         check_env(env.unwrapped)
 
 
-@pytest.mark.parametrize(("augment", "layout", "size"), [(True, "rate_aware", 20), (False, "rate_aware", 12),
+@pytest.mark.parametrize(("augment", "layout", "size"), [(True, "rate_aware", 21), (False, "rate_aware", 13),
                                                      (True, "paper", 16), (False, "paper", 8)])
 def test_observation_layout(plant, augment, layout, size):
     env = H2dfEnv(plant, augment=augment, observation=layout)
@@ -227,7 +228,7 @@ def test_stable_baselines3_trains_on_the_vec_env(plant):
 def test_the_virtual_engine_runs_the_env_with_the_gru_as_observer(plant):
     env = gymnasium.make(ENV_ID, plant=VirtualEngineParams(), observer=plant, episode_cycles=SHORT)
     observation, _ = env.reset(seed=0)
-    assert observation.shape == (20,)
+    assert observation.shape == (21,)
     truncated = False
     while not truncated:
         observation, reward, _, truncated, info = env.step(env.action_space.sample())
@@ -237,12 +238,12 @@ def test_the_virtual_engine_runs_the_env_with_the_gru_as_observer(plant):
     vec.seed(0)
     vec.reset()
     observations, rewards, _, _ = vec.step(np.zeros((4, 4), dtype=np.float32))
-    assert observations.shape == (4, 20) and np.all(np.isfinite(rewards))
+    assert observations.shape == (4, 21) and np.all(np.isfinite(rewards))
 
 
 def test_not_augmented_on_the_virtual_engine_needs_no_gru():
     env = H2dfEnv(VirtualEngineParams(), augment=False, episode_cycles=SHORT)
-    assert env.reset(seed=0)[0].shape == (12,)
+    assert env.reset(seed=0)[0].shape == (13,)
 
 
 @pytest.mark.parametrize(("options", "error", "message"), [

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from h2df_agent.observation import (DEFAULT_LAYOUT, DIFFERENCE_GAIN, GruObserver, ObservationBuilder, layout_of,
-                                    observation_names, observation_scaling)
+from h2df_agent.observation import (DEFAULT_LAYOUT, DIFFERENCE_GAIN, ERROR_MEAN_CYCLES, GruObserver,
+                                    ObservationBuilder, layout_of, observation_names, observation_scaling)
 from h2df_plant.artifact import provenance
 from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, plant_spec, weight_shapes
 from h2df_plant.signals import BASE_CALIBRATION, output
@@ -33,12 +33,30 @@ def test_the_paper_layout_is_the_papers(augment, size):
     assert layout_of(names) == ("paper", augment, size - 8)
 
 
-@pytest.mark.parametrize(("augment", "size"), [(True, 20), (False, 12)])
-def test_the_rate_aware_layout_adds_the_applied_actuation_and_is_the_default(augment, size):
+@pytest.mark.parametrize(("augment", "size"), [(True, 21), (False, 13)])
+def test_the_rate_aware_layout_adds_the_applied_actuation_and_the_mean_error_and_is_the_default(augment, size):
     names = observation_names(augment)
     assert DEFAULT_LAYOUT == "rate_aware" and len(names) == size and names[:8] == PAPER_LAYOUT
-    assert names[8:12] == ("doi_main_applied", "p2m_applied", "soi_main_applied", "doi_h2_applied")
-    assert layout_of(names) == ("rate_aware", augment, size - 12)
+    assert names[8:13] == ("doi_main_applied", "p2m_applied", "soi_main_applied", "doi_h2_applied", "imep_error_mean")
+    assert layout_of(names) == ("rate_aware", augment, size - 13)
+
+
+def test_the_mean_error_is_an_exponential_mean_of_the_tracking_error_from_zero_at_reset():
+    builder = ObservationBuilder(augment=False)
+    applied = np.array([[0.3, 1000.0, 0.0, 3.0]])
+    scale = observation_scaling(augment=False)[1][12]
+
+    def observe(imep: float, request_next: float) -> float:
+        return builder.observe(np.array([[imep, 500.0, 0.3, 5.0]]), np.array([request_next]), applied=applied)[0, 12]
+
+    builder.reset(np.array([[6.0, 500.0, 0.3, 5.0]]), np.array([6.5]))
+    mean = 0.0
+    # (IMEP measured in cycle k, the request for k + 1); the error of k is the request for k minus its IMEP
+    for request, (imep, request_next) in zip((6.5, 6.5, 7.0, 7.0), ((6.0, 6.5), (6.2, 7.0), (6.4, 7.0), (7.0, 7.0))):
+        mean += (request - imep - mean) / ERROR_MEAN_CYCLES
+        assert observe(imep, request_next) == pytest.approx(mean / scale, rel=1e-12)
+    builder.reset(np.array([[6.0, 500.0, 0.3, 5.0]]), np.array([6.5]))
+    assert observe(6.0, 6.5) == pytest.approx(0.5 / ERROR_MEAN_CYCLES / scale, rel=1e-12)   # the old mean is gone
 
 
 def test_the_applied_actuation_is_observed_scaled_onto_its_bounds():
@@ -46,10 +64,10 @@ def test_the_applied_actuation_is_observed_scaled_onto_its_bounds():
     cycle = np.array([[6.0, 500.0, 0.3, 5.0]])
     builder.reset(cycle, np.array([6.5]))
     observation = builder.observe(cycle, np.array([6.5]), applied=np.array([[0.17, 1400.0, 0.0, 3.0]]))[0]
-    np.testing.assert_allclose(observation[8:], [-1.0, 1.0, 0.0, 0.2], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(observation[8:12], [-1.0, 1.0, 0.0, 0.2], rtol=1e-12, atol=1e-12)
     offset, scale = observation_scaling(augment=False)
-    np.testing.assert_allclose((np.array([0.17, 1400.0, 0.0, 3.0]) - offset[8:]) / scale[8:], [-1.0, 1.0, 0.0, 0.2],
-                               rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose((np.array([0.17, 1400.0, 0.0, 3.0]) - offset[8:12]) / scale[8:12],
+                               [-1.0, 1.0, 0.0, 0.2], rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="reads the applied actuation"):
         builder.observe(cycle, np.array([6.5]))
 

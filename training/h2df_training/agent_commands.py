@@ -128,7 +128,8 @@ def add_validate(commands: argparse._SubParsersAction) -> None:
 def validate_command(args: argparse.Namespace) -> int:
     """Validate, write the run directory, print the main figures."""
     from h2df_agent.nmpc import NmpcConfig
-    from h2df_training.validation import ValidationConfig, validate, validate_cascade, validate_mpc, write_json
+    from h2df_training.run_files import write_json
+    from h2df_training.validation import ValidationConfig, validate, validate_cascade, validate_mpc
 
     config = load_config(ValidationConfig(), args.config)
     if args.controller == "policy" and args.policy is None:
@@ -213,8 +214,8 @@ def add_curves(commands: argparse._SubParsersAction) -> None:
 
 def curves_command(args: argparse.Namespace) -> int:
     """Plot, and write the figures beside the plot."""
-    from h2df_training.agent_train import plot_curves
-    from h2df_training.validation import write_json
+    from h2df_training.learning_curves import plot_curves
+    from h2df_training.run_files import write_json
 
     summary = plot_curves(args.run_dirs, args.out)
     write_json(args.out.with_suffix(".json"), summary)

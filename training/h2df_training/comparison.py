@@ -38,7 +38,8 @@ from h2df_plant import signals
 from h2df_plant.topics import BAG_DIR
 
 from h2df_training.report import RunRecord, read_run
-from h2df_training.validation import ValidationConfig, validate, validate_cascade, validate_mpc, write_json
+from h2df_training.run_files import write_json
+from h2df_training.validation import ValidationConfig, validate, validate_cascade, validate_mpc
 
 matplotlib.use("Agg")
 from matplotlib import pyplot as plt  # noqa: E402  (after choosing the non-interactive backend)

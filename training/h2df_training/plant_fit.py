@@ -40,7 +40,6 @@ Training, as the paper's Table 1 where it says something (:class:`FitConfig`):
 from __future__ import annotations
 
 import dataclasses
-import json
 import math
 import pathlib
 import time
@@ -59,6 +58,7 @@ from tqdm import tqdm
 from h2df_training.config import load_config as read_config
 from h2df_training.dataset import Cycles, Dataset, load_dataset
 from h2df_training.metrics import fit_metrics
+from h2df_training.run_files import write_json
 
 matplotlib.use("Agg")
 from matplotlib import pyplot as plt  # noqa: E402  (after choosing the non-interactive backend)
@@ -298,9 +298,9 @@ def fit_plant(bag: str | pathlib.Path, config: FitConfig, run_dir: str | pathlib
 
     run_dir.mkdir(parents=True)
     save_plant(run_dir / PLANT_DIR, weights, spec)
-    _write_json(run_dir / "metrics.json", metrics)
-    _write_json(run_dir / "config.json", dataclasses.asdict(config))
-    _write_json(run_dir / "training.json", summary.history)
+    write_json(run_dir / "metrics.json", metrics)
+    write_json(run_dir / "config.json", dataclasses.asdict(config))
+    write_json(run_dir / "training.json", summary.history)
     plot_test(run_dir, data.test, scored["test"][0])
     plot_losses(run_dir / "loss.png", summary)
     return metrics
@@ -310,10 +310,6 @@ def _source_hash(bag: pathlib.Path) -> dict[str, str]:
     """The hash of the file a bag was imported from, as its metadata states it (empty for a recorded bag)."""
     custom = bag_custom_data(bag)
     return {custom["source_file"]: custom["source_sha256"]} if "source_sha256" in custom else {}
-
-
-def _write_json(path: pathlib.Path, content) -> None:
-    path.write_text(json.dumps(content, indent=2, allow_nan=False) + "\n")
 
 
 def plot_test(run_dir: pathlib.Path, test: Cycles, predicted: np.ndarray) -> None:

@@ -20,7 +20,7 @@ from ray.tune.search.optuna import OptunaSearch
 from h2df_training.sweep import LOGS_DIR, TRIAL_FILE, TRIALS_DIR, train_and_score
 from h2df_training.sweep_config import Sweep
 from h2df_training.sweep_results import TrialRecord
-from h2df_training.validation import write_json
+from h2df_training.run_files import write_json
 
 TUNE_DIR = "tune"
 """Ray Tune's experiment (its state: what ``--resume`` restores) inside the sweep's storage root."""

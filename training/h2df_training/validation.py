@@ -29,43 +29,31 @@ by cycle: ``LoadReference`` on ``/h2df/reference``, ``EngineCycle`` on
 from __future__ import annotations
 
 import dataclasses
-import json
 import pathlib
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
-import matplotlib
 import numpy as np
 from h2df_agent.agent_core import AgentCore, PolicyController, shipped_policy
 from h2df_agent.fallback_map import load_fallback_map
 from h2df_agent.nmpc import GruNmpc, NmpcConfig
-from h2df_agent.objective import RewardTerms
 from h2df_agent.observation import observation_scaling
 from h2df_agent.policy import load_policy, observer_model, plant_sha256, policy_layout
 from h2df_agent.reference import ReferenceConfig, generate_load_reference, read_load_cycle_csv
 from h2df_agent.selector import FALLBACK, HOLD, OPERATING_STATES, Decision, EngineInput, Selector, SelectorConfig
 from h2df_agent.shield import ABSOLUTE, actuation_to_action
-from h2df_plant import signals
-from h2df_plant.bag import BagWriter, message_class
+from h2df_plant.bag import BagWriter
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
-from h2df_plant.stamps import stamp_from_ns
-from h2df_plant.topics import ACTUATION_TOPIC, BAG_DIR, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC
-from h2df_plant.virtual_engine import fuel_energy, open_loop
-from tqdm import tqdm
+from h2df_plant.topics import BAG_DIR
 
-from h2df_training.env import EnvConfig, H2dfBatch, VirtualEngineCore, make_plant_core, policy_env_config
-from h2df_training.metrics import closed_loop_metrics, percentile_summary, variability_floor
-
-matplotlib.use("Agg")
-from matplotlib import pyplot as plt  # noqa: E402  (after choosing the non-interactive backend)
-
-EngineCycle = message_class(MESSAGE_TYPES[ENGINE_CYCLE_TOPIC])
-Actuation = message_class(MESSAGE_TYPES[ACTUATION_TOPIC])
-LoadReference = message_class(MESSAGE_TYPES[REFERENCE_TOPIC])
-Header = message_class("std_msgs/msg/Header")
-
-CYCLE_NS = round(signals.CYCLE_TIME_S * 1e9)
+from h2df_training.env import EnvConfig, H2dfBatch, policy_env_config
+from h2df_training.episode_bag import EngineCycle, LoadReference, declare_episode_topics, write_episode
+from h2df_training.episode_plot import plot_episode
+from h2df_training.metrics import percentile_summary
+from h2df_training.plant_cores import VirtualEngineCore, make_plant_core
+from h2df_training.rollout import episode_metrics, plant_variability_floor, run_closed_loop
+from h2df_training.run_files import new_run_dir, write_json
 
 
 @dataclass(frozen=True)
@@ -88,184 +76,6 @@ class ValidationConfig:
         if self.n_cycles < 1:
             raise ValueError(f"n_cycles must be at least 1, got {self.n_cycles}")
         object.__setattr__(self, "noise_std", tuple(float(v) for v in self.noise_std))
-
-
-@dataclass
-class Rollout:
-    """n closed-loop episodes of T cycles, cycle by cycle (arrays (n, T, ...)), and the settled start before them.
-
-    Cycle t + 1 of an episode (index t) ran with the load request
-    ``reference[:, t]``; the policy's ``action[:, t]`` answered the cycle before
-    it and went through the shield to ``applied[:, t]``, which gave the
-    true ``outputs[:, t]``, seen as ``measured[:, t]``.
-    """
-
-    reference: np.ndarray
-    """(n, T) load request of each cycle [bar]."""
-    action: np.ndarray
-    """(n, T, 4) the policy's action in [-1, 1]."""
-    applied: np.ndarray
-    """(n, T, 4) the actuation applied (after the shield), message units."""
-    shield_flags: np.ndarray
-    """(n, T) ``Actuation.SHIELD_*`` bits of the applied actuation."""
-    outputs: np.ndarray
-    """(n, T, 4) the plant's outputs [IMEP bar, NOx ppm, soot mg/m^3, MPRR bar/deg]."""
-    measured: np.ndarray
-    """(n, T, 4) the outputs as the policy saw them (with the configured noise)."""
-    reward_terms: np.ndarray
-    """(n, T, len(RewardTerms.NAMES)) each reward term per cycle."""
-    h2_energy_share_pct: np.ndarray | None
-    """(n, T) hydrogen energy share [%] where the plant models it, else ``None``."""
-    start_measured: np.ndarray
-    """(n, 4) the outputs of the settled cycle 0 the first action answers."""
-    start_applied: np.ndarray
-    """(n, 4) the actuation of cycle 0."""
-    compute_s: np.ndarray
-    """(T,) wall time of each controller call [s] (one call acts for all n engines)."""
-
-    @property
-    def cycles(self) -> int:
-        """Cycles per episode, T."""
-        return self.reference.shape[1]
-
-
-def run_closed_loop(act: Callable[[np.ndarray], np.ndarray], batch: H2dfBatch,
-                    rngs: Sequence[np.random.Generator], reference: np.ndarray | None = None,
-                    progress: bool = False) -> Rollout:
-    """Run one episode of every engine of ``batch`` with ``act`` (observations (n, d) -> actions (n, 4)).
-
-    ``rngs`` (one per engine) draw the plant's randomness and the noise, and
-    the load reference unless ``reference`` (n, T + 1) is given (the last
-    column is only the final observation's 'reference now').
-    """
-    observation = batch.reset(rngs, reference=reference)
-    n, cycles = batch.n, batch.config.episode_cycles
-    start_measured, start_applied = batch.measured.copy(), batch.applied.copy()
-    action, applied, outputs, measured = (np.empty((n, cycles, len(signals.ACTUATORS))) for _ in range(4))
-    shield_flags = np.empty((n, cycles), np.uint32)
-    terms = np.empty((n, cycles, len(RewardTerms.NAMES)))
-    share = None if batch.core.h2_energy_share_pct is None else np.empty((n, cycles))
-    compute_s = np.empty(cycles)
-    for t in tqdm(range(cycles), desc="closed loop", unit="cycle", disable=not progress):
-        start = time.perf_counter()
-        action[:, t] = act(observation)
-        compute_s[t] = time.perf_counter() - start
-        observation = batch.step(action[:, t])
-        applied[:, t], shield_flags[:, t] = batch.applied, batch.shield_flags
-        outputs[:, t], measured[:, t] = batch.outputs, batch.measured
-        terms[:, t] = batch.terms.values.T
-        if share is not None:
-            share[:, t] = batch.core.h2_energy_share_pct
-    return Rollout(reference=batch.reference[:, :cycles].copy(), action=action, applied=applied,
-                   shield_flags=shield_flags, outputs=outputs, measured=measured, reward_terms=terms,
-                   h2_energy_share_pct=share, start_measured=start_measured, start_applied=start_applied,
-                   compute_s=compute_s)
-
-
-def episode_metrics(rollout: Rollout, index: int = 0, fuel_params=None) -> dict:
-    """Tracking, limits, means, fuel use, return and shield activity of episode ``index``.
-
-    ``fuel_params`` (the virtual engine's parameters) adds the injected fuel
-    masses from its injector model; the GRU plant does not model them.
-    """
-    share = rollout.h2_energy_share_pct
-    metrics = closed_loop_metrics(rollout.reference[index], rollout.outputs[index], rollout.applied[index],
-                                  rollout.shield_flags[index], None if share is None else share[index])
-    if fuel_params is not None:
-        main, pilot, h2 = fuel_energy(fuel_params, rollout.applied[index])
-        metrics["fuel"]["diesel_mg_per_cycle"] = float(np.mean(main + pilot) / fuel_params.lhv_diesel_j_per_mg)
-        metrics["fuel"]["h2_mg_per_cycle"] = float(np.mean(h2) / fuel_params.lhv_h2_j_per_mg)
-    return {**metrics, "return": float(rollout.reward_terms[index, :, -1].sum()),
-            "reward_terms": dict(zip(RewardTerms.NAMES, rollout.reward_terms[index].sum(axis=0).tolist()))}
-
-
-def plant_variability_floor(rollout: Rollout, virtual_engine=None, index: int = 0) -> dict:
-    """:func:`h2df_training.metrics.variability_floor` of episode ``index``: the IMEP the plant gave against its
-    mean response to the same actuation (the virtual engine's without variability, for ``virtual_engine``
-    its parameters; a plant without variability is its own mean response: the floor is zero)."""
-    imep = rollout.outputs[index, :, 0]
-    mean_response = imep
-    if virtual_engine is not None:
-        actuation = np.concatenate([rollout.start_applied[index][None], rollout.applied[index]])
-        mean_response = open_loop(virtual_engine, actuation)[0][1:, 0]
-    return variability_floor(rollout.reference[index], imep, mean_response)
-
-
-def declare_episode_topics(bag: BagWriter) -> None:
-    """Declare the three topics :func:`write_episode` writes."""
-    for topic in (REFERENCE_TOPIC, ENGINE_CYCLE_TOPIC, ACTUATION_TOPIC):
-        bag.add_topic(topic, MESSAGE_TYPES[topic])
-
-
-def write_episode(bag: BagWriter, rollout: Rollout, index: int, agent: str, frame_id: str,
-                  reference_origin: int, source: int, first_cycle: int = 0,
-                  decisions: Sequence[Decision] | None = None) -> int:
-    """Write episode ``index`` cycle by cycle into ``bag`` (topics declared); return the next free cycle number.
-
-    Cycle ``first_cycle`` is the settled start; cycle ``first_cycle + t + 1``
-    is index t of the rollout. Per cycle k: its ``LoadReference`` and the
-    ``Actuation`` for it (answering k - 1), stamped at the start of k, and the
-    ``EngineCycle`` (measured outputs, applied actuation), stamped at its end,
-    as the node graph publishes them. The actuation's source is ``agent``,
-    or with ``decisions`` (the selector's, one per index) each decision's
-    source and agent, as the selector node publishes them.
-    """
-    share = rollout.h2_energy_share_pct
-    reference = np.concatenate([rollout.reference[index, :1], rollout.reference[index]])
-    measured = np.concatenate([rollout.start_measured[index][None], rollout.measured[index]])
-    applied = np.concatenate([rollout.start_applied[index][None], rollout.applied[index]])
-    for t in range(rollout.cycles + 1):
-        cycle = first_cycle + t
-        start_ns, end_ns = cycle * CYCLE_NS, (cycle + 1) * CYCLE_NS
-        bag.write(REFERENCE_TOPIC, start_ns, LoadReference(
-            header=Header(stamp=stamp_from_ns(start_ns), frame_id=frame_id), cycle=cycle, origin=reference_origin,
-            imep_ref_bar=float(reference[t])))
-        if t > 0:
-            decision = decisions[t - 1] if decisions is not None else None
-            bag.write(ACTUATION_TOPIC, start_ns, Actuation(
-                header=Header(stamp=stamp_from_ns(start_ns), frame_id=frame_id), cycle=cycle, answers_cycle=cycle - 1,
-                source=Actuation.SOURCE_AGENT if decision is None else decision.source,
-                agent=agent if decision is None else decision.agent,
-                **{f: float(v) for f, v in zip(signals.ACTUATOR_FIELDS, applied[t])},
-                shield_flags=int(rollout.shield_flags[index, t - 1])))
-        bag.write(ENGINE_CYCLE_TOPIC, end_ns, EngineCycle(
-            header=Header(stamp=stamp_from_ns(end_ns), frame_id=frame_id), cycle=cycle, source=source,
-            **{f: float(v) for f, v in zip(signals.OUTPUT_FIELDS, measured[t])},
-            **{f: float(v) for f, v in zip(signals.ACTUATOR_FIELDS, applied[t])},
-            engine_speed_rpm=signals.ENGINE_SPEED_RPM,
-            h2_energy_share_pct=float(share[index, t - 1]) if share is not None and t > 0 else float("nan"),
-            ca50_deg=float("nan"), load_request_valid=False, load_request_imep_bar=float("nan"),
-            status_flags=EngineCycle.STATUS_RL_ACTIVE if t > 0 else 0, safety_stop_flags=0))
-    return first_cycle + rollout.cycles + 1
-
-
-def plot_episode(path: pathlib.Path, rollout: Rollout, index: int = 0, title: str = "") -> None:
-    """The paper's validation figure: reference and IMEP, the four actuators, NOx and MPRR with their limits."""
-    time_s = (np.arange(rollout.cycles) + 1) * signals.CYCLE_TIME_S
-    panels = 2 + len(signals.ACTUATORS) + 1
-    figure, axes = plt.subplots(panels, 1, figsize=(12, 2.0 * panels), sharex=True)
-    imep = signals.output("imep")
-    axes[0].plot(time_s, rollout.reference[index], color="k", lw=1.0, ls="--", label="reference")
-    axes[0].plot(time_s, rollout.outputs[index, :, 0], color="tab:blue", lw=0.8, label="IMEP")
-    axes[0].set_ylabel(f"IMEP [{imep.unit}]")
-    axes[0].legend(loc="upper right", ncol=2)
-    for ax, i, a in zip(axes[1:], range(len(signals.ACTUATORS)), signals.ACTUATORS):
-        ax.plot(time_s, rollout.applied[index, :, i], color="tab:green", lw=0.8)
-        ax.axhline(a.lower, color="0.6", lw=0.6, ls=":")
-        ax.axhline(a.upper, color="0.6", lw=0.6, ls=":")
-        ax.set_ylabel(f"{a.name} [{a.unit}]")
-    for ax, name in zip(axes[-2:], ("nox", "mprr")):
-        o = signals.output(name)
-        ax.plot(time_s, rollout.outputs[index, :, signals.OUTPUT_NAMES.index(name)], color="tab:purple", lw=0.8)
-        ax.axhline(o.hard_limit, color="tab:red", lw=1.0, label="hard limit")
-        ax.axhline(o.soft_limit, color="tab:orange", lw=1.0, ls="--", label="soft limit")
-        ax.set_ylabel(f"{name} [{o.unit}]")
-        ax.legend(loc="upper right", ncol=2)
-    axes[-1].set_xlabel("time [s]")
-    figure.suptitle(title)
-    figure.tight_layout()
-    figure.savefig(path, dpi=110)
-    plt.close(figure)
 
 
 def validation_reference(reference: str | pathlib.Path, config: ValidationConfig) -> tuple[np.ndarray, int]:
@@ -299,7 +109,7 @@ def validate(policy_dir: str | pathlib.Path, plant: str | pathlib.Path, referenc
     ``run_dir`` exists and :class:`PolicyArtifactError` for an unusable policy,
     before running.
     """
-    run_dir = _new_run_dir(run_dir)
+    run_dir = new_run_dir(run_dir)
     policy = load_policy(policy_dir)
     load_cycle, origin = validation_reference(reference, config)
     model = observer_model(policy, observer)
@@ -370,7 +180,7 @@ def validate_mpc(plant: str | pathlib.Path, reference: str | pathlib.Path, confi
     the shipped plant, on which the shipped policies were trained). The
     metrics add the solver's statistics (:meth:`NmpcActor.summary`) under ``"mpc"``.
     """
-    run_dir = _new_run_dir(run_dir)
+    run_dir = new_run_dir(run_dir)
     load_cycle, origin = validation_reference(reference, config)
     model = pathlib.Path(model) if model is not None else DEFAULT_PLANT_DIR
     nmpc = GruNmpc(load_plant(model), nmpc_config)
@@ -455,7 +265,7 @@ def validate_cascade(plant: str | pathlib.Path, reference: str | pathlib.Path, c
     bag's ``Actuation`` carries each cycle's source, agent and the selector's
     shield flags.
     """
-    run_dir = _new_run_dir(run_dir)
+    run_dir = new_run_dir(run_dir)
     load_cycle, origin = validation_reference(reference, config)
     model = pathlib.Path(model) if model is not None else DEFAULT_PLANT_DIR
     policies = {name: (policies or {}).get(name) or shipped_policy(name) for name in selector_config.agents}
@@ -471,14 +281,6 @@ def validate_cascade(plant: str | pathlib.Path, reference: str | pathlib.Path, c
                 "env": dataclasses.asdict(batch.config)}
     return _run_validation(actor, batch, load_cycle, origin, config, run_dir, "cascade", head, resolved, progress,
                            extra=actor.summary, decisions=actor.decisions)
-
-
-def _new_run_dir(run_dir: str | pathlib.Path) -> pathlib.Path:
-    """``run_dir`` as a path, if it does not exist yet (``FileExistsError`` otherwise)."""
-    run_dir = pathlib.Path(run_dir)
-    if run_dir.exists():
-        raise FileExistsError(f"{run_dir} exists; a run directory is never overwritten: choose another --out")
-    return run_dir
 
 
 def _run_validation(act: Callable[[np.ndarray], np.ndarray], batch: H2dfBatch, load_cycle: np.ndarray, origin: int,
@@ -519,9 +321,3 @@ def _run_validation(act: Callable[[np.ndarray], np.ndarray], batch: H2dfBatch, l
                  f"{metrics['imep_rmse_bar']:.3f} bar, {metrics['cycles_above_any_hard_limit']} cycles above a hard "
                  "limit")
     return metrics
-
-
-def write_json(path: pathlib.Path, content) -> None:
-    """``content`` as indented JSON (NaN refused: absent values are ``null``)."""
-    path.write_text(json.dumps(content, indent=2, allow_nan=False) + "\n")
-
