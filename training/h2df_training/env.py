@@ -82,11 +82,11 @@ class EnvConfig:
     noise_std: tuple[float, float, float, float] = (0.1, 20.0, 0.02, 0.5)
     """Standard deviation of the Gaussian noise on the measured [IMEP bar, NOx ppm, soot mg/m^3, MPRR bar/deg]
     the agent sees (and the observer is fed): about 2 to 6 % of each output's 5th..95th percentile span."""
-    variability_rel: tuple[float, float, float, float] = (0.02, 0.05, 0.15, 0.15)
+    variability_rel: tuple[float, float, float, float] = (0.035, 0.08, 0.2, 0.2)
     """Cycle-to-cycle variability of the GRU plant's [IMEP, NOx, soot, MPRR]: the standard deviation of the
-    log-normal factor on each (0.12 bar at 6 bar IMEP); zeros: none. About half what the virtual engine has
-    (fitted to Test_502's residuals), so that the policy learns to live with it without the virtual engine's
-    own statistics."""
+    log-normal factor on each (0.21 bar at 6 bar IMEP); zeros: none. IMEP's as large as the virtual engine's
+    (fitted to Test_502's residuals), the others a little smaller: with half of it, the policies followed the
+    virtual engine's variability with the hydrogen injector (docs/control.md)."""
     variability_autocorrelation: tuple[float, float, float, float] = (0.75, 0.9, 0.7, 0.5)
     """Lag-one autocorrelation of that variability, per output."""
     start_actuation: tuple[float, float, float, float] = tuple(signals.BASE_CALIBRATION)

@@ -71,21 +71,23 @@ class ObjectiveConfig:
     q_mprr: float = 10.0
     """Q weight of squared scaled MPRR: 8 bar/deg costs 0.028, 12 bar/deg 0.068; one bar/deg more at
     8 bar/deg costs as much as going from 0.2 to 0.23 bar tracking error."""
-    q_emissions: float = 0.5
-    """Q weight of the squared scaled NOx plus squared scaled soot: 600 ppm NOx costs 0.08, and 100 ppm less
-    is worth as much as going from 0.2 to 0.28 bar tracking error; soot adds little (0.3 mg/m^3 costs
-    0.0004: its published scale is wide)."""
+    q_emissions: float = 0.1
+    """Q weight of the squared scaled NOx plus squared scaled soot: 600 ppm NOx costs 0.016; soot adds little
+    (0.3 mg/m^3 costs 0.0001: its published scale is wide). Five times less than the first choice, 0.5, which
+    kept the hydrogen injector where it hardly moves the load, to save NOx, and left the slow diesel injector
+    to follow every step (docs/control.md)."""
     beta: float = 1.0
     """Weight of the control-effort term as a whole."""
-    r_actuators: tuple[float, float, float, float] = (0.01, 0.01, 0.01, 0.01)
+    r_actuators: tuple[float, float, float, float] = (0.01, 0.01, 0.01, 0.0)
     """R weights of the squared scaled actuators [doi_main, p2m, soi_main, doi_h2]; scaled actuators lie in
-    about 0..1, so effort costs at most about 0.04 per cycle: a mild preference for less fuel and lower
-    settings that never outweighs tracking."""
-    c_change: tuple[float, float, float, float] = (0.05, 0.01, 0.01, 0.05)
+    about 0..1, so effort costs at most about 0.03 per cycle: a mild preference for less diesel and lower
+    settings that never outweighs tracking. None on hydrogen, the fuel the engine is meant to burn."""
+    c_change: tuple[float, float, float, float] = (0.05, 0.01, 0.01, 0.3)
     """C weights of the squared change of each actuator per cycle in units of its rate limit [doi_main, p2m,
-    soi_main, doi_h2]. A full-rate swing of both injection durations costs 0.1 per cycle, as much as a 0.4 bar
-    tracking error: more than a swing could gain in tracking, little beside the cost of a load step not yet
-    met (a 1 bar error costs 0.65). The two timings barely move the load and cost less to move."""
+    soi_main, doi_h2]. A full-rate swing of DOI H2 costs 0.3 per cycle, as much as a 0.6 bar tracking error:
+    more than following cycle-to-cycle variability could gain, little beside the cost of a load step not yet
+    met (a 1 bar error costs 0.81). DOI main moves the load six times slower per step and costs less to move;
+    the two timings barely move the load."""
     staging_gain: float = 0.0025
     """The paper's constant: the bonus for tracking errors of 0.1 to 1 bar; tenfold per decade below."""
     staging_error_floor_bar: float = 0.01
