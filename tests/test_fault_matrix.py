@@ -84,8 +84,7 @@ DELAY_S = 0.06
 DELAY_FRACTION = 0.2
 LATE_FROM, LATE_S = 80, 0.1
 """TD3 answers every cycle from LATE_FROM this late: past the selector's deadline (0.04 s) and longer than a cycle,
-so that it falls further behind every cycle (its queue keeps the newest 50), never in time however busy the
-machine."""
+never in time however busy the machine."""
 INF_FROM = 115
 
 

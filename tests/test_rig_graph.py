@@ -94,11 +94,8 @@ def replay(runs, cascade):
 def faults(runs):
     """ppo's policy emits NaN from FAULT_FROM_CYCLE; td3 is killed at KILL_AT_CYCLE: (run dir, metrics, kill cycle)."""
     run_dir = runs / "faults"
-    # The plant's lockstep deadline is 1 s, not 0.2 s: right after td3's SIGKILL the graph stalled past 0.2 s in
-    # about one run of five (DDS dropping the dead participant), and the plant then held its actuation for a cycle.
-    # What is asserted is counted in cycles, not seconds.
     config = RigConfig(plant="gru", cycles=CYCLES, overrides=(
-        "agent_ppo.fault=nan", f"agent_ppo.fault_start_cycle={FAULT_FROM_CYCLE}", "plant.deadline_s=1.0"))
+        "agent_ppo.fault=nan", f"agent_ppo.fault_start_cycle={FAULT_FROM_CYCLE}"))
     with RigRun(plan_graph(config, run_dir)) as run:
         run.wait(until_cycle=KILL_AT_CYCLE, progress=False)
         run.process("agent_td3").kill()
@@ -374,11 +371,18 @@ def test_nan_policy_and_killed_agent_leave_the_loop_within_one_cycle(faults):
     assert all(s.chosen != "ppo" for k, s in statuses.items() if k >= FAULT_FROM_CYCLE), \
         "ppo drove with a NaN candidate"
     assert any("finite" in s.rejections[list(s.candidates).index("ppo")] for s in statuses.values())
-    last_td3 = max(c.cycle for c in messages(run_dir, CANDIDATE_TOPIC) if c.agent == "td3")
+    # td3's last candidate: in the bag, or on record in a decision only (one lost between the dying agent and the
+    # recorder: the selector got it, the recorder did not)
+    offered = [k for k, s in statuses.items() if s.offered[list(s.candidates).index("td3")]]
+    last_td3 = max([c.cycle for c in messages(run_dir, CANDIDATE_TOPIC) if c.agent == "td3"] + offered)
     assert KILL_AT_CYCLE <= killed_after and KILL_AT_CYCLE <= last_td3 < CYCLES - 20
     for k in range(last_td3 + 1, CYCLES + 1):   # from the first cycle without td3 on: the fallback, every cycle
         assert k in statuses, f"no decision for cycle {k}"
         assert statuses[k].chosen == FALLBACK, f"cycle {k}: {statuses[k].chosen} ({statuses[k].reason})"
+    assert metrics["plant_fallback_cycles"] == 0, "the plant held its actuation: no decision came within its deadline"
+    chosen = statuses[last_td3]
+    if chosen.chosen == "td3":   # the last candidate td3 drove with is on record in the decision itself
+        assert chosen.chosen_answers_cycle == last_td3 - 1 and math.isfinite(chosen.chosen_doi_main_ms)
     for command in messages(run_dir, ACTUATION_TOPIC):   # nothing non-finite or out of bounds reached the plant
         u = np.array([getattr(command, f) for f in signals.ACTUATOR_FIELDS])
         assert np.all(np.isfinite(u))

@@ -5,10 +5,12 @@
 - ``mode``: ``gru`` (the learned GRU surrogate of ``plant``) or ``replay`` (the
   ``EngineCycle`` stream of ``bag``, in cycle order, for regression runs).
 - ``clock``: ``realtime`` ticks every 0.08 s and applies whatever actuation
-  arrived last (as the MABX does); ``lockstep`` publishes cycle k, waits for the
-  ``Actuation`` for cycle k+1 up to ``deadline_s``, and then runs cycle k+1. A
-  missed deadline applies the documented fallback: the last applied actuation
-  is held and the cycle carries ``STATUS_FALLBACK_APPLIED``.
+  arrived for it (as the MABX does); ``lockstep`` publishes cycle k, waits for the
+  ``Actuation`` for cycle k+1 up to ``deadline_s``, and then runs cycle k+1.
+  Either way a cycle without its actuation in time applies the documented
+  fallback: the last applied actuation is held and the cycle carries
+  ``STATUS_FALLBACK_APPLIED`` (``cycles_without_actuation`` on /diagnostics);
+  an actuation for a cycle that ran already is ignored (``ignored_actuations``).
 - ``noise_std``: standard deviation of measurement noise on [IMEP, NOx, soot,
   MPRR] in message units (gru mode), ``seed`` its seed.
 - ``n_cycles``: stop after this many cycles (0: run until stopped); the node
@@ -117,15 +119,17 @@ class PlantNode(Node):
         self._run_cycle(None)
 
     def _on_actuation(self, actuation: Actuation) -> None:
+        """Keep the actuation for the next cycle (in lockstep run that cycle now); one for another cycle, a cycle
+        that ran already, is late: ignored and counted, as the MABX does."""
         expected = None if self._last_cycle is None else self._last_cycle + 1
-        if self._clock_mode == "realtime":
-            self._pending = actuation
-        elif expected is not None and actuation.cycle == expected:
+        if expected is None or actuation.cycle != expected:
+            self._ignored_actuations += 1
+        elif self._clock_mode == "realtime":
+            self._pending = actuation   # applied when the cycle's tick comes
+        else:
             self._pending = actuation
             self._run_cycle(self._take_pending())
             self._tick_timer.reset()   # the deadline of the next cycle starts now
-        else:
-            self._ignored_actuations += 1
 
     def _take_pending(self) -> np.ndarray | None:
         if self._pending is None:
@@ -137,7 +141,7 @@ class PlantNode(Node):
     def _on_tick(self) -> None:
         """Real time: the cycle ends now. Lockstep: the deadline passed without an actuation."""
         u = self._take_pending()
-        if u is None and self._clock_mode == "lockstep" and self._last_cycle is not None:
+        if u is None and self._last_cycle is not None:
             self._fallback_cycles += 1
         self._run_cycle(u)
 
@@ -171,7 +175,7 @@ class PlantNode(Node):
         self._diagnostics.publish(Health(
             OK if self._started else WARN, "running" if self._started else "waiting for subscribers",
             {"cycles_published": self._published, "last_cycle": self._last_cycle,
-             "lockstep_deadline_misses": self._fallback_cycles, "ignored_actuations": self._ignored_actuations}))
+             "cycles_without_actuation": self._fallback_cycles, "ignored_actuations": self._ignored_actuations}))
 
 
 def main(args: list[str] | None = None) -> None:

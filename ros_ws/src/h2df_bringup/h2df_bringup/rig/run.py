@@ -42,10 +42,13 @@ choice: on a busy computer the agents and the selector, whose turnaround counts,
 has a whole cycle to write and the reference answers two cycles ahead (docs/graph.md, Latency)."""
 BACKGROUND_NICE = 10
 """How much lower (``nice -n``) the background nodes run."""
-CYCLE_CRITICAL_ROLES = (Role.AGENT, Role.SELECTOR)
+CYCLE_CRITICAL_ROLES = (Role.AGENT, Role.SELECTOR, Role.SOURCE, Role.MABX)
 """With ``--clock realtime``, roles whose nodes run under the real-time scheduler (SCHED_FIFO) at
 ``CYCLE_CRITICAL_PRIORITY`` where the runner may set it (root or CAP_SYS_NICE; else at the usual priority, with a
-warning), another deployment choice: no other process of the computer preempts them within a cycle."""
+warning), another deployment choice: no other process of the computer preempts them within a cycle. The agents
+and the selector answer each cycle; the plant node or the bridge with the virtual MABX stand for the engine's own
+real-time controller, which runs each cycle on time and drops a report older than the bridge's 0.04 s deadline (on
+a busy computer at the usual priority, a late tick or a late report was a cycle on the fallback)."""
 CYCLE_CRITICAL_PRIORITY = 10
 
 
