@@ -96,7 +96,7 @@ def test_a_missing_agent_costs_no_wait_past_the_deadline(core, engine_cycles):
         assert core.silent == {"td3"} and core.awaited() == ("ppo",)
     assert (core.counts["decisions"], core.counts["decisions_at_deadline"], core.counts["silent_td3"]) == (50, 1, 1)
     assert core.counts["candidates_from_unknown_agent_sac"] == 50 and core.counts["dropped_decisions"] == 0
-    assert core.health().values["silent_agents"] == "td3"
+    assert core.health().values["silent_agents"] == "td3" and not core.reference_silent
 
 
 def test_no_agent_costs_more_than_one_deadline_in_a_row(core, engine_cycles):
@@ -233,3 +233,25 @@ def test_health_warns_while_no_agent_drives_and_counts_the_switch_to_the_fallbac
 def test_the_deadline_must_be_a_positive_time(plant, deadline_s):
     with pytest.raises(ValueError, match="deadline_s=.* must be a positive number of seconds"):
         SelectorCore(Selector(SelectorConfig(agents=AGENTS), plant, load_fallback_map()), deadline_s)
+
+
+def test_a_missing_request_costs_one_deadline_and_a_late_one_makes_it_awaited_again(core, engine_cycles):
+    """The reference is gone after cycle 1: the decision for 2 waits for its deadline and repeats the last request,
+    the next ones come as soon as the candidates are in; a request (late, for a decided cycle) ends that."""
+    t = 0
+    for engine in engine_cycles[:4]:
+        t = engine.cycle * 80 * MS
+        core.on_engine_cycle(engine, t)
+        if engine.cycle == 0:
+            core.on_reference(1, 6.5, t + 1 * MS)
+        core.on_candidate("td3", engine.cycle + 1, engine.applied, t + 2 * MS)
+        decided = core.on_candidate("ppo", engine.cycle + 1, engine.applied, t + 3 * MS)
+        if engine.cycle == 1:   # no request for cycle 2: decided at the deadline, with the one for cycle 1 repeated
+            assert decided is None and core.reference_silent is False
+            decided = core.on_deadline(core.deadline_ns)
+            assert decided.last_input_ns - t == DEADLINE_NS and core.reference_silent
+        assert decided is not None and decided.decision.reference_bar == 6.5
+    assert core.counts["silent_reference"] == 1 and core.counts["decisions_at_deadline"] == 1
+    core.on_reference(3, 7.0, t + 4 * MS)   # for a cycle decided already: late, but the reference is back
+    assert core.counts["late_references"] == 1 and not core.reference_silent
+    assert core.health().values["reference_silent"] is False

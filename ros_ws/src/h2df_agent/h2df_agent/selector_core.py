@@ -11,7 +11,8 @@ its cycle no wait past the deadline. The awaited agents are the configured ones,
 when the fallback is forced, less the silent ones: an agent whose candidate was missing from a decision is
 silent, and no later decision waits for it, until a candidate of its own arrives again (in time or late). So an
 agent that died costs one cycle's wait to the deadline, and none after it; a late candidate is still taken if it
-comes before the decision.
+comes before the decision. The request is awaited the same way: after a decision without its request (the
+reference node gone), none waits for one until a request arrives again.
 
 What does not fit is counted (:attr:`~SelectorCore.counts`, the values of :meth:`~SelectorCore.health`):
 
@@ -21,7 +22,8 @@ What does not fit is counted (:attr:`~SelectorCore.counts`, the values of :meth:
 - ``candidates_from_unknown_agent_<agent>``: a candidate of an agent that is not configured;
 - ``decisions``, ``decisions_at_deadline``, ``cycles_<chosen>`` and ``rejected_<agent>_<reason>`` for what was
   decided;
-- ``silent_<agent>``: the times ``agent`` fell silent (its candidate missing from a decision, none since).
+- ``silent_<agent>``, ``silent_reference``: the times an agent or the reference fell silent (its candidate or
+  request missing from a decision, none since).
 
 Requests and candidates are kept for at most :data:`WINDOW` cycles not yet decided. Times are monotonic
 nanoseconds, given by the caller.
@@ -95,6 +97,7 @@ class SelectorCore:
         self._references: dict[int, float] = {}                       # cycle -> request [bar]
         self._candidates: dict[int, dict[str, Offer]] = {}            # cycle -> agent -> its candidate
         self._silent: set[str] = set()                                # agents not heard since a decision missed them
+        self._reference_silent = False                                # no request since a decision missed its own
 
     @property
     def deadline_ns(self) -> int | None:
@@ -105,6 +108,11 @@ class SelectorCore:
     def silent(self) -> frozenset[str]:
         """The agents no decision waits for: a decision missed their candidate, and none of theirs came since."""
         return frozenset(self._silent)
+
+    @property
+    def reference_silent(self) -> bool:
+        """Whether no decision waits for the request: a decision missed its request, and none came since."""
+        return self._reference_silent
 
     def awaited(self) -> tuple[str, ...]:
         """The agents whose candidates a decision waits for (the silent ones left out)."""
@@ -125,7 +133,9 @@ class SelectorCore:
         return self._decide_if_complete(now_ns)
 
     def on_reference(self, cycle: int, imep_ref_bar: float, now_ns: int) -> Decided | None:
-        """Take the load request for ``cycle``; the pending decision if it completes it."""
+        """Take the load request for ``cycle``; the pending decision if it completes it. Any request, a late one too,
+        makes the request awaited again."""
+        self._reference_silent = False
         if self._decided is not None and cycle <= self._decided:
             self.counts["late_references"] += 1
             return None
@@ -168,6 +178,7 @@ class SelectorCore:
         return Health(level, text, {"force": self.selector.force, "last_cycle": last.cycle if last else None,
                                     "operating_state": last.operating_state if last else "",
                                     "silent_agents": " ".join(sorted(self._silent)),
+                                    "reference_silent": self._reference_silent,
                                     **dict(sorted(self.counts.items()))})
 
     def _decide_if_complete(self, now_ns: int) -> Decided | None:
@@ -176,7 +187,7 @@ class SelectorCore:
             return None
         cycle = self._pending.engine.cycle + 1
         arrived = self._candidates.get(cycle, {})
-        if cycle in self._references and all(agent in arrived for agent in self.awaited()):
+        if (cycle in self._references or self._reference_silent) and all(a in arrived for a in self.awaited()):
             return self._decide(now_ns)
         return None
 
@@ -188,6 +199,9 @@ class SelectorCore:
                                         {agent: offer.actuation for agent, offer in offered.items()})
         self._decided = cycle
         missed = [agent for agent in self.awaited() if agent not in offered]
+        if cycle not in self._references and not self._reference_silent:
+            self._reference_silent = True
+            self.counts["silent_reference"] += 1
         self._silent.difference_update(offered)
         self._silent.update(missed)
         for agent in missed:
