@@ -141,7 +141,8 @@ def trial(profile: pathlib.Path | None, before_s: float, after_s: float, work: p
     before = [d for t, d in result["durations"] if t < killed_s]
     after = [(t - killed_s, d) for t, d in result["durations"] if t >= killed_s]
     slowest_s, slowest = max(after, key=lambda pair: pair[1])
-    return {"port_rebuilds_after_kill": rebuilds, "slow_publishes_before_kill": sum(d > SLOW_S for d in before), "publishes_before_kill": len(before),
+    return {"port_rebuilds_after_kill": rebuilds,
+            "slow_publishes_before_kill": sum(d > SLOW_S for d in before), "publishes_before_kill": len(before),
             "max_ms_before_kill": round(max(before) * 1e3, 1),
             "slow_publishes_after_kill": sum(d > SLOW_S for _, d in after), "publishes_after_kill": len(after),
             "max_ms_after_kill": round(slowest * 1e3, 1), "slowest_after_kill_s": round(slowest_s, 2),

@@ -132,7 +132,8 @@ def agents(request, runs) -> RealtimeRun:
 def link(runs) -> RealtimeRun:
     """20 % of the reports lost in LOSS_FROM..LOSS_UNTIL; the bridge killed at BRIDGE_KILL_AT and restarted."""
     config = realtime_config("mabx", UNTIL_STOPPED, f"virtual_mabx.drop_fraction={LOSS}",
-                             f"virtual_mabx.faults_from_cycle={LOSS_FROM}", f"virtual_mabx.faults_until_cycle={LOSS_UNTIL}")
+                             f"virtual_mabx.faults_from_cycle={LOSS_FROM}",
+                             f"virtual_mabx.faults_until_cycle={LOSS_UNTIL}")
     with RigRun(plan_graph(config, runs / "link")) as run:
         run.wait(until_cycle=BRIDGE_KILL_AT, progress=False)
         run.kill("mabx_bridge")

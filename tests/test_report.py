@@ -54,7 +54,8 @@ def status(k: int, chosen: str, interventions: int, turnaround_us: float, offere
     agent = chosen in ("ppo", "td3")
     return SelectorStatus(header=header(), cycle=k, answers_cycle=k - 1, source=0, chosen=chosen, leader="ppo",
                           reason="test", operating_state="steady", candidates=["ppo", "td3"], rejections=["", ""],
-                          offered=np.array(offered), predicted_costs=np.array([1.0, 2.0]), reference_imep_bar=reference_bar,
+                          offered=np.array(offered), predicted_costs=np.array([1.0, 2.0]),
+                          reference_imep_bar=reference_bar,
                           chosen_answers_cycle=k - 1 if agent else 0, chosen_doi_main_ms=0.3 if agent else NAN,
                           chosen_p2m_us=900.0 if agent else NAN, chosen_soi_main_deg=-3.0 if agent else NAN,
                           chosen_doi_h2_ms=3.0 if agent else NAN,
