@@ -52,7 +52,7 @@ def spin_until(node, condition, timeout_s: float) -> bool:
 
 
 def recorded_count(bag: pathlib.Path) -> int:
-    return bag_message_counts(bag)[ENGINE_CYCLE_TOPIC] if (bag / "metadata.yaml").is_file() else 0
+    return bag_message_counts(bag, [ENGINE_CYCLE_TOPIC])[ENGINE_CYCLE_TOPIC] if (bag / "metadata.yaml").is_file() else 0
 
 
 def recorded_at_rate(node, rate_per_s: float, messages: int, run_dir: pathlib.Path) -> dict:
@@ -85,7 +85,7 @@ def recorded_at_rate(node, rate_per_s: float, messages: int, run_dir: pathlib.Pa
 def throughput(node, rates: list[float], messages: int, work_dir: pathlib.Path) -> dict:
     """What the recorder keeps at each publishing rate, and the messages per second of the bag writer alone."""
     at_rates = [recorded_at_rate(node, rate, messages, work_dir / f"rate{rate:g}")
-                for rate in tqdm(rates, desc="rates", unit="rate")]
+                for rate in tqdm(rates, desc="rates", unit="rate", disable=None)]
     cdr = serialize_message(EngineCycle(cycle=0, imep_bar=6.0))
     writes = 20_000
 
@@ -152,7 +152,8 @@ def main() -> None:
         with tempfile.TemporaryDirectory() as scratch:
             work_dir = pathlib.Path(scratch)
             rate = throughput(node, args.rates, args.messages, work_dir)
-            kills = [kill_once(node, rng, work_dir, i) for i in tqdm(range(args.kills), desc="kills", unit="kill")]
+            kills = [kill_once(node, rng, work_dir, i)
+                     for i in tqdm(range(args.kills), desc="kills", unit="kill", disable=None)]
     finally:
         node.destroy_node()
         rclpy.try_shutdown()

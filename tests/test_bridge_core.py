@@ -10,7 +10,7 @@ import threading
 import numpy as np
 import pytest
 from h2df_plant import signals
-from h2df_plant.diagnostics import ERROR, OK
+from h2df_plant.diagnostics import ERROR, OK, WARN
 
 from h2df_mabx_bridge.bridge_core import DIAGNOSTICS_PERIOD_S, BridgeConfig, BridgeCore
 from h2df_mabx_bridge.codec import ActuationCommand, CodecError, CycleReport, Heartbeat, Mode, Role, decode, encode
@@ -51,7 +51,9 @@ def test_heartbeats_and_health_reports_come_on_schedule_and_a_silence_is_reporte
     core = BridgeCore(BridgeConfig(local_port=0, timeout_s=1.0, heartbeat_period_s=0.5), clock)
     try:
         heartbeats, reports = [], []
-        for step in range(57):                  # 3.5 s in steps of 1/16 s; the MABX never talks
+        for step in range(57):                  # 3.5 s in steps of 1/16 s; the MABX talks once, at 0.5 s
+            if step == 8:
+                assert core.receive(report(0, 500_000), step / 16) is not None
             due = core.due(step / 16)
             if due.heartbeat is not None:
                 heartbeats.append(decode(due.heartbeat))
@@ -59,9 +61,23 @@ def test_heartbeats_and_health_reports_come_on_schedule_and_a_silence_is_reporte
                 reports.append((step / 16, due.health.level, due.changed))
         assert len(heartbeats) == 8                                              # at 0, 0.5, ... 3.5 s
         assert all(isinstance(h, Heartbeat) and h.role == Role.HOST for h in heartbeats)
-        # at 0 and every second; at once when the timeout passed, and every second from then
-        assert reports == [(0.0, OK, False), (1.0, OK, False), (1.0625, ERROR, True), (2.0625, ERROR, False),
-                           (3.0625, ERROR, False)]
+        # at 0 and every second; at once when the timeout passed after it talked, and every second from then
+        assert reports == [(0.0, OK, False), (1.0, OK, False), (1.5625, ERROR, True), (2.5625, ERROR, False)]
+    finally:
+        core.close()
+
+
+def test_a_mabx_not_heard_yet_is_awaited_not_silent():
+    core = BridgeCore(BridgeConfig(local_port=0, timeout_s=1.0), Clock())
+    try:
+        reports = [core.due(step / 16) for step in range(57)]              # 3.5 s; the MABX never talks
+        health = [due.health for due in reports if due.health is not None]
+        assert [h.level for h in health] == [OK, OK, WARN, WARN]                 # overdue, but no fault
+        assert not any(due.changed for due in reports)                           # nothing for the log
+        assert all(h.values["state"] == "waiting" and h.values["timeouts"] == 0 for h in health)
+        assert "no datagram from the MABX" in health[-1].message
+        assert core.receive(report(0, 3_600_000), 3.6) is not None                 # it starts late: no timeout
+        assert core.health(3.7).level == OK and core.link.counters.timeouts == 0
     finally:
         core.close()
 
@@ -71,13 +87,14 @@ def test_a_mabx_that_talks_again_is_reported_at_once_and_only_fresh_reports_pass
     core = BridgeCore(BridgeConfig(local_port=0, timeout_s=1.0), clock)
     try:
         core.due(0.0)
+        assert core.receive(report(4, 100_000), 0.1) is not None
         assert core.due(1.5).health.level == ERROR
         assert core.receive(report(7, 1_500_000), 1.5) is not None
         assert core.receive(report(7, 1_500_000), 1.5) is None                  # a duplicate
         assert core.receive(report(6, 1_500_000), 1.5) is None                  # reordered
         assert core.receive(b"H2MX garbage", 1.5) is None
         due = core.due(1.6)
-        assert due.changed and due.health.level == OK and due.health.message.startswith("cycle 7, 1 forwarded")
+        assert due.changed and due.health.level == OK and due.health.message.startswith("cycle 7, 2 forwarded")
         values = due.health.values
         assert (values["state"], values["duplicates"], values["reorders"], values["rejected"]) == ("ok", 1, 1, 1)
         assert values["timeouts"] == 1

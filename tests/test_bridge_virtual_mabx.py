@@ -270,8 +270,8 @@ class ClosedLoop:
         """Virtual MABX and bridge until the MABX has run its cycles; the final (MABX, bridge) diagnostics."""
         mabx_port = free_udp_port()
         logs = f"see {log_dir}/virtual_mabx.log and {log_dir}/bridge_node.log"
-        with ros_run("h2df_mabx_bridge", "virtual_mabx", {"port": mabx_port, "clock": "lockstep", **mabx_options},
-                     log_dir) as mabx:
+        with ros_run("h2df_mabx_bridge", "virtual_mabx", {"port": mabx_port, "clock": "lockstep",
+                                                          "idle_when_finished": True, **mabx_options}, log_dir) as mabx:
             # The MABX is up (it idles until a host speaks) before the bridge starts counting its silence.
             assert wait_until(lambda: virtual_mabx.DIAGNOSTIC_NAME in self.diagnostics, 60.0, self.spin), logs
             with ros_run("h2df_mabx_bridge", "bridge_node", {"mabx_port": mabx_port, **bridge_options},
@@ -328,8 +328,8 @@ def test_closed_loop_in_lockstep_forwards_every_cycle_once_in_order(loop, tmp_pa
     mabx, bridge = loop.run({"cycles": CLEAN_CYCLES, "deadline_s": 0.3, "load_request_bar": 7.5},
                             {"local_port": bridge_port, "deadline_s": 0.25}, tmp_path, on_running=send_garbage)
     mabx, bridge = counters(mabx), counters(bridge)
-    numbers = loop.numbers()
-    assert numbers == list(range(numbers[0], CLEAN_CYCLES)) and numbers[0] < 40
+    # The bridge holds its first heartbeat, which starts the MABX, until this test subscribes: no cycle is lost.
+    assert loop.numbers() == list(range(CLEAN_CYCLES))
     # Once discovery is done our commands reach the MABX, and from then on every cycle applies them.
     first_applied = next(i for i, c in enumerate(loop.cycles) if c.status_flags & EngineCycle.STATUS_RL_ACTIVE)
     answered = loop.cycles[first_applied:]

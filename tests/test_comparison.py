@@ -61,7 +61,7 @@ def test_cascade_applies_what_the_selector_core_decides_from_the_recorded_cycles
     bag's actuation for k+1 and its source: validation wires the cores as the node graph does."""
     run_dir, _ = cascade_run
     by_topic = {topic: [] for topic in (ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, ACTUATION_TOPIC)}
-    for topic, _, message in read_messages(run_dir / "bag"):
+    for topic, _, message in read_messages(run_dir / "bag", by_topic):
         by_topic[topic].append(message)
     cycles, requests = by_topic[ENGINE_CYCLE_TOPIC], {r.cycle: r.imep_ref_bar for r in by_topic[REFERENCE_TOPIC]}
     config = SelectorConfig()

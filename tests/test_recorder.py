@@ -16,7 +16,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from h2df_plant.bag import BagWriter, bag_message_counts, message_class, read_messages, recover_bag
 from h2df_plant.diagnostics import values_of
 from h2df_plant.recorder_status import DIAGNOSTIC_NAME, RecorderStatus
-from h2df_plant.topics import ACTUATION_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC
+from h2df_plant.topics import (ACTUATION_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC,
+                               resolved)
 from h2df_plant.yaml12 import read_yaml_file
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
@@ -24,6 +25,8 @@ from mcap_ros2.decoder import DecoderFactory
 from ros_processes import ros_run, wait_until
 
 CYCLES = 60
+ENGINE_CYCLE = resolved(ENGINE_CYCLE_TOPIC)
+"""The engine cycles' topic as the bag and the recorder's status name it (the root namespace)."""
 LOCKSTEP = {"clock": "lockstep", "deadline_s": 0.02}   # no actuation arrives: the plant holds and runs at ~50 cycles/s
 
 
@@ -36,13 +39,13 @@ def mcap_read(bag, topic: str = ENGINE_CYCLE_TOPIC):
     """(decoded messages of ``topic``, whether the file has an indexed summary), read with the mcap library."""
     with open(next(bag.glob("*.mcap")), "rb") as stream:
         reader = make_reader(stream, decoder_factories=[DecoderFactory()])
-        messages = [m for _, _, _, m in reader.iter_decoded_messages(topics=[topic])]
+        messages = [m for _, _, _, m in reader.iter_decoded_messages(topics=[resolved(topic)])]
         return messages, reader.get_summary() is not None
 
 
 def engine_cycle_counts(bag) -> int:
     """EngineCycle messages in the bag as of its last flush (0 before metadata.yaml exists)."""
-    return bag_message_counts(bag)[ENGINE_CYCLE_TOPIC] if (bag / "metadata.yaml").is_file() else 0
+    return bag_message_counts(bag, [ENGINE_CYCLE_TOPIC])[ENGINE_CYCLE_TOPIC] if (bag / "metadata.yaml").is_file() else 0
 
 
 @pytest.mark.graph
@@ -61,7 +64,7 @@ def test_stopped_recorder_closes_a_bag_with_every_cycle(stop_signal, plant_dir, 
     assert rosbags_cycles(bag) == list(range(CYCLES))
     messages, indexed = mcap_read(bag)
     assert indexed and [m.cycle for m in messages] == list(range(CYCLES))
-    assert set(bag_message_counts(bag)) == set(MESSAGE_TYPES)   # every topic declared, even those nobody published
+    assert set(bag_message_counts(bag, MESSAGE_TYPES)) == set(MESSAGE_TYPES)   # every topic, even unpublished
     diagnostics = mcap_read(bag, DIAGNOSTICS_TOPIC)[0]
     assert any(status.name == "h2df_plant: plant" for m in diagnostics for status in m.status)
 
@@ -83,7 +86,7 @@ def test_killed_recorder_leaves_a_readable_bag_that_lacks_at_most_the_last_secon
     assert killed_ns - last_published_ns <= 1.0e9   # every cycle published until 1 s before the kill is there
     messages, indexed = mcap_read(bag)
     assert not indexed and [m.cycle for m in messages] == [c.cycle for c in cycles]
-    assert bag_message_counts(bag)[ENGINE_CYCLE_TOPIC] <= len(cycles)   # metadata.yaml never claims more
+    assert engine_cycle_counts(bag) <= len(cycles)   # metadata.yaml never claims more
     assert recover_bag(bag) == 0   # nothing torn: recovery leaves the bag as it is
 
 
@@ -100,21 +103,21 @@ def test_the_recorder_says_whom_it_hears_and_what_it_made_safe(plant_dir, tmp_pa
     try:
         with ros_run("h2df_bringup", "recorder_node", {"run_dir": str(tmp_path)}, tmp_path):
             assert wait_until(lambda: statuses, 30.0, spin)
-            assert statuses[-1].matched[ENGINE_CYCLE_TOPIC] == 0 and statuses[-1].recorded[ENGINE_CYCLE_TOPIC] == 0
+            assert statuses[-1].matched[ENGINE_CYCLE] == 0 and statuses[-1].recorded[ENGINE_CYCLE] == 0
             with ros_run("h2df_plant", "plant_node", {"plant": str(plant_dir), "n_cycles": CYCLES, **LOCKSTEP},
                          tmp_path) as plant:
                 assert wait_until(lambda: plant.poll() is not None, 60.0, spin)
-            assert wait_until(lambda: statuses[-1].recorded[ENGINE_CYCLE_TOPIC] == CYCLES, 10.0, spin)
+            assert wait_until(lambda: statuses[-1].recorded[ENGINE_CYCLE] == CYCLES, 10.0, spin)
     finally:
         node.destroy_node()
         rclpy.try_shutdown()
-    assert any(status.matched[ENGINE_CYCLE_TOPIC] == 1 for status in statuses)
-    assert set(statuses[-1].recorded) == set(MESSAGE_TYPES)
+    assert any(status.matched[ENGINE_CYCLE] == 1 for status in statuses)
+    assert set(statuses[-1].recorded) == {resolved(topic) for topic in MESSAGE_TYPES}   # as in the bag
     metadata = read_yaml_file(tmp_path / "bag" / "metadata.yaml")["rosbag2_bagfile_information"]
     offered = {t["topic_metadata"]["name"]: t["topic_metadata"]["offered_qos_profiles"]
                for t in metadata["topics_with_message_count"]}
-    assert [(p["reliability"], p["durability"]) for p in offered[ENGINE_CYCLE_TOPIC]] == [("reliable", "volatile")]
-    assert offered[ACTUATION_TOPIC] == [] and metadata["ros_distro"] == "jazzy"
+    assert [(p["reliability"], p["durability"]) for p in offered[ENGINE_CYCLE]] == [("reliable", "volatile")]
+    assert offered[resolved(ACTUATION_TOPIC)] == [] and metadata["ros_distro"] == "jazzy"
 
 
 def test_recorder_status_reads_back_and_names_the_topics_whose_publishers_it_does_not_all_hear():
@@ -139,7 +142,7 @@ def test_existing_bag_is_refused_and_left_untouched(tmp_path):
 @pytest.mark.graph
 @pytest.mark.parametrize("parameters, message", [
     ({"run_dir": ""}, "parameter run_dir is required"),
-    ({"topics": ["/h2df/engine_cycle", "/h2df/enigne_cycle"]}, "unknown /h2df/enigne_cycle; known: /h2df/engine_cycle"),
+    ({"topics": ["/h2df/engine_cycle", "h2df/enigne_cycle"]}, "unknown h2df/enigne_cycle; known: h2df/engine_cycle"),
     ({"flush_period_s": 2.0}, r"flush_period_s=2.0 must be in \[0.01, 1.0\]"),
     ({"topics": []}, r"parameter topics is empty: give the topics to record, e.g. .*or leave it out"),
 ])
@@ -199,7 +202,7 @@ def test_flushed_messages_survive_a_kill_and_the_closed_bag_has_all(open_bag, tm
     shutil.copytree(tmp_path / "bag", tmp_path / "killed")
     assert reference_cycles(tmp_path / "killed") == list(range(20))
     assert [m.cycle for m in mcap_read(tmp_path / "killed", REFERENCE_TOPIC)[0]] == list(range(20))
-    assert bag_message_counts(tmp_path / "killed") == {REFERENCE_TOPIC: 20, ENGINE_CYCLE_TOPIC: 0}
+    assert bag_message_counts(tmp_path / "killed") == {resolved(REFERENCE_TOPIC): 20, resolved(ENGINE_CYCLE_TOPIC): 0}
     open_bag.close()
     assert reference_cycles(tmp_path / "bag") == list(range(25))
     assert mcap_read(tmp_path / "bag", REFERENCE_TOPIC)[1]   # closed: indexed

@@ -200,6 +200,35 @@ def test_a_decision_that_repeats_the_last_request_lacks_nothing(tmp_path):
     assert report_run(tmp_path / "run")["decisions_with_missing_inputs"] == 0
 
 
+@pytest.mark.parametrize("drop, missing", [
+    (lambda t, m: False, {}),
+    # stopped at once (Ctrl-C): the last engine cycles unanswered, the last decision without its status
+    (lambda t, m: (t != ENGINE_CYCLE_TOPIC and m.cycle > 7) or (t == SELECTOR_STATUS_TOPIC and m.cycle == 7), {}),
+    # a report the MABX sent never arrived, so nothing answers it: no gap of the bag
+    (lambda t, m: (t == ENGINE_CYCLE_TOPIC and m.cycle == 4) or (t != ENGINE_CYCLE_TOPIC and m.cycle == 5), {}),
+    # the recorder never heard the selector (the bag declares its topics, holds none of them)
+    (lambda t, m: t in (ACTUATION_TOPIC, SELECTOR_STATUS_TOPIC), {ACTUATION_TOPIC: [[1, 7]],
+                                                                  SELECTOR_STATUS_TOPIC: [[1, 7]]}),
+    # it heard the agents only from cycle 2 on: nothing of the candidates topic before
+    (lambda t, m: t == CANDIDATE_TOPIC, {CANDIDATE_TOPIC: [[1, 7]]}),
+    # it missed the first two engine cycles, which the decisions for cycles 1 and 2 answer, and an actuation
+    (lambda t, m: (t == ENGINE_CYCLE_TOPIC and m.cycle < 2) or (t == ACTUATION_TOPIC and m.cycle == 5),
+     {ENGINE_CYCLE_TOPIC: [[0, 1]], ACTUATION_TOPIC: [[5, 5]]}),
+])
+def test_the_report_fails_on_a_bag_that_misses_cycles_of_a_topic_naming_them(drop, missing, tmp_path, capsys):
+    """Engine cycles 0..7 with every answer for 1..8, but for the messages ``drop`` leaves out."""
+    messages = [(t, m) for k in range(1, 9) for t, m in complete_decision(k) if not drop(t, m)]
+    write_bag(tmp_path / "run" / "bag", messages)
+    status = cli.main(["report", str(tmp_path / "run")])
+    metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
+    assert metrics["missing_by_topic"] == missing
+    assert status == (1 if missing or metrics["decisions_with_missing_inputs"] else 0)
+    said = capsys.readouterr()
+    for topic, ((first, last), *_) in missing.items():
+        assert f"{topic}: cycles {first if first == last else f'{first}..{last}'}" in said.err and topic in said.out
+    assert ("the bag misses cycles of topics it holds" in said.err) == bool(missing)
+
+
 def test_report_draws_the_run_and_its_latencies(synthetic_run):
     report_run(synthetic_run)
     assert (synthetic_run / "report.png").stat().st_size > 0

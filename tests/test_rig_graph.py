@@ -28,7 +28,7 @@ from h2df_plant import signals
 from h2df_plant.bag import BagWriter, message_class, read_messages
 from h2df_plant.graph import CYCLE_QOS
 from h2df_plant.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC,
-                               SELECTOR_STATUS_TOPIC)
+                               SELECTOR_STATUS_TOPIC, resolved)
 from h2df_training import cli
 from h2df_training.report import report_run
 from h2df_training.validation import ValidationConfig
@@ -404,7 +404,7 @@ def test_bag_reads_back_with_rosbags_and_mcap(cascade):
         reader = make_reader(stream, decoder_factories=[DecoderFactory()])
         for _, channel, _, message in reader.iter_decoded_messages():
             by_mcap.setdefault(channel.topic, []).append(message)
-    assert set(by_rosbags) == set(by_mcap) == set(MESSAGE_TYPES)
+    assert set(by_rosbags) == set(by_mcap) == {resolved(topic) for topic in MESSAGE_TYPES}
     assert {t: len(m) for t, m in by_rosbags.items()} == {t: len(m) for t, m in by_mcap.items()}
-    for a, b in zip(by_rosbags[ENGINE_CYCLE_TOPIC], by_mcap[ENGINE_CYCLE_TOPIC]):
+    for a, b in zip(by_rosbags[resolved(ENGINE_CYCLE_TOPIC)], by_mcap[resolved(ENGINE_CYCLE_TOPIC)]):
         assert (a.cycle, a.imep_bar, a.doi_h2_ms) == (b.cycle, b.imep_bar, b.doi_h2_ms)

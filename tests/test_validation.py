@@ -56,7 +56,8 @@ def test_validation_run_writes_bag_metrics_config_and_plot(plant_dir, policy_dir
     assert set(metrics["limits"]) == set(signals.OUTPUT_NAMES)
 
     by_topic = {}
-    for topic, _, message in read_messages(run_dir / "bag"):
+    topics = [ENGINE_CYCLE_TOPIC, ACTUATION_TOPIC, REFERENCE_TOPIC]
+    for topic, _, message in read_messages(run_dir / "bag", topics):
         by_topic.setdefault(topic, []).append(message)
     cycles, actuations, references = by_topic[ENGINE_CYCLE_TOPIC], by_topic[ACTUATION_TOPIC], by_topic[REFERENCE_TOPIC]
     assert [c.cycle for c in cycles] == list(range(CYCLES + 1))   # cycle 0 is the settled start

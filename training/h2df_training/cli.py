@@ -24,6 +24,7 @@ GROUPS = {
     "engine": ("h2df_training.engine_commands", "fit and evaluate the virtual engine"),
     "rig": ("h2df_training.rig_commands", "drive the test bench or the virtual one through the MABX bridge"),
     "report": ("h2df_training.report_commands", "turn a run's bag into metrics.json and plots"),
+    "live": ("h2df_training.live_commands", "serve the running graph to Foxglove over WebSocket"),
 }
 """Subcommand group -> (module that adds its commands, one-line help)."""
 

@@ -154,9 +154,8 @@ def read_cycles(bag: str | pathlib.Path, topic: str = ENGINE_CYCLE_TOPIC) -> Cyc
     bag = pathlib.Path(bag)
     if not (bag / "metadata.yaml").is_file():
         raise FileNotFoundError(f"{bag} is not a rosbag2 bag (no metadata.yaml); import data with `h2df data import`")
-    types = bag_topic_types(bag)
-    if types.get(topic) != "h2df_msgs/msg/EngineCycle":
-        found = ", ".join(f"{t} ({m})" for t, m in sorted(types.items())) or "none"
+    if bag_topic_types(bag, [topic]).get(topic) != "h2df_msgs/msg/EngineCycle":
+        found = ", ".join(f"{t} ({m})" for t, m in sorted(bag_topic_types(bag).items())) or "none"
         raise ValueError(f"{bag} has no h2df_msgs/msg/EngineCycle topic {topic}; its topics: {found}")
 
     fields = ("cycle", "imep_bar", *ACTUATOR_FIELDS, *OUTPUT_FIELDS)

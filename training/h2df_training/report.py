@@ -31,6 +31,16 @@ request it decided for and each candidate that reached the selector in time must
 decision can be reproduced from it; ``decisions_with_missing_inputs`` counts those that lack one (listed in
 ``missing_inputs``), and ``h2df report`` exits with status 1 when there are any.
 
+Every topic is checked for the cycles that other messages in the bag prove the graph had (:func:`missing_cycles`),
+so that a cycle the recorder did not hear is told from one the graph never made (a report lost on UDP, a decision
+dropped under load): engine cycle k when an actuation, a decision or a candidate answers it; the actuation and
+the selector's decision for each cycle the other one holds (the selector publishes both for every decision), up
+to the topic's last one (a graph stopped at once, by Ctrl-C, may leave the last one unpaired); and the cycle k+1
+of every engine cycle k when a topic the bag declares (the request, the actuation, the decision, the candidates)
+holds nothing at all. Which requests and candidates each decision used is :func:`missing_inputs`' check.
+``missing_by_topic`` lists what lacks (ranges of cycles per topic), and ``h2df report`` exits with status 1 when
+anything does, naming the topic and the cycles.
+
 Written into the run directory: ``metrics.json``, ``report.png`` (reference
 and IMEP, the four actuations with their bounds, NOx, soot and MPRR with
 their limits, the active source) and ``latency.png`` where there are
@@ -108,6 +118,9 @@ class RunRecord:
     """``SelectorStatus.loop_latency_us`` of every decision (engine cycle received to Actuation published)."""
     missing_inputs: dict[int, list[str]]
     """Decided cycle -> what its decision acted on that the bag lacks (:func:`missing_inputs`)."""
+    answer_cycles: dict[str, np.ndarray]
+    """Each cycle topic the bag declares besides the engine cycles (the request, the actuation, the decision, the
+    candidates of any agent) -> the distinct cycles it holds, sorted."""
 
     @property
     def loop_start(self) -> int:
@@ -119,13 +132,13 @@ class RunRecord:
 def read_run(bag: pathlib.Path) -> RunRecord:
     """Read the bag at ``bag`` and join its messages per engine cycle; ``ValueError`` if it has no EngineCycle."""
     topics = (ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, ACTUATION_TOPIC, SELECTOR_STATUS_TOPIC, CANDIDATE_TOPIC)
-    counts = bag_message_counts(bag)
+    counts = bag_message_counts(bag, topics)
     engine, reference, actuation, status = {}, {}, {}, {}
     candidates: set[tuple[str, int]] = set()
     duplicates = 0
     turnaround, compute = defaultdict(list), defaultdict(list)
     for topic, _, m in tqdm(read_messages(bag, topics), desc="reading the bag", unit="msg",
-                            total=sum(counts.get(t, 0) for t in topics), leave=False, disable=None):   # tty only
+                            total=sum(counts.values()), leave=False, disable=None):   # tty only
         if topic == ENGINE_CYCLE_TOPIC:
             duplicates += m.cycle in engine
             engine.setdefault(m.cycle, m)
@@ -145,6 +158,9 @@ def read_run(bag: pathlib.Path) -> RunRecord:
 
     cycles = sorted(engine)
     messages = [engine[k] for k in cycles]
+    held = {topic: set(by_cycle) for topic, by_cycle in (
+        (REFERENCE_TOPIC, reference), (ACTUATION_TOPIC, actuation), (SELECTOR_STATUS_TOPIC, status),
+        (CANDIDATE_TOPIC, {cycle for _, cycle in candidates})) if topic in counts}
 
     def source(k: int) -> str:
         if k in status:
@@ -169,7 +185,44 @@ def read_run(bag: pathlib.Path) -> RunRecord:
         agent_compute_us={a: np.array(v) for a, v in sorted(compute.items())},
         selector_turnaround_us=np.array([s.turnaround_us for s in status.values()]),
         loop_latency_us=np.array([s.loop_latency_us for s in status.values()]),
-        missing_inputs=missing_inputs(status, set(engine), reference, candidates))
+        missing_inputs=missing_inputs(status, set(engine), reference, candidates),
+        answer_cycles={topic: np.array(sorted(in_bag), dtype=np.int64) for topic, in_bag in held.items()})
+
+
+def missing_cycles(run: RunRecord) -> dict[str, list[tuple[int, int]]]:
+    """Topic -> the runs of cycles (first, last) the bag lacks of it although other messages of the bag prove the
+    graph had them (see the module docstring); empty when nothing lacks."""
+    held = run.answer_cycles
+    answered = [held[topic] - 1 for topic in (ACTUATION_TOPIC, SELECTOR_STATUS_TOPIC, CANDIDATE_TOPIC) if topic in held]
+    expected = {ENGINE_CYCLE_TOPIC: (np.unique(np.concatenate([np.empty(0, np.int64), *answered])), run.cycle)}
+    for topic, partner in ((ACTUATION_TOPIC, SELECTOR_STATUS_TOPIC), (SELECTOR_STATUS_TOPIC, ACTUATION_TOPIC)):
+        if topic in held and partner in held:
+            expected[topic] = (_up_to(held[partner], held[topic]), held[topic])
+    for topic, cycles in held.items():
+        if not cycles.size:
+            expected[topic] = (run.cycle[:-1] + 1, cycles)
+    missing = {topic: np.setdiff1d(wanted, cycles) for topic, (wanted, cycles) in expected.items()}
+    return {topic: _runs(lacking) for topic, lacking in missing.items() if lacking.size}
+
+
+def _up_to(wanted: np.ndarray, held: np.ndarray) -> np.ndarray:
+    """``wanted`` up to the last of the non-empty ``held``."""
+    return wanted[wanted <= held[-1]] if held.size else wanted[:0]
+
+
+def _runs(cycles: np.ndarray) -> list[tuple[int, int]]:
+    """Sorted distinct ``cycles`` as runs of consecutive ones, (first, last) each."""
+    breaks = np.flatnonzero(np.diff(cycles) > 1)
+    starts, ends = np.r_[cycles[:1], cycles[breaks + 1]], np.r_[cycles[breaks], cycles[-1:]]
+    return [(int(a), int(b)) for a, b in zip(starts, ends)]
+
+
+def describe_missing(missing: dict[str, list]) -> str:
+    """:func:`missing_cycles` (or its ``missing_by_topic`` in the metrics) in words, one topic after the other."""
+    def cycles(runs) -> str:
+        listed = ", ".join(str(a) if a == b else f"{a}..{b}" for a, b in runs[:MAX_LISTED_GAPS])
+        return listed + (", ..." if len(runs) > MAX_LISTED_GAPS else "")
+    return "; ".join(f"{topic}: cycles {cycles(runs)}" for topic, runs in missing.items())
 
 
 def missing_inputs(statuses: dict[int, object], engine_cycles: set[int], references: dict[int, float],
@@ -203,8 +256,7 @@ def missing_inputs(statuses: dict[int, object], engine_cycles: set[int], referen
 
 def cycle_gaps(cycles: np.ndarray) -> list[tuple[int, int]]:
     """The runs of missing counters in sorted, distinct ``cycles``, as (first missing, last missing)."""
-    jumps = np.flatnonzero(np.diff(cycles) > 1)
-    return [(int(cycles[i]) + 1, int(cycles[i + 1]) - 1) for i in jumps]
+    return _runs(np.setdiff1d(np.arange(cycles[0], cycles[-1] + 1), cycles))
 
 
 def latency_summary(values) -> dict | None:
@@ -239,6 +291,8 @@ def run_metrics(run: RunRecord) -> dict:
                       "turnaround_us": latency_summary(run.agent_turnaround_us[agent]),
                       "compute_time_us": latency_summary(run.agent_compute_us[agent])}
               for agent in run.agent_turnaround_us}
+    metrics["missing_by_topic"] = {topic: [list(r) for r in runs[:MAX_LISTED_GAPS]]
+                                   for topic, runs in missing_cycles(run).items()}
     metrics["decisions_with_missing_inputs"] = len(run.missing_inputs)
     metrics["missing_inputs"] = {str(cycle): lacks for cycle, lacks in
                                  list(run.missing_inputs.items())[:MAX_LISTED_DECISIONS]}
@@ -254,8 +308,8 @@ def plot_run(path: pathlib.Path, run: RunRecord, title: str) -> None:
     limited = ("nox", "soot", "mprr")
     panels = 1 + len(signals.ACTUATORS) + len(limited) + 1
     figure, axes = plt.subplots(panels, 1, figsize=(12, 1.8 * panels), sharex=True)
-    axes[0].plot(time_s, run.reference, color="k", lw=1.0, ls="--", label="reference")
     axes[0].plot(time_s, run.outputs[:, 0], color="tab:blue", lw=0.8, label="IMEP")
+    axes[0].plot(time_s, run.reference, color="k", lw=1.0, ls="--", label="reference", zorder=3)   # on top
     axes[0].set_ylabel(f"IMEP [{signals.output('imep').unit}]")
     axes[0].legend(loc="upper right", ncol=2)
     for ax, i, a in zip(axes[1:], range(len(signals.ACTUATORS)), signals.ACTUATORS):
@@ -356,6 +410,8 @@ def format_summary(metrics: dict) -> str:
              f"{metrics['cycles_above_any_hard_limit']}, above a soft limit {metrics['cycles_above_any_soft_limit']}, "
              f"plant fallback cycles {metrics['plant_fallback_cycles']}",
              "sources: " + ", ".join(f"{name} {s['share']:.1%}" for name, s in metrics["sources"].items())]
+    if metrics["missing_by_topic"]:
+        lines.append(f"the bag misses cycles: {describe_missing(metrics['missing_by_topic'])}")
     if metrics["decisions_with_missing_inputs"]:
         first, lacks = next(iter(metrics["missing_inputs"].items()))
         lines.append(f"decisions whose inputs are missing from the bag: {metrics['decisions_with_missing_inputs']} "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import pathlib
+import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,8 +24,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def report_command(args: argparse.Namespace) -> int:
-    """Report the run and print a summary; 1 if a decision's inputs are missing from the bag."""
-    from h2df_training.report import format_summary, metrics_targets, report_run
+    """Report the run and print a summary; 1 if the bag misses cycles of a topic or a decision's inputs."""
+    from h2df_training.report import describe_missing, format_summary, metrics_targets, report_run
 
     targets = metrics_targets(args.run_dir, args.json)
     metrics = report_run(args.run_dir, args.json)
@@ -32,4 +33,7 @@ def report_command(args: argparse.Namespace) -> int:
         print(f"recovered the bag: cut {metrics['recovered_bytes']} bytes of a torn last write")
     print(format_summary(metrics))
     print(f"wrote {', '.join(str(t) for t in targets)} and the plots in {args.run_dir}")
-    return 1 if metrics["decisions_with_missing_inputs"] else 0
+    if metrics["missing_by_topic"]:
+        print(f"h2df report: error: the bag misses cycles of topics it holds "
+              f"({describe_missing(metrics['missing_by_topic'])})", file=sys.stderr)
+    return 1 if metrics["missing_by_topic"] or metrics["decisions_with_missing_inputs"] else 0

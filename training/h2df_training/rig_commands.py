@@ -71,8 +71,8 @@ def sysid_command(args: argparse.Namespace) -> int:
 
 
 def run_command(args: argparse.Namespace) -> int:
-    """Run the graph, report it and print where the run lies and a summary; 1 if an agent died on the way or a
-    decision's inputs are missing from the bag."""
+    """Run the graph, report it and print where the run lies and a summary; 1 if an agent died on the way, or the
+    bag misses cycles of a topic or a decision's inputs."""
     from h2df_bringup.rig.run import NodeDied, RigRun   # rclpy loads only for the runs
     from h2df_training.report import format_summary, report_run
 
@@ -100,7 +100,7 @@ def run_command(args: argparse.Namespace) -> int:
     if interrupted:
         print("interrupted: the run ended early")
         return 130
-    return 1 if run.deaths or metrics["decisions_with_missing_inputs"] else 0
+    return 1 if run.deaths or metrics["missing_by_topic"] or metrics["decisions_with_missing_inputs"] else 0
 
 
 COMPARE_COLUMNS = ("run", "cycles", "missing", "above hard limit", "IMEP RMSE [bar]", "NOx mean [ppm]", "sources",

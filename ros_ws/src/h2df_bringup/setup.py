@@ -12,7 +12,7 @@ setup(
         ("share/ament_index/resource_index/packages", ["resource/" + PACKAGE]),
         ("share/" + PACKAGE, ["package.xml"]),
         ("share/" + PACKAGE + "/launch", glob("launch/*.launch.py")),
-        ("share/" + PACKAGE + "/config", glob("config/*.yaml")),
+        ("share/" + PACKAGE + "/config", glob("config/*.yaml") + glob("config/*.json")),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -21,6 +21,7 @@ setup(
         "console_scripts": [
             "reference_node = h2df_bringup.reference_node:main",
             "recorder_node = h2df_bringup.recorder_node:main",
+            "live_node = h2df_bringup.live_node:main",
         ],
     },
 )

@@ -37,17 +37,20 @@ def find_executable(package: str, executable: str) -> pathlib.Path:
 
 
 def ros_args(parameters: dict[str, object], params_file: str | pathlib.Path | None = None,
-             node_name: str | None = None) -> list[str]:
-    """``--ros-args [-r __node:=NAME] [--params-file FILE] -p name:=value ...``.
+             node_name: str | None = None, namespace: str = "") -> list[str]:
+    """``--ros-args [-r __node:=NAME] [-r __ns:=NAMESPACE] [--params-file FILE] -p name:=value ...``.
 
     ``node_name`` renames the node (so that it reads the section of that name
-    in a parameter YAML, as ``agent_ppo`` does); ``parameters`` come after the
+    in a parameter YAML, as ``agent_ppo`` does); ``namespace`` puts it and its
+    (relative) topics there; ``parameters`` come after the
     file and win over it. Values are written as JSON, which rcl reads back as
     YAML of the same type (a string stays a string even when it reads "1" or "").
     """
     args = ["--ros-args"]
     if node_name:
         args += ["-r", f"__node:={node_name}"]
+    if namespace:
+        args += ["-r", f"__ns:={namespace}"]
     if params_file:
         args += ["--params-file", str(params_file)]
     for name, value in parameters.items():

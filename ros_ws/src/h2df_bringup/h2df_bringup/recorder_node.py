@@ -6,7 +6,9 @@
   existing ``bag/`` that is not empty is refused (exit status 2): a bag is
   never overwritten.
 - ``topics``: the topics to record, at least one, each one of
-  ``h2df_plant.topics.MESSAGE_TYPES`` (default: all of them).
+  ``h2df_plant.topics.MESSAGE_TYPES`` (default: all of them), relative names
+  resolved in the node's namespace (``-r __ns:=/rig1`` records
+  ``/rig1/h2df/engine_cycle``); the bag and the status name them resolved.
 - ``flush_period_s``: how often what was received is made safe in the files
   (0.01 to 1 s, default 0.5 s).
 
@@ -20,9 +22,10 @@ The recorder tells the graph what it hears and what it made safe: a
 :class:`h2df_plant.recorder_status.RecorderStatus` on ``/diagnostics`` whenever
 one of its subscriptions matched or lost a publisher, and after every flush.
 
-Stopping: on SIGINT or SIGTERM rclpy's signal handlers end the spin after the
-callback that runs; the bag is then closed (indexed summary and final
-``metadata.yaml``) and the node exits with status 0. Crash safety: every
+Stopping: on SIGINT or SIGTERM (once or more often, ``ros2 launch``'s shutdown
+included) it stops after the callback that runs, takes what is still on its
+way to it (``h2df_plant.graph.run_node``'s drain), closes the bag (indexed
+summary and final ``metadata.yaml``) and exits with status 0. Crash safety: every
 ``flush_period_s`` the bag is flushed as :mod:`h2df_plant.bag` describes, so a
 recorder killed with SIGKILL leaves a bag that rosbags and the mcap library
 open, holding everything received up to the last flush (at most
@@ -39,9 +42,9 @@ import pathlib
 import rclpy.logging
 from h2df_plant.bag import BagWriter
 from h2df_plant.diagnostics import OK, Health
-from h2df_plant.graph import CYCLE_QOS, DiagnosticsPublisher, declare_parameter, run_node
+from h2df_plant.graph import CYCLE_QOS, DiagnosticsPublisher, check_parameters, declare_parameter, run_node
 from h2df_plant.recorder_status import DIAGNOSTIC_NAME, RecorderStatus
-from h2df_plant.topics import BAG_DIR, MESSAGE_TYPES
+from h2df_plant.topics import BAG_DIR, MESSAGE_TYPES, topic_types
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
@@ -82,45 +85,47 @@ class RecorderNode(Node):
         super().__init__("recorder")
         run_dir = declare_parameter(self, "run_dir", "", "run directory; the bag goes to <run_dir>/bag/ (must not "
                                                          "hold a bag)")
-        topics = declare_parameter(self, "topics", list(MESSAGE_TYPES), "topics to record (default: every h2df "
-                                                                        "topic and /diagnostics)")
+        topics = declare_parameter(self, "topics", list(MESSAGE_TYPES), "topics to record, relative names (default: "
+                                                                        "every h2df topic and diagnostics)")
         flush_period_s = declare_parameter(self, "flush_period_s", 0.5, "seconds between flushes to disk",
                                            bounds=(MIN_FLUSH_PERIOD_S, MAX_FLUSH_PERIOD_S))
+        check_parameters(self)   # a typo stops it before the bag is made
 
         if not run_dir:
             raise ValueError("parameter run_dir is required: -p run_dir:=<directory> (the bag goes to <run_dir>/bag/)")
         if not topics:
             raise ValueError("parameter topics is empty: give the topics to record, e.g. -p "
                              f"\"topics:=[{next(iter(MESSAGE_TYPES))}]\", or leave it out to record all of them")
-        if unknown := [t for t in topics if t not in MESSAGE_TYPES]:
-            raise ValueError(f"parameter topics: unknown {', '.join(unknown)}; known: {', '.join(MESSAGE_TYPES)}")
-        topics = list(dict.fromkeys(topics))   # each once, in the given order
+        types = topic_types(topics)
         bag_dir = pathlib.Path(run_dir) / BAG_DIR
         if bag_dir.is_dir() and not any(bag_dir.iterdir()):
             bag_dir.rmdir()   # an empty folder made for the bag is taken
         if bag_dir.exists():
             raise ValueError(f"{bag_dir} exists and is not empty; a bag is never overwritten: choose another run_dir")
 
-        self._bag = BagWriter(bag_dir, {"recorder": json.dumps({"topics": topics, "flush_period_s": flush_period_s})})
+        self._bag = BagWriter(bag_dir, {"recorder": json.dumps({"topics": list(types),
+                                                                "flush_period_s": flush_period_s})})
         try:
             self._bag.open()
         except OSError as error:   # run_dir, or a folder above it, is a file; or it may not be written
             raise ValueError(f"cannot create the bag {bag_dir} ({error.strerror}): give a run_dir that is a "
                              "directory this user may write, or a path where one can be made") from None
-        for topic in topics:
-            self._bag.add_topic(topic, MESSAGE_TYPES[topic])
+        names = {self.resolve_topic_name(topic): msgtype for topic, msgtype in types.items()}
+        """Resolved name (in this node's namespace, as the bag holds it) -> its message type."""
+        for name, msgtype in names.items():
+            self._bag.add_topic(name, msgtype)
         self._bag.flush()   # metadata.yaml names every topic from the start
         self._flushed = self._bag.counts
-        self._offered: dict[str, list[dict]] = {topic: [] for topic in topics}
+        self._offered: dict[str, list[dict]] = {name: [] for name in names}
         """Topic -> every distinct QoS profile its publishers offered so far."""
         self._last_ns = 0
         self._status = DiagnosticsPublisher(self, DIAGNOSTIC_NAME, str(bag_dir))
-        self._by_topic = {topic: self.create_subscription(
-            ros_message_type(MESSAGE_TYPES[topic]), topic, lambda cdr, topic=topic: self._record(topic, cdr),
+        self._by_topic = {name: self.create_subscription(
+            ros_message_type(msgtype), name, lambda cdr, name=name: self._record(name, cdr),
             RECORDER_QOS, raw=True, event_callbacks=SubscriptionEventCallbacks(
-                matched=lambda _, topic=topic: self._on_matched(topic))) for topic in topics}
+                matched=lambda _, name=name: self._on_matched(name))) for name, msgtype in names.items()}
         self.create_timer(flush_period_s, self._flush)
-        self.get_logger().info(f"recording {len(topics)} topics into {bag_dir}, flushed every {flush_period_s} s")
+        self.get_logger().info(f"recording {len(names)} topics into {bag_dir}, flushed every {flush_period_s} s")
         self._publish_status()
 
     def _record(self, topic: str, cdr: bytes) -> None:
@@ -160,7 +165,7 @@ class RecorderNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(RecorderNode, args)
+    run_node(RecorderNode, args, drain=True)
 
 
 if __name__ == "__main__":

@@ -1,56 +1,105 @@
-"""The h2df node graph on a ROS 2 Jazzy install: the same executables and parameter YAML as ``h2df rig run``.
+"""The h2df node graph on a ROS 2 Jazzy install: the same executables, parameter YAML and run directory as
+``h2df rig run``.
 
     ros2 launch h2df_bringup rig.launch.py plant:=mabx mabx_address:=192.168.140.2 clock:=realtime
     ros2 launch h2df_bringup rig.launch.py plant:=gru clock:=lockstep cycles:=5000 run_dir:=runs/gru-1
+    ros2 launch h2df_bringup rig.launch.py namespace:=/rig1 live:=true
 
 ``h2df_bringup.rig.plan.plan_graph`` decides the nodes and what each run sets
 (as for ``h2df rig run``, whose options are these arguments:
 ``h2df_bringup.rig.plan.RigConfig``); every node gets ``config/rig.yaml`` (or
-``params_file:=``) first and those settings after it. Launch starts the nodes
-together, not one after the other: the plant node waits for its subscribers
-before its first cycle, but with ``plant:=mabx`` a node that comes up late may
-miss the first cycles (``h2df rig run`` starts them in order and misses none).
-The launch ends when the plant node has run its cycles; with ``plant:=mabx``
-it runs until Ctrl-C (the recorder closes the bag on the way out).
+``params_file:=``) first and those settings after it, all of them in
+``namespace`` (pushed as launch's ``ros_namespace``, so an including launch
+file's namespace applies too). Launch starts the nodes together; the source
+(the plant node, or the bridge, which starts a virtual MABX with its first
+heartbeat) holds its first cycle until every other node listens and the
+recorder hears every publisher, so no topic misses a cycle. The run directory
+is the runner's (``h2df_bringup.rig.record``): ``bag/``, ``logs/<node>.log``
+(each node's output, also shown on the screen) and ``config.json`` (rewritten
+as nodes start and exit). The launch ends when the node that runs the cycles
+(the plant node, the virtual MABX, the bridge to a real MABX) has run them, or
+at Ctrl-C; every node then stops cleanly and the recorder closes the bag.
+Report the run afterwards with ``h2df report RUN_DIR``.
 """
 
 import time
 
 from h2df_bringup.rig.plan import RigConfig, plan_graph
+from h2df_bringup.rig.record import log_path, make_run_dir, node_entry, write_config
 from h2df_plant.config import from_texts, launch_arguments
 from h2df_plant.topics import ENGINE_CYCLE_TOPIC
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, EmitEvent, OpaqueFunction, RegisterEventHandler
-from launch.event_handlers import OnProcessExit
+from launch.actions import DeclareLaunchArgument, EmitEvent, GroupAction, OpaqueFunction, RegisterEventHandler
+from launch.event_handlers import OnProcessExit, OnProcessIO, OnProcessStart
 from launch.events import Shutdown
 from launch.substitutions import LaunchConfiguration
-from launch_ros.actions import Node
+from launch_ros.actions import Node, PushRosNamespace
 
 ARGUMENTS = {**launch_arguments(RigConfig),
              "run_dir": ("", "the run directory (the bag goes to RUN_DIR/bag/); empty: runs/launch-PLANT-TIME")}
 """Launch argument -> (default, description): ``RigConfig``'s options (a list: items separated by spaces), and the
 run directory."""
+STARTED_BY = "ros2 launch"
+"""``started_by`` of a launch's ``config.json``."""
+
+
+class RunRecord:
+    """What the launch keeps in the run directory: each node's output in its log, its command and exit status in
+    ``config.json``."""
+
+    def __init__(self, plan) -> None:
+        make_run_dir(plan.run_dir)
+        self.plan = plan
+        self.nodes = {launch.name: node_entry(launch, [], {**plan.file_parameters.get(launch.name, {}),
+                                                           **launch.parameters}, None) for launch in plan.nodes}
+        self._logs = {launch.name: log_path(plan, launch.name).open("a", buffering=1) for launch in plan.nodes}
+        write_config(plan, self.nodes, STARTED_BY)
+
+    def log(self, name: str):
+        """The handler of node ``name``'s output: each chunk appended to its log."""
+        def on_output(event) -> None:
+            self._logs[name].write(event.text.decode(errors="replace"))
+        return on_output
+
+    def started(self, name: str):
+        """The handler of node ``name``'s start: its command line into ``config.json``."""
+        def on_start(event, _context) -> None:
+            self.nodes[name]["command"] = list(event.cmd)
+            write_config(self.plan, self.nodes, STARTED_BY)
+        return on_start
+
+    def exited(self, name: str):
+        """The handler of node ``name``'s exit: its status into ``config.json``, its log closed."""
+        def on_exit(event, _context) -> None:
+            self.nodes[name]["exit_status"] = event.returncode
+            self._logs[name].close()
+            write_config(self.plan, self.nodes, STARTED_BY)
+        return on_exit
 
 
 def launch_setup(context):
-    """The graph's nodes for the launch arguments given."""
+    """The graph's nodes for the launch arguments given, in the graph's namespace."""
     argument = {name: LaunchConfiguration(name).perform(context) for name in ARGUMENTS}
     config = from_texts(RigConfig, argument)
     run_dir = argument["run_dir"] or f"runs/launch-{config.plant}-{time.strftime('%Y%m%d-%H%M%S')}"
     plan = plan_graph(config, run_dir)
+    record = RunRecord(plan)
 
-    actions = []
+    actions = [PushRosNamespace(config.namespace)] if config.namespace else []
     for launch in plan.nodes:
         parameters = dict(launch.parameters)
         if launch.waits_for_subscribers:   # its first cycle waits until every other node listens
             parameters.setdefault("min_subscribers", sum(ENGINE_CYCLE_TOPIC in n.subscribes for n in plan.nodes))
         node = Node(package=launch.package, executable=launch.executable, name=launch.name, output="screen",
                     parameters=[str(plan.params_file), parameters])
-        actions.append(node)
+        actions += [node, *(RegisterEventHandler(handler) for handler in (
+            OnProcessIO(target_action=node, on_stdout=record.log(launch.name), on_stderr=record.log(launch.name)),
+            OnProcessStart(target_action=node, on_start=record.started(launch.name)),
+            OnProcessExit(target_action=node, on_exit=record.exited(launch.name))))]
         if launch.exits_when_done:
             actions.append(RegisterEventHandler(OnProcessExit(
                 target_action=node, on_exit=[EmitEvent(event=Shutdown(reason=f"{launch.name} ran its cycles"))])))
-    return actions
+    return [GroupAction(actions)]
 
 
 def generate_launch_description():

@@ -9,7 +9,12 @@ own, waits on the socket for at most :data:`MAX_WAIT_S` at a time, and
   nothing to pass on);
 - sends a heartbeat to the MABX every ``heartbeat_period_s``;
 - reports the link's :class:`~h2df_plant.diagnostics.Health` every :data:`DIAGNOSTICS_PERIOD_S`, and at once
-  when the MABX falls silent (ERROR) or talks again.
+  when the MABX falls silent (ERROR) or talks again. Before its first datagram the MABX is not silent but awaited
+  (OK, WARN once the timeout passed): a MABX that has not started yet is no fault.
+
+Until the ``started`` event given to :meth:`BridgeCore.serve` is set (the bridge node's start gate: the graph is
+ready), no heartbeat goes out, so a virtual MABX waits for its host, and what arrives is dropped unread by the link
+(``dropped_before_start``), so that no cycle reaches the graph before every node listens.
 
 :meth:`BridgeCore.send_actuation`, from any thread, sends the actuation for a cycle as an
 :class:`~h2df_mabx_bridge.codec.ActuationCommand` (``REQUEST_FALLBACK`` when its values are not all finite).
@@ -27,7 +32,7 @@ from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
 from h2df_plant import signals
-from h2df_plant.diagnostics import ERROR, OK, Health
+from h2df_plant.diagnostics import ERROR, OK, WARN, Health
 
 from h2df_mabx_bridge.codec import ActuationCommand, CodecError, CycleReport, Heartbeat, Mode, Role, encode
 from h2df_mabx_bridge.link import LinkConfig, LinkState, ReceiveLink
@@ -86,7 +91,7 @@ class BridgeCore:
         self.config = config
         self._clock = clock
         self._start_s = clock()
-        self.link = ReceiveLink(CycleReport, Role.MABX, config.link_config(), self.now())
+        self.link = ReceiveLink(CycleReport, Role.MABX, config.link_config(), self.now(), awaits_first=True)
         self.sent = {"commands_sent": 0, "heartbeats_sent": 0, "send_errors": 0}
         self._socket = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
@@ -100,7 +105,8 @@ class BridgeCore:
         """The (address, port) the bridge receives on."""
         self._mabx = (config.mabx_address, config.mabx_port)
         self._send_lock = threading.Lock()   # send_actuation comes from another thread than serve
-        self._state = LinkState.OK
+        self._silent = False
+        self.dropped_before_start = 0
         self._next_heartbeat_s = self._next_health_s = self.now()
 
     def now(self) -> float:
@@ -135,10 +141,10 @@ class BridgeCore:
             self._next_heartbeat_s = now_s + self.config.heartbeat_period_s
             heartbeat = encode(Heartbeat(cycle=self.link.newest_cycle or 0, timestamp_us=int(now_s * 1e6),
                                          role=Role.HOST))
-        state = self.link.state(now_s)
-        changed = state != self._state
+        silent = self.link.state(now_s) == LinkState.SILENT
+        changed = silent != self._silent
         if changed:
-            self._state = state
+            self._silent = silent
             self._next_health_s = now_s
         health = None
         if now_s >= self._next_health_s:
@@ -147,10 +153,15 @@ class BridgeCore:
         return Due(heartbeat, health, changed)
 
     def health(self, now_s: float) -> Health:
-        """The link at ``now_s``: ERROR while the MABX is silent, else OK; the receive and send counters."""
+        """The link at ``now_s``: ERROR while the MABX is silent, WARN while its first datagram is overdue, else OK;
+        the receive and send counters."""
         link, counters = self.link, self.link.counters
         state = link.state(now_s)
-        if state == LinkState.SILENT:
+        if state == LinkState.WAITING:
+            level = WARN if now_s > link.config.timeout_s else OK
+            message = (f"no datagram from the MABX {self._mabx[0]}:{self._mabx[1]} yet "
+                       f"({now_s:.1f} s since the bridge started)")
+        elif state == LinkState.SILENT:
             level = ERROR
             message = (f"MABX {self._mabx[0]}:{self._mabx[1]} silent for {link.silent_for_s(now_s):.1f} s "
                        f"(timeout {link.config.timeout_s} s); no engine cycle is forwarded")
@@ -164,21 +175,33 @@ class BridgeCore:
             sent = dict(self.sent)
         return Health(level, message, {
             "state": state.value, "newest_cycle": -1 if link.newest_cycle is None else link.newest_cycle,
-            "silent_for_s": link.silent_for_s(now_s), **counters.as_dict(), **sent})
+            "silent_for_s": link.silent_for_s(now_s), **counters.as_dict(), **sent,
+            "dropped_before_start": self.dropped_before_start})
 
     def serve(self, stop: threading.Event, on_cycle: Callable[[CycleReport], None],
-              on_health: Callable[[Health, bool], None]) -> None:
-        """Until ``stop`` is set: each fresh report to ``on_cycle``, heartbeats out, the health to ``on_health``
-        (with whether the link's state changed); then close the socket."""
+              on_health: Callable[[Health, bool], None], started: threading.Event | None = None) -> None:
+        """Until ``stop`` is set (also by ``on_cycle``): each fresh report to ``on_cycle``, heartbeats out, the health
+        to ``on_health`` (with whether the link's state changed); then close the socket. Before ``started`` is set
+        (``None``: at once) nothing is sent and what arrives is dropped; the first heartbeat goes out as it is
+        set."""
+        holding = started is not None
         try:
             while not stop.is_set():
+                if holding and started.is_set():
+                    holding = False
+                    self._next_heartbeat_s = self.now()
                 wait_s = min(self._next_heartbeat_s, self._next_health_s) - self.now()
                 readable, _, _ = select.select([self._socket], [], [], min(max(wait_s, 0.0), MAX_WAIT_S))
-                if readable:
-                    for report in self._receive_all():
-                        on_cycle(report)
+                if readable and holding:
+                    self.dropped_before_start += sum(1 for _ in self._datagrams())
+                elif readable:
+                    for datagram in self._datagrams():
+                        if (report := self.receive(datagram, self.now())) is not None:
+                            on_cycle(report)
+                if stop.is_set():   # on_cycle may end the loop (the last cycle forwarded)
+                    break
                 due = self.due(self.now())
-                if due.heartbeat is not None:
+                if due.heartbeat is not None and not holding:
                     self._send(due.heartbeat, "heartbeats_sent")
                 if due.health is not None:
                     on_health(due.health, due.changed)
@@ -189,8 +212,8 @@ class BridgeCore:
         """Close the socket (``serve`` does at its end)."""
         self._socket.close()
 
-    def _receive_all(self) -> Iterator[CycleReport]:
-        """Every waiting datagram read; the fresh cycle reports among them, as each is read."""
+    def _datagrams(self) -> Iterator[bytes]:
+        """Every datagram waiting on the socket, as each is read."""
         while True:
             try:
                 datagram, _ = self._socket.recvfrom(2048)
@@ -198,9 +221,7 @@ class BridgeCore:
                 return
             except OSError:  # an ICMP error from an earlier send (MABX port closed); nothing to read
                 continue
-            report = self.receive(datagram, self.now())
-            if report is not None:
-                yield report
+            yield datagram
 
     def _send(self, datagram: bytes, counter: str) -> None:
         with self._send_lock:

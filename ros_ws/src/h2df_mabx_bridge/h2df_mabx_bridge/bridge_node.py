@@ -2,7 +2,12 @@
 
 ``ros2 run h2df_mabx_bridge bridge_node`` with parameters ``mabx_address``,
 ``mabx_port``, ``local_address``, ``local_port``, ``timeout_s``, ``deadline_s``
-and ``heartbeat_period_s`` (declared and described below).
+and ``heartbeat_period_s`` (declared and described below), ``n_cycles`` (stop
+after forwarding the report of this many cycles from the first one, counted by
+the MABX's cycle counter, then exit with status 0; 0: run until stopped), and
+``min_subscribers``, ``wait_for_recorder``, ``start_timeout_s``: nothing is
+forwarded, and no heartbeat (which starts a virtual MABX) sent, until the
+graph is ready (:class:`h2df_plant.graph.StartGate`).
 
 - Each fresh :class:`~h2df_mabx_bridge.codec.CycleReport` becomes an
   ``EngineCycle`` on ``/h2df/engine_cycle`` (``SOURCE_MABX``); when the bench
@@ -30,7 +35,7 @@ from h2df_msgs.msg import Actuation, EngineCycle, LoadReference
 from h2df_plant import signals
 from h2df_plant.diagnostics import ERROR, Health
 from h2df_plant.graph import (ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, DiagnosticsPublisher,
-                              declare_parameter, run_node)
+                              StartGate, declare_parameter, finish, run_node)
 from rclpy.node import Node
 
 from h2df_mabx_bridge.bridge_core import BridgeConfig, BridgeCore
@@ -80,6 +85,10 @@ class BridgeNode(Node):
         config = BridgeConfig(**{name: declare_parameter(self, name, getattr(defaults, name), description,
                                                          bounds=bounds)
                                  for name, (description, bounds) in PARAMETERS.items()})
+        self._n_cycles = declare_parameter(self, "n_cycles", 0, "stop after forwarding this many cycles (counted "
+                                           "from the first one forwarded; 0: run until stopped)", bounds=(0, None))
+        self._last_cycle: int | None = None
+        """The cycle whose report ends the run (with ``n_cycles``), once the first one is known."""
         self._core = BridgeCore(config)
         self._cycles = self.create_publisher(EngineCycle, ENGINE_CYCLE_TOPIC, CYCLE_QOS)
         self._references = self.create_publisher(LoadReference, REFERENCE_TOPIC, CYCLE_QOS)
@@ -87,6 +96,8 @@ class BridgeNode(Node):
                                                  f"mabx {config.mabx_address}:{config.mabx_port}")
         self.create_subscription(Actuation, ACTUATION_TOPIC, self._on_actuation, CYCLE_QOS)
         self._stop = threading.Event()
+        self._started = threading.Event()
+        self._gate = StartGate(self, self._cycles, self._started.set)
         self._thread = threading.Thread(target=self._serve, name="mabx_receive", daemon=True)
         self._thread.start()
         self.get_logger().info(f"bridge {config.local_address}:{self._core.address[1]} <-> MABX "
@@ -105,7 +116,7 @@ class BridgeNode(Node):
     def _serve(self) -> None:
         """The receive thread: the core's loop, publishing what it passes on."""
         try:
-            self._core.serve(self._stop, self._publish_cycle, self._publish_health)
+            self._core.serve(self._stop, self._publish_cycle, self._publish_health, self._started)
         except Exception:
             if self.context.ok():
                 raise
@@ -116,6 +127,16 @@ class BridgeNode(Node):
         self._cycles.publish(cycle)
         if reference is not None:
             self._references.publish(reference)
+        if self._n_cycles and self._last_cycle is None:
+            self._last_cycle = report.cycle + self._n_cycles - 1
+        if self._last_cycle is not None and report.cycle >= self._last_cycle:
+            self._finish()
+
+    def _finish(self) -> None:
+        """The last cycle is out: every subscriber acknowledged it, the receive loop ends, the node shuts down."""
+        self.get_logger().info(f"forwarded cycle {self._last_cycle}, the last of {self._n_cycles}; done")
+        self._stop.set()
+        finish(self)
 
     def _publish_health(self, health: Health, changed: bool) -> None:
         if changed and health.level == ERROR:

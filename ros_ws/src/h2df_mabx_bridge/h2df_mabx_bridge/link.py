@@ -132,17 +132,22 @@ class LinkCounters:
 class LinkState(enum.Enum):
     """Whether the peer is talking."""
 
+    WAITING = "waiting"
+    """No valid datagram yet from a peer that is awaited (``ReceiveLink(awaits_first=True)``): no fault."""
     OK = "ok"
     """A valid datagram arrived within the timeout."""
     SILENT = "silent"
-    """No valid datagram for longer than the timeout (or none yet, that long after start): a fault."""
+    """No valid datagram for longer than the timeout (or none yet, that long after start, from a peer not
+    awaited): a fault."""
 
 
 class ReceiveLink:
     """Counts and filters what arrives from one peer; passes on fresh cycle messages and heartbeats."""
 
-    def __init__(self, accepts: type, peer_role: Role, config: LinkConfig, now_s: float) -> None:
-        """Take cycle messages of class ``accepts`` and heartbeats of ``peer_role``; ``now_s`` starts the timeout."""
+    def __init__(self, accepts: type, peer_role: Role, config: LinkConfig, now_s: float,
+                 awaits_first: bool = False) -> None:
+        """Take cycle messages of class ``accepts`` and heartbeats of ``peer_role``; ``now_s`` starts the timeout,
+        or, with ``awaits_first``, the first valid datagram does (the peer is ``WAITING`` until then)."""
         self.accepts = accepts
         self.peer_role = peer_role
         self.config = config
@@ -155,9 +160,13 @@ class ReceiveLink:
         self._last_timestamp_us: int | None = None   # the sender timestamp of the last valid datagram
         self._last_heard_s = now_s
         self._silent = False
+        self._awaited = awaits_first
+        """Whether the peer is awaited and has not sent a valid datagram yet."""
 
     def state(self, now_s: float) -> LinkState:
         """The peer's state at ``now_s``; entering ``SILENT`` counts a timeout."""
+        if self._awaited:
+            return LinkState.WAITING
         if now_s - self._last_heard_s > self.config.timeout_s:
             if not self._silent:
                 self._silent = True
@@ -186,7 +195,7 @@ class ReceiveLink:
             return None
         self.state(now_s)
         self._last_heard_s = now_s
-        self._silent = False
+        self._silent = self._awaited = False
         if is_heartbeat:
             self._time(message, now_s)
             self.counters.heartbeats += 1

@@ -6,7 +6,7 @@ Plain command, options on the command line::
 
 It prints its status every ``--status-period-s`` and stops at Ctrl-C (or
 after ``--cycles``). ROS node, the same options as parameters, its status on
-``/diagnostics`` once a second (after ``cycles`` it idles, sending heartbeats)::
+``/diagnostics`` once a second (after ``cycles``, when not 0, it exits with status 0)::
 
     ros2 run h2df_mabx_bridge virtual_mabx --ros-args -p port:=50100 -p clock:=lockstep
 
@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import sys
 import threading
+from collections.abc import Callable
 
 from h2df_plant.config import add_options
 
@@ -29,12 +30,19 @@ DIAGNOSTIC_NAME = "h2df_mabx_bridge: virtual_mabx"
 """``name`` of the virtual MABX's status on /diagnostics."""
 
 
-def start_server(config: VirtualMabxConfig, until_finished: bool) -> tuple[VirtualMabx, threading.Event,
-                                                                            threading.Thread]:
-    """The server, the event that stops it, and its started thread; the errors of :class:`VirtualMabx`."""
+def start_server(config: VirtualMabxConfig, until_finished: bool, on_finished: Callable[[], None] | None = None
+                 ) -> tuple[VirtualMabx, threading.Event, threading.Thread]:
+    """The server, the event that stops it, and its started thread; the errors of :class:`VirtualMabx`.
+    ``on_finished`` is called from that thread once the server ran its last cycle (with ``until_finished``)."""
     server = VirtualMabx(config)
     stop = threading.Event()
-    thread = threading.Thread(target=server.serve, args=(stop, until_finished), name="virtual_mabx", daemon=True)
+
+    def serve() -> None:
+        server.serve(stop, until_finished)
+        if server.finished and on_finished is not None:
+            on_finished()
+
+    thread = threading.Thread(target=serve, name="virtual_mabx", daemon=True)
     thread.start()
     return server, stop, thread
 

@@ -1,6 +1,7 @@
 """The virtual MABX as a ROS node: the server of :mod:`h2df_mabx_bridge.virtual_mabx` in a thread of its own, its
-options as parameters and its status on ``/diagnostics`` once a second (after ``cycles`` it idles, sending
-heartbeats)::
+options as parameters and its status on ``/diagnostics`` once a second; after ``cycles`` (when not 0) it exits with
+status 0, which ends a rig run or a launch, unless ``idle_when_finished`` (then it answers with heartbeats until
+stopped, as an idle MABX does)::
 
     ros2 run h2df_mabx_bridge virtual_mabx --ros-args -p port:=50100 -p clock:=lockstep
 """
@@ -9,7 +10,7 @@ from __future__ import annotations
 
 from h2df_plant.config import HELP
 from h2df_plant.diagnostics import ERROR, OK, WARN, Health
-from h2df_plant.graph import DiagnosticsPublisher, declare_parameter, run_node
+from h2df_plant.graph import DiagnosticsPublisher, declare_parameter, finish, run_node
 from rclpy.node import Node
 
 from h2df_mabx_bridge.mabx_server import VirtualMabxConfig
@@ -23,11 +24,20 @@ class VirtualMabxNode(Node):
         super().__init__("virtual_mabx")
         values = {option.name: declare_parameter(self, option.name, option.default, option.metadata[HELP])
                   for option in VirtualMabxConfig.options()}
-        self._server, self._stop, self._thread = start_server(VirtualMabxConfig.from_options(values),
-                                                              until_finished=False)
+        idle = declare_parameter(self, "idle_when_finished", False, "after its cycles, answer with heartbeats until "
+                                 "stopped instead of exiting")
+        config = VirtualMabxConfig.from_options(values)
+        self._server, self._stop, self._thread = start_server(config, until_finished=config.cycles > 0 and not idle,
+                                                              on_finished=self._finish)
         self._diagnostics = DiagnosticsPublisher(self, DIAGNOSTIC_NAME, "virtual_mabx %s:%d" % self._server.address)
         self.create_timer(1.0, self._publish_status)
         self.get_logger().info(describe(self._server))
+
+    def _finish(self) -> None:
+        """The last cycle ran (from the server's thread): the status once more, then the node ends."""
+        self._publish_status()
+        self.get_logger().info(f"ran {self._server.config.cycles} cycles; done")
+        finish(self)
 
     def _publish_status(self) -> None:
         status = self._server.status()

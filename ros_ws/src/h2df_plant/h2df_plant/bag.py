@@ -52,6 +52,7 @@ from rosbags.rosbag2 import Reader, ReaderError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
+from h2df_plant.topics import find_recorded, resolved
 from h2df_plant.yaml12 import read_yaml_file
 
 MESSAGE_PACKAGE = "h2df_msgs"
@@ -103,6 +104,12 @@ def typestore() -> Typestore:
 def message_class(msgtype: str):
     """The rosbags dataclass of ``msgtype``, e.g. ``"h2df_msgs/msg/EngineCycle"``."""
     return typestore().types[msgtype]
+
+
+def message_definition(msgtype: str) -> str:
+    """The ``ros2msg`` schema text of ``msgtype`` with the definitions it uses, as MCAP files (and Foxglove) carry
+    it."""
+    return typestore().generate_msgdef(msgtype, ros_version=2)[0]
 
 
 @dataclasses.dataclass
@@ -166,7 +173,7 @@ class BagWriter:
 
     @property
     def counts(self) -> dict[str, int]:
-        """Declared topic -> messages written to it so far."""
+        """Declared topic (resolved name) -> messages written to it so far."""
         return {topic: declared.count for topic, declared in self._topics.items()}
 
     def set_custom_data(self, key: str, value: str) -> None:
@@ -175,21 +182,25 @@ class BagWriter:
 
     def add_topic(self, topic: str, msgtype: str, offered_qos_profiles: Sequence[dict] = ()) -> None:
         """Declare ``topic`` with its type and the QoS profiles its publishers offer (rosbag2's keys: ``history``,
-        ``depth``, ``reliability``, ...); writing to an undeclared topic raises ``KeyError``."""
-        if topic not in self._topics:
-            self._topics[topic] = _Topic(msgtype, typestore().hash_rihs01(msgtype), list(offered_qos_profiles))
+        ``depth``, ``reliability``, ...); writing to an undeclared topic raises ``KeyError``. A relative name is
+        resolved in the root namespace (``h2df/engine_cycle`` is written as ``/h2df/engine_cycle``); every method
+        takes either."""
+        if resolved(topic) not in self._topics:
+            self._topics[resolved(topic)] = _Topic(msgtype, typestore().hash_rihs01(msgtype),
+                                                   list(offered_qos_profiles))
 
     def offer_qos(self, topic: str, offered_qos_profiles: Sequence[dict]) -> None:
         """The QoS profiles that ``topic``'s publishers offer now: in ``metadata.yaml`` from the next flush on,
         and in the MCAP channel if its first message is still to come."""
-        self._topics[topic].offered_qos_profiles = list(offered_qos_profiles)
+        self._topics[resolved(topic)].offered_qos_profiles = list(offered_qos_profiles)
 
     def write(self, topic: str, timestamp_ns: int, message: object) -> None:
         """Serialise ``message`` (a rosbags dataclass of the topic's type) and write it."""
-        self.write_raw(topic, timestamp_ns, typestore().serialize_cdr(message, self._topics[topic].msgtype))
+        self.write_raw(topic, timestamp_ns, typestore().serialize_cdr(message, self._topics[resolved(topic)].msgtype))
 
     def write_raw(self, topic: str, timestamp_ns: int, cdr: bytes) -> None:
         """Write an already CDR-serialised message (as a ROS subscription delivers it with ``raw=True``)."""
+        topic = resolved(topic)
         declared = self._topics[topic]
         if declared.channel is None:
             declared.channel = self._register_channel(topic, declared)
@@ -200,9 +211,8 @@ class BagWriter:
     def _register_channel(self, topic: str, declared: _Topic) -> int:
         """The MCAP channel of ``topic`` (and its type's schema, once per type), as rosbag2 writes them."""
         if declared.msgtype not in self._schemas:
-            definition, _ = typestore().generate_msgdef(declared.msgtype, ros_version=2)
-            self._schemas[declared.msgtype] = self._mcap.register_schema(declared.msgtype, "ros2msg",
-                                                                         definition.encode())
+            self._schemas[declared.msgtype] = self._mcap.register_schema(
+                declared.msgtype, "ros2msg", message_definition(declared.msgtype).encode())
         return self._mcap.register_channel(topic, "cdr", self._schemas[declared.msgtype], {
             "offered_qos_profiles": json.dumps(declared.offered_qos_profiles),
             "topic_type_hash": declared.type_hash})
@@ -265,21 +275,34 @@ def _reason(error: Exception) -> str:
     return str(error) if isinstance(error, ReaderError) else f"{type(error).__name__}: {error}".removesuffix(": ")
 
 
-def bag_topic_types(path: str | pathlib.Path) -> dict[str, str]:
-    """Topic -> message type of the bag at ``path``, as its MCAP file declares them.
+def by_asked_name(recorded: Iterable[str], topics: Iterable[str] | None) -> dict[str, str]:
+    """Recorded name -> the name it was asked for (each of ``topics`` found under any namespace,
+    :func:`h2df_plant.topics.find_recorded`; a topic the bag lacks is left out); every name as itself when
+    ``topics`` is ``None``."""
+    recorded = list(recorded)
+    if topics is None:
+        return {name: name for name in recorded}
+    return {found: topic for topic in topics if (found := find_recorded(recorded, topic)) is not None}
+
+
+def bag_topic_types(path: str | pathlib.Path, topics: Iterable[str] | None = None) -> dict[str, str]:
+    """Topic -> message type of the bag at ``path``, as its MCAP file declares them; with ``topics``, those of them
+    it holds under the names asked for (:func:`by_asked_name`).
 
     ``FileNotFoundError`` if ``path`` is no bag, ``ValueError`` naming it and
     what to do if it cannot be read.
     """
     reader = _open_reader(pathlib.Path(path))
     try:
-        return {c.topic: c.msgtype for c in reader.connections}
+        asked = by_asked_name((c.topic for c in reader.connections), topics)
+        return {asked[c.topic]: c.msgtype for c in reader.connections if c.topic in asked}
     finally:
         reader.close()
 
 
 def read_messages(path: str | pathlib.Path, topics: Iterable[str] | None = None) -> Iterator[tuple[str, int, object]]:
-    """Yield ``(topic, timestamp_ns, message)`` of a bag in log-time order, optionally only ``topics``.
+    """Yield ``(topic, timestamp_ns, message)`` of a bag in log-time order, optionally only ``topics``, each found
+    under whichever namespace it was recorded in and yielded under the name asked for (:func:`by_asked_name`).
 
     ``FileNotFoundError`` if ``path`` is no bag; ``ValueError`` naming the bag,
     where reading stopped and what to do if it is damaged (cut short, bits
@@ -290,14 +313,14 @@ def read_messages(path: str | pathlib.Path, topics: Iterable[str] | None = None)
     reader = _open_reader(path)
     read, last = 0, "none"
     try:
-        wanted = set(topics) if topics is not None else None
-        connections = [c for c in reader.connections if wanted is None or c.topic in wanted]
+        asked = by_asked_name((c.topic for c in reader.connections), topics)
+        connections = [c for c in reader.connections if c.topic in asked]
         if not connections:   # rosbags reads every topic when given none
             return
         for connection, timestamp, raw in reader.messages(connections=connections):
             last = f"{connection.topic} at log time {timestamp} ns"
             message = store.deserialize_cdr(raw, connection.msgtype)
-            yield connection.topic, timestamp, message   # what the caller does with it is not caught below
+            yield asked[connection.topic], timestamp, message   # what the caller does with it is not caught below
             read += 1
     except Exception as error:   # as in _open_reader: any error from the file's bytes means a damaged file
         raise ValueError(f"{path} is damaged: reading stopped after {read} messages (the last one reached: {last}; "
@@ -319,9 +342,11 @@ def bag_custom_data(path: str | pathlib.Path) -> dict[str, str]:
     return dict(_bag_metadata(path).get("custom_data") or {})
 
 
-def bag_message_counts(path: str | pathlib.Path) -> dict[str, int]:
-    """Topic -> messages, as the bag's ``metadata.yaml`` says (for a bag being written: at its last flush)."""
-    return {t["topic_metadata"]["name"]: t["message_count"] for t in _bag_metadata(path)["topics_with_message_count"]}
+def bag_message_counts(path: str | pathlib.Path, topics: Iterable[str] | None = None) -> dict[str, int]:
+    """Topic -> messages, as the bag's ``metadata.yaml`` says (for a bag being written: at its last flush); with
+    ``topics``, those of them it holds under the names asked for (:func:`by_asked_name`)."""
+    counts = {t["topic_metadata"]["name"]: t["message_count"] for t in _bag_metadata(path)["topics_with_message_count"]}
+    return {asked: counts[name] for name, asked in by_asked_name(counts, topics).items()}
 
 
 def recover_bag(path: str | pathlib.Path) -> int:

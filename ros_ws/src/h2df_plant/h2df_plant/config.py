@@ -84,13 +84,17 @@ def option_name(option: dataclasses.Field) -> str:
 
 def add_options(parser: argparse.ArgumentParser, fields: Iterable[dataclasses.Field]) -> None:
     """Add ``--name`` for each of ``fields`` (:func:`option_fields`), its default the field's (named in its help
-    unless empty); a tuple field takes one or more values."""
+    unless empty); a tuple field takes one or more values, a bool field is ``--name`` / ``--no-name``."""
     for option in fields:
         default, name = option.default, option_name(option)
-        keywords = {"nargs": "+", "default": list(default)} if isinstance(default, tuple) else {
-            "type": type(default), "default": default}
-        keywords.update({"metavar": name.upper()} if "choices" not in option.metadata.get(CLI, {}) else {},
-                        **option.metadata.get(CLI, {}))
+        if isinstance(default, tuple):
+            keywords = {"nargs": "+", "default": list(default)}
+        elif isinstance(default, bool):
+            keywords = {"action": argparse.BooleanOptionalAction, "default": default}
+        else:
+            keywords = {"type": type(default), "default": default}
+        plain = "choices" not in option.metadata.get(CLI, {}) and not isinstance(default, bool)
+        keywords.update({"metavar": name.upper()} if plain else {}, **option.metadata.get(CLI, {}))
         shown = " ".join(map(str, default)) if isinstance(default, tuple) else str(default)
         help_text = option.metadata[HELP] + (f" (default: {shown})" if shown else "")
         parser.add_argument("--" + name.replace("_", "-"), dest=option.name, help=help_text.replace("%", "%%"),
@@ -106,17 +110,20 @@ def from_options(config_class, args: argparse.Namespace):
 
 def launch_arguments(config_class) -> dict[str, tuple[str, str]]:
     """Launch argument name -> (default as text, description) of each of :func:`option_fields` (a tuple: its items
-    separated by spaces)."""
-    return {option_name(f): (" ".join(f.default) if isinstance(f.default, tuple) else str(f.default), f.metadata[HELP])
-            for f in option_fields(config_class)}
+    separated by spaces; a bool: true or false)."""
+    def text(default) -> str:
+        if isinstance(default, tuple):
+            return " ".join(default)
+        return str(default).lower() if isinstance(default, bool) else str(default)
+    return {option_name(f): (text(f.default), f.metadata[HELP]) for f in option_fields(config_class)}
 
 
 def from_texts(config_class, texts: dict[str, str]):
     """The ``config_class`` of launch arguments (name -> text, the names of :func:`launch_arguments`).
 
-    A number is read as YAML 1.2 (``5000``, ``1e-4``), a tuple as items
-    separated by spaces, text as it is; ``ValueError`` names the argument
-    whose text is not of its type.
+    A number or a bool is read as YAML 1.2 (``5000``, ``1e-4``, ``true``), a
+    tuple as items separated by spaces, text as it is; ``ValueError`` names
+    the argument whose text is not of its type.
     """
     values, defaults = {}, launch_arguments(config_class)
     for option in option_fields(config_class):
@@ -124,7 +131,12 @@ def from_texts(config_class, texts: dict[str, str]):
         text = texts.get(name, defaults[name][0])
         if isinstance(default, tuple):
             values[option.name] = tuple(text.split())
-        elif isinstance(default, (int, float)) and not isinstance(default, bool):
+        elif isinstance(default, bool):
+            value = read_yaml(text, f"{name}:={text}") if text.strip() else None
+            if not isinstance(value, bool):
+                raise ValueError(f"{name}:={text!r}: give true or false, e.g. {name}:={str(not default).lower()}")
+            values[option.name] = value
+        elif isinstance(default, (int, float)):
             value = read_yaml(text, f"{name}:={text}") if text.strip() else None
             if isinstance(value, bool) or not isinstance(value, int if isinstance(default, int) else (int, float)):
                 kind = "a whole number" if isinstance(default, int) else "a number"

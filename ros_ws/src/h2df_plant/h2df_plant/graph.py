@@ -1,5 +1,5 @@
 """What every h2df node shares: topic names (from :mod:`h2df_plant.topics`), the QoS of cycle-level topics,
-parameter declaration, the ``/diagnostics`` publisher and the node main loop.
+parameter declaration and checking, the ``/diagnostics`` publisher, the sources' start gate and the node main loop.
 
 This is the only module of the pure packages that imports rclpy; the cores
 (signals, plant models, objective, codec) never do.
@@ -8,19 +8,26 @@ This is the only module of the pure packages that imports rclpy; the cores
 from __future__ import annotations
 
 import gc
+import signal
 import sys
+import threading
+import time
 from collections.abc import Callable
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.exceptions import InvalidParameterTypeException
-from rclpy.executors import ExternalShutdownException
+from rclpy.duration import Duration
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor, TimeoutException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 
-from h2df_plant.diagnostics import Health
+from h2df_plant.diagnostics import Health, values_of
+from h2df_plant.recorder_status import DIAGNOSTIC_NAME as RECORDER_DIAGNOSTIC_NAME
+from h2df_plant.recorder_status import RecorderStatus, describe_unmatched
 from h2df_plant.topics import (  # noqa: F401  (re-exported for the nodes)
     ACTUATION_TOPIC, CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, SELECTOR_STATUS_TOPIC)
 
@@ -34,6 +41,28 @@ TYPE_HINTS = {bool: "true or false: {name}:=true", int: "a whole number: {name}:
               str: "quoted text: -p '{name}:=\"VALUE\"' (a bare nan or inf reads as a number)",
               list: "a list: '{name}:=[a, b]'"}
 """How to write a parameter of each type on the command line, for the error when it came with another type."""
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
+"""What stops a node (:func:`run_node`): Ctrl-C, and ``kill`` or launch's escalation."""
+WAKE_S = 0.1
+"""Longest the node's loop waits for work before it looks whether a stop signal came."""
+ACK_TIMEOUT_S = 0.2
+"""Longest a stopping node waits for its subscribers to acknowledge what it published (a reliable publisher's data
+goes out at once; this gives a lost datagram its resend)."""
+FINISH_ACK_TIMEOUT_S = 2.0
+"""Longest a source that ran its cycles waits for its subscribers to acknowledge the last one (:func:`finish`)."""
+DRAIN_QUIET_S = 0.2
+DRAIN_LIMIT_S = 2.0
+"""A draining node (the recorder) takes messages until none came for ``DRAIN_QUIET_S``, for at most
+``DRAIN_LIMIT_S``: well inside the 5 s ``ros2 launch`` gives a node after SIGINT."""
+START_CHECK_S = 0.02
+"""How often a :class:`StartGate` looks whether the graph is ready."""
+START_SETTLE_S = 0.5
+"""How long the graph must stay ready before a :class:`StartGate` lets the first cycle through: discovery tells
+of a node's endpoints one by one, and the source sees only one side of another node's matches (the recorder's
+subscription matched a publisher; whether that publisher matched the recorder too, only its own node knows), so
+the gate gives both sides this long to catch up."""
+DIAGNOSTICS_QOS_DEPTH = 50
+"""Queue of a diagnostics subscription: every node's status once a second, the recorder's more often."""
 UNBOUNDED = {int: 2 ** 63 - 1, float: sys.float_info.max}
 """The upper end of a range without an upper bound, per type (ROS ranges have two ends)."""
 
@@ -95,12 +124,109 @@ class DiagnosticsPublisher:
         self._publisher.publish(array)
 
 
-def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle_critical: bool = False) -> None:
-    """Create the node, spin it until Ctrl-C or shutdown, and exit.
+class StartGate:
+    """Holds a source's first cycle (the plant node's, the bridge's) until the graph is ready for it, then calls
+    ``start`` once.
+
+    Ready means: ``min_subscribers`` subscriptions listen to ``publisher``'s
+    topic and, with ``wait_for_recorder``, a recorder's
+    :class:`~h2df_plant.recorder_status.RecorderStatus` (on ``diagnostics`` in
+    this node's namespace) says that it matched every publisher the graph lists
+    on each topic it records, the source's own included, both for
+    :data:`START_SETTLE_S` on end. However the nodes were started (the runner, ``ros2 launch``, by hand
+    in any order), no subscriber and no recorded topic then misses the first
+    cycle. Not ready after ``start_timeout_s``: ``TimeoutError`` naming what is
+    missing, which :func:`run_node` turns into exit status 1.
+    """
+
+    def __init__(self, node: Node, publisher, start: Callable[[], None]) -> None:
+        """Declare the gate's parameters on ``node`` (``min_subscribers``, ``wait_for_recorder``,
+        ``start_timeout_s``) and begin checking."""
+        self._node, self._publisher, self._start = node, publisher, start
+        self.min_subscribers = declare_parameter(node, "min_subscribers", 1, f"subscribers of {publisher.topic_name} "
+                                                 "to wait for before the first cycle", bounds=(0, None))
+        self._wait_for_recorder = declare_parameter(node, "wait_for_recorder", False, "hold the first cycle until a "
+                                                    "recorder matched every publisher of the graph")
+        self._timeout_s = declare_parameter(node, "start_timeout_s", 60.0, "longest wait for the subscribers and "
+                                            "the recorder before the first cycle, s", bounds=(0.1, None))
+        self.open = False
+        """Whether the first cycle was let through."""
+        self._recorder: RecorderStatus | None = None
+        self._diagnostics = node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics,
+                                                     DIAGNOSTICS_QOS_DEPTH) if self._wait_for_recorder else None
+        self._deadline_s = time.monotonic() + self._timeout_s
+        self._ready_since_s: float | None = None
+        self._timer = node.create_timer(START_CHECK_S, self._check)
+
+    def waiting_for(self) -> str | None:
+        """What the first cycle still waits for, in words; ``None`` when the graph is ready."""
+        subscribers = self._publisher.get_subscription_count()
+        if subscribers < self.min_subscribers:
+            return f"{self.min_subscribers} subscribers of {self._publisher.topic_name} ({subscribers} so far)"
+        if not self._wait_for_recorder:
+            return None
+        status = self._recorder
+        unmatched = None if status is None else status.unmatched(
+            {topic: self._node.count_publishers(topic) for topic in status.matched})
+        if unmatched == {}:
+            return None
+        where = self._node.resolve_topic_name(DIAGNOSTICS_TOPIC)
+        return f"a recorder on {where} that hears every publisher ({describe_unmatched(unmatched)})"
+
+    def _on_diagnostics(self, array: DiagnosticArray) -> None:
+        if array.status and array.status[0].name == RECORDER_DIAGNOSTIC_NAME:
+            self._recorder = RecorderStatus.from_values(values_of(array))
+
+    def _check(self) -> None:
+        now_s = time.monotonic()
+        missing = self.waiting_for()
+        if missing is None:
+            self._ready_since_s = self._ready_since_s or now_s
+            if now_s - self._ready_since_s >= START_SETTLE_S:
+                self._node.destroy_timer(self._timer)
+                if self._diagnostics is not None:
+                    self._node.destroy_subscription(self._diagnostics)
+                self.open = True
+                self._start()
+            return
+        self._ready_since_s = None
+        if now_s > self._deadline_s:
+            raise TimeoutError(f"{self._node.get_name()}: no first cycle after {self._timeout_s} s of waiting for "
+                               f"{missing}; start the missing nodes, or set min_subscribers or "
+                               "wait_for_recorder:=false")
+
+
+def check_parameters(node: Node) -> None:
+    """``ValueError`` naming each parameter given to ``node`` (``-p``, a params file) that it does not declare,
+    with the ones it does: rclpy would drop such a value silently, so a typo would go unnoticed."""
+    # rclpy keeps what was given for this node in its overrides only; there is no public accessor
+    given = node._parameter_overrides
+    unknown = sorted(name for name in given if not node.has_parameter(name))
+    if unknown:
+        declared = ", ".join(sorted(node.get_parameters_by_prefix("")))
+        raise ValueError(f"{node.get_name()} has no parameter {', '.join(unknown)}; its parameters: {declared}")
+
+
+def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle_critical: bool = False,
+             drain: bool = False) -> None:
+    """Create the node, run it until it is stopped, and exit: status 0; 2 if it could not be made; 1 if the graph its
+    :class:`StartGate` waited for did not come.
 
     A ``ValueError`` or ``FileNotFoundError`` while the node is made (a bad
-    parameter, a missing file) is printed as one line and exits with status 2,
+    parameter, a missing file) and a parameter it does not have
+    (:func:`check_parameters`) are printed as one line and exit with status 2,
     before anything was published.
+
+    It stops on SIGINT or SIGTERM (Ctrl-C, ``kill``, ``ros2 launch``'s
+    shutdown), and when the node shuts rclpy down itself (a plant that ran its
+    cycles). The first signal ends the spin after the callback that runs; every
+    later one, also one that lands during the shutdown (a terminal's Ctrl-C
+    reaches a node under ``ros2 launch`` twice), is ignored. The node then waits
+    until its subscribers acknowledged what it published (at most
+    :data:`ACK_TIMEOUT_S`), with ``drain`` takes the messages already on their
+    way to it until none came for :data:`DRAIN_QUIET_S` (at most
+    :data:`DRAIN_LIMIT_S`; the recorder), and is destroyed (the recorder closes
+    its bag there); the process exits 0, without a traceback.
 
     ``cycle_critical`` (the agents and the selector, whose turnaround is a
     goal): everything made while the node was built (modules, models,
@@ -108,26 +234,66 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     (``gc.freeze``) before it spins, so that no collection inside a cycle
     walks it (what that saves: docs/graph.md, Latency).
     """
-    rclpy.init(args=args)
+    stopping = threading.Event()
+    for stop_signal in STOP_SIGNALS:
+        signal.signal(stop_signal, lambda *_: stopping.set())
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    executor = SingleThreadedExecutor()
     node = None
     status = 0
     try:
         node = make_node()
+        check_parameters(node)
+        executor.add_node(node)
         if cycle_critical:
             gc.collect()
             gc.freeze()
-        rclpy.spin(node)
-    except (KeyboardInterrupt, ExternalShutdownException):
+        while not stopping.is_set() and rclpy.ok():
+            executor.spin_once(timeout_sec=WAKE_S)
+        if rclpy.ok():
+            _settle(node, executor if drain else None)
+    except ExternalShutdownException:
         pass
     except (ValueError, FileNotFoundError) as error:
         print(f"error: {error}", file=sys.stderr)
         status = 2
-    except RuntimeError:
-        if rclpy.ok():
-            raise
-        # Ctrl-C or SIGTERM landed while rclpy was taking a message: the context is already shut down, a clean stop.
+    except TimeoutError as error:   # the graph it waited for did not come (StartGate)
+        print(f"error: {error}", file=sys.stderr)
+        status = 1
     finally:
+        executor.shutdown()
         if node is not None:
             node.destroy_node()
         rclpy.try_shutdown()
+    for stop_signal in STOP_SIGNALS:   # the interpreter's exit would restore the default, deadly handlers
+        signal.signal(stop_signal, signal.SIG_IGN)
     sys.exit(status)
+
+
+def finish(node: Node) -> None:
+    """End a source that ran its cycles: once its subscribers acknowledged what it published (reliable QoS; at most
+    :data:`FINISH_ACK_TIMEOUT_S`), shut its context down, which ends :func:`run_node` with exit status 0. Callable
+    from any thread."""
+    wait_for_acks(node, FINISH_ACK_TIMEOUT_S)
+    node.context.try_shutdown()
+
+
+def wait_for_acks(node: Node, timeout_s: float) -> None:
+    """Wait until every subscriber acknowledged what ``node``'s publishers published, at most ``timeout_s`` in all."""
+    end_s = time.monotonic() + timeout_s
+    for publisher in node.publishers:
+        publisher.wait_for_all_acked(Duration(seconds=max(0.0, end_s - time.monotonic())))
+
+
+def _settle(node: Node, executor: SingleThreadedExecutor | None) -> None:
+    """After a stop signal: the node's publishers acknowledged, and with an ``executor`` the messages on their way
+    to the node taken (see :func:`run_node`)."""
+    wait_for_acks(node, ACK_TIMEOUT_S)
+    end_s = time.monotonic() + DRAIN_LIMIT_S
+    while executor is not None and time.monotonic() < end_s:
+        try:
+            handler, _, _ = executor.wait_for_ready_callbacks(timeout_sec=DRAIN_QUIET_S)
+        except TimeoutException:
+            return
+        handler()
+        handler.result()   # raises what the callback raised

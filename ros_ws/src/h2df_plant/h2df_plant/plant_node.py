@@ -15,8 +15,10 @@
   MPRR] in message units (gru mode), ``seed`` its seed.
 - ``n_cycles``: stop after this many cycles (0: run until stopped); the node
   then exits with status 0.
-- ``min_subscribers``: wait until this many subscribers listen to
-  ``/h2df/engine_cycle`` before the first cycle.
+- ``min_subscribers``, ``wait_for_recorder``, ``start_timeout_s``: the first
+  cycle waits until this many subscribers listen to ``h2df/engine_cycle`` and,
+  with ``wait_for_recorder`` (``config/rig.yaml`` sets it), until the recorder
+  matched every publisher of the graph (:class:`h2df_plant.graph.StartGate`).
 
 A bad artifact or bag is reported in one line and the node exits with status 2
 before anything is published.
@@ -27,22 +29,18 @@ from __future__ import annotations
 import math
 
 import numpy as np
-import rclpy
 from h2df_msgs.msg import Actuation, EngineCycle
-from rclpy.duration import Duration
 from rclpy.node import Node
 
 from h2df_plant import signals
 from h2df_plant.diagnostics import OK, WARN, Health
-from h2df_plant.graph import (ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, DiagnosticsPublisher, declare_parameter,
-                              run_node)
+from h2df_plant.graph import (ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, DiagnosticsPublisher, StartGate,
+                              declare_parameter, finish, run_node)
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 from h2df_plant.plant_core import BagReplay, CycleRecord, GruPlantSimulation
 
 MODES = {"gru": EngineCycle.SOURCE_GRU_PLANT, "replay": EngineCycle.SOURCE_REPLAY}
 CLOCKS = ("realtime", "lockstep")
-FINISH_ACK_TIMEOUT_S = 2.0
-"""Longest wait at the end of a run for the subscribers to acknowledge the last cycle, s."""
 
 
 def engine_cycle_message(record: CycleRecord, source: int, frame_id: str, stamp) -> EngineCycle:
@@ -79,8 +77,6 @@ class PlantNode(Node):
         seed = declare_parameter(self, "seed", 0, "seed of the output noise", bounds=(0, None))
         self._n_cycles = declare_parameter(self, "n_cycles", 0, "stop after this many cycles (0: run until stopped)",
                                            bounds=(0, None))
-        self._min_subscribers = declare_parameter(self, "min_subscribers", 1, "subscribers of /h2df/engine_cycle "
-                                                  "to wait for before cycle 0", bounds=(0, None))
         self._frame_id = declare_parameter(self, "frame_id", "h2df_plant", "header frame_id")
 
         if mode not in MODES:
@@ -103,17 +99,12 @@ class PlantNode(Node):
         self._published = 0
         self._fallback_cycles = 0
         self._ignored_actuations = 0
-        self._started = False
-        self._start_timer = self.create_timer(0.02, self._start_when_listened)
         self._tick_timer = None
+        self._gate = StartGate(self, self._publisher, self._start)
         self.create_timer(1.0, self._publish_diagnostics)
-        self.get_logger().info(f"mode {mode}, clock {self._clock_mode}, waiting for {self._min_subscribers} subscriber(s)")
+        self.get_logger().info(f"mode {mode}, clock {self._clock_mode}; cycle 0 once the graph is ready")
 
-    def _start_when_listened(self) -> None:
-        if self._publisher.get_subscription_count() < self._min_subscribers:
-            return
-        self._start_timer.cancel()
-        self._started = True
+    def _start(self) -> None:
         period = signals.CYCLE_TIME_S if self._clock_mode == "realtime" else self._deadline_s
         self._tick_timer = self.create_timer(period, self._on_tick)
         self._run_cycle(None)
@@ -165,15 +156,14 @@ class PlantNode(Node):
 
     def _finish(self) -> None:
         self._publish_diagnostics()
-        # Reliable QoS: let every subscriber acknowledge the last cycle before the process goes.
-        self._publisher.wait_for_all_acked(Duration(seconds=FINISH_ACK_TIMEOUT_S))
         if self._tick_timer is not None:
             self._tick_timer.cancel()
-        rclpy.shutdown()
+        finish(self)
 
     def _publish_diagnostics(self) -> None:
+        waiting = None if self._gate.open else self._gate.waiting_for()
         self._diagnostics.publish(Health(
-            OK if self._started else WARN, "running" if self._started else "waiting for subscribers",
+            OK if waiting is None else WARN, "running" if waiting is None else f"waiting for {waiting}",
             {"cycles_published": self._published, "last_cycle": self._last_cycle,
              "cycles_without_actuation": self._fallback_cycles, "ignored_actuations": self._ignored_actuations}))
 

@@ -24,7 +24,7 @@ class RecorderStatus:
     """Per recorded topic: the publishers the recorder's subscription matched, and the messages in its bag."""
 
     matched: dict[str, int]
-    """Topic -> publishers its subscription is matched with now."""
+    """Topic (its resolved name, as the bag holds it) -> publishers its subscription is matched with now."""
     recorded: dict[str, int]
     """Topic -> messages made safe in the bag's files (written and flushed)."""
 
@@ -45,3 +45,11 @@ class RecorderStatus:
         topic -> (matched, in the graph); empty when it hears every one of them."""
         return {topic: (self.matched[topic], publishers.get(topic, 0)) for topic in self.matched
                 if self.matched[topic] < publishers.get(topic, 0)}
+
+
+def describe_unmatched(unmatched: dict[str, tuple[int, int]] | None) -> str:
+    """What :meth:`RecorderStatus.unmatched` found, in words (``None``: no status came)."""
+    if unmatched is None:
+        return "no recorder status yet"
+    return "; ".join(f"{topic}: the recorder hears {matched} of {listed} publishers"
+                     for topic, (matched, listed) in unmatched.items())

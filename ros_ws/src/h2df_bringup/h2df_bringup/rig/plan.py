@@ -4,7 +4,7 @@ rclpy, no process).
 Every run is the same graph; each node has a :class:`Role`, and the roles
 say the start order (:data:`START_ORDER`)::
 
-    recorder  ->  agent_<name> (one per agent), selector, reference  ->  the source  ->  the virtual MABX
+    recorder, live view  ->  agent_<name> (one per agent), selector, reference  ->  the source  ->  the virtual MABX
 
 The source is the plant node (``plant:=gru`` the GRU surrogate,
 ``plant:=replay`` a recorded bag) or, for ``plant:=mabx``, the MABX bridge, with
@@ -21,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import enum
 import pathlib
+import re
 from dataclasses import dataclass, field
 
 from ament_index_python.packages import get_package_share_directory
@@ -49,6 +50,8 @@ class Role(enum.Enum):
 
     RECORDER = "recorder"
     """Records every topic; started first, stopped last."""
+    VIEWER = "viewer"
+    """Serves the graph's topics to Foxglove (``h2df live``); started with the recorder."""
     AGENT = "agent"
     """Answers each engine cycle with a candidate; the run goes on without one that exits."""
     SELECTOR = "selector"
@@ -61,7 +64,7 @@ class Role(enum.Enum):
     """The virtual MABX behind the bridge: it clocks the cycles."""
 
 
-START_ORDER = ((Role.RECORDER,), (Role.AGENT, Role.SELECTOR, Role.REFERENCE), (Role.SOURCE,), (Role.MABX,))
+START_ORDER = ((Role.RECORDER, Role.VIEWER), (Role.AGENT, Role.SELECTOR, Role.REFERENCE), (Role.SOURCE,), (Role.MABX,))
 """The roles of each start stage, in order: a stage starts once the nodes of the stages before are up."""
 
 
@@ -103,6 +106,12 @@ class RigConfig:
         "the bag to replay (plant replay); also its reference unless reference is given"), OPTION: "bag"})
     mabx_address: str = field(default="", metadata={HELP: (
         "a real MABX's IPv4 address (plant mabx); empty: a virtual MABX on this computer")})
+    namespace: str = field(default="", metadata={HELP: (
+        "the ROS namespace of the whole graph, e.g. /rig1 (its topics then are /rig1/h2df/...), so that several "
+        "rigs share a DDS domain; empty: the root namespace")})
+    live: bool = field(default=False, metadata={HELP: (
+        "serve the graph's topics to Foxglove while it runs (h2df live, node live: 127.0.0.1:8765 unless "
+        "live.host and live.port are set; docs/live_view.md)")})
     params_file: str = field(default="", metadata={HELP: (
         "the parameter YAML (ROS 2 params-file format); empty: h2df_bringup's config/rig.yaml")})
     overrides: tuple[str, ...] = field(default=(), metadata={HELP: (
@@ -127,10 +136,11 @@ class NodeLaunch:
     publishes: tuple[str, ...] = ()
     """Topics the node publishes once it is up."""
     waits_for_subscribers: bool = False
-    """Whether it holds its first engine cycle until ``min_subscribers`` subscriptions matched (the runner sets
-    it; the plant node)."""
+    """Whether it holds its first engine cycle until ``min_subscribers`` subscriptions matched (the runner and the
+    launch file set it; the plant node and the bridge, ``h2df_plant.graph.StartGate``)."""
     exits_when_done: bool = False
-    """Whether it exits (status 0) once it ran its cycles (the plant node)."""
+    """Whether it exits (status 0) once it ran the run's cycles, which ends the run (the plant node, the virtual
+    MABX, the bridge to a real MABX)."""
 
 
 @dataclass(frozen=True)
@@ -155,8 +165,8 @@ class GraphPlan:
 
     @property
     def source(self) -> str:
-        """The node whose cycles drive the run and whose end ends it: the virtual MABX if there is one, else the
-        source (the plant node, or the bridge to a real MABX)."""
+        """The node whose cycles drive the run: the virtual MABX if there is one, else the source (the plant node,
+        or the bridge to a real MABX)."""
         return next(node.name for role in (Role.MABX, Role.SOURCE) for node in self.nodes if node.role is role)
 
     def names(self, *roles: Role) -> tuple[str, ...]:
@@ -165,7 +175,11 @@ class GraphPlan:
 
 
 def read_params_file(path: pathlib.Path) -> dict[str, dict[str, object]]:
-    """Node name -> its ``ros__parameters`` of a ROS 2 params file (YAML 1.2); ``ValueError`` if it is not one."""
+    """Node name -> its ``ros__parameters`` of a ROS 2 params file (YAML 1.2); ``ValueError`` if it is not one.
+
+    A section is named by the node's name alone (``plant``: the node ``/plant``) or with its namespace
+    (``/**/plant``: ``plant`` in any namespace, as ``config/rig.yaml`` names them); either is the node ``plant``.
+    """
     if not path.is_file():
         raise FileNotFoundError(f"parameter file {path} does not exist")
     content = read_yaml_file(path) or {}
@@ -173,7 +187,7 @@ def read_params_file(path: pathlib.Path) -> dict[str, dict[str, object]]:
             isinstance(section, dict) and isinstance(section.get("ros__parameters", {}), dict)
             for section in content.values()):
         raise ValueError(f"{path} is not a ROS 2 params file (node_name: {{ros__parameters: {{name: value}}}})")
-    return {name: dict(section.get("ros__parameters") or {}) for name, section in content.items()}
+    return {name.rsplit("/", 1)[-1]: dict(section.get("ros__parameters") or {}) for name, section in content.items()}
 
 
 def parse_overrides(settings: tuple[str, ...]) -> dict[str, dict[str, object]]:
@@ -229,23 +243,27 @@ def _source_nodes(config: RigConfig, cycles: int, virtual_mabx_deadline_s: float
             parameters["bag"] = str(pathlib.Path(config.replay_bag).resolve())
         return [NodeLaunch("plant", Role.SOURCE, "h2df_plant", "plant_node", parameters, (ACTUATION_TOPIC,),
                            (ENGINE_CYCLE_TOPIC,), waits_for_subscribers=True, exits_when_done=True)]
-    bridge = NodeLaunch("mabx_bridge", Role.SOURCE, "h2df_mabx_bridge", "bridge_node", {}, (ACTUATION_TOPIC,),
-                        (ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC))
+    # The bridge stops after forwarding the run's cycles, and so does a virtual MABX after running them: the bridge
+    # ends the run before the MABX falls silent, the virtual MABX also after the bridge was restarted mid-run.
+    bridge = NodeLaunch("mabx_bridge", Role.SOURCE, "h2df_mabx_bridge", "bridge_node", {"n_cycles": cycles},
+                        (ACTUATION_TOPIC,), (ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC), waits_for_subscribers=True,
+                        exits_when_done=cycles > 0)
     if config.mabx_address:
-        return [dataclasses.replace(bridge, parameters={"mabx_address": config.mabx_address})]
+        return [dataclasses.replace(bridge, parameters={**bridge.parameters, "mabx_address": config.mabx_address})]
     mabx_port = free_udp_port()
     bridge_port = free_udp_port()
     while bridge_port == mabx_port:
         bridge_port = free_udp_port()
-    bridge_parameters: dict[str, object] = {"mabx_address": "127.0.0.1", "mabx_port": mabx_port,
+    bridge_parameters: dict[str, object] = {**bridge.parameters, "mabx_address": "127.0.0.1", "mabx_port": mabx_port,
                                             "local_address": "127.0.0.1", "local_port": bridge_port}
     if config.clock == "lockstep":
         # The virtual MABX waits up to its deadline for each command, so a cycle report that a busy machine
         # delayed by less is not stale: the bridge drops only the ones later than that.
         bridge_parameters["deadline_s"] = virtual_mabx_deadline_s
+    # It starts cycling at the bridge's first heartbeat, which the bridge sends once the graph is ready.
     virtual_mabx = NodeLaunch("virtual_mabx", Role.MABX, "h2df_mabx_bridge", "virtual_mabx", {
-        "address": "127.0.0.1", "port": mabx_port, "host_address": "127.0.0.1", "host_port": bridge_port,
-        "clock": config.clock, "cycles": cycles}, (), (DIAGNOSTICS_TOPIC,))
+        "address": "127.0.0.1", "port": mabx_port, "clock": config.clock, "cycles": cycles}, (), (DIAGNOSTICS_TOPIC,),
+        exits_when_done=cycles > 0)
     return [dataclasses.replace(bridge, parameters=bridge_parameters), virtual_mabx]
 
 
@@ -271,6 +289,9 @@ def _check(config: RigConfig) -> None:
         raise ValueError("--plant replay needs the bag to replay (--bag DIR)")
     if config.mabx_address and config.plant != "mabx":
         raise ValueError("--mabx-address is the MABX of --plant mabx")
+    if config.namespace and not re.fullmatch(r"(/[A-Za-z_][A-Za-z0-9_]*)+", config.namespace):
+        raise ValueError(f"namespace {config.namespace!r}: give an absolute ROS namespace such as /rig1 (names of "
+                         "letters, digits and _, not starting with a digit)")
 
 
 def plan_graph(config: RigConfig, run_dir: str | pathlib.Path) -> GraphPlan:
@@ -308,7 +329,8 @@ def plan_graph(config: RigConfig, run_dir: str | pathlib.Path) -> GraphPlan:
                           (ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, CANDIDATE_TOPIC),
                           (ACTUATION_TOPIC, SELECTOR_STATUS_TOPIC))
     deadline_s = float(settings["virtual_mabx"].get("deadline_s", VirtualMabxConfig.deadline_s))
-    planned = [recorder, *agents, selector, *([reference] if reference else []),
+    live = NodeLaunch("live", Role.VIEWER, "h2df_bringup", "live_node", {}, tuple(MESSAGE_TYPES))
+    planned = [recorder, *([live] if config.live else []), *agents, selector, *([reference] if reference else []),
                *_source_nodes(config, cycles, deadline_s)]
 
     names = [node.name for node in planned]

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import pathlib
 import signal
 import subprocess
@@ -24,16 +23,19 @@ import time
 from dataclasses import dataclass, field
 
 import rclpy
+from h2df_plant.recorder_status import describe_unmatched
 from h2df_plant.topics import ENGINE_CYCLE_TOPIC, SELECTOR_STATUS_TOPIC
 from rclpy.context import Context
 from tqdm import tqdm
 
 from h2df_bringup.processes import find_executable, ros_args, running, stop
 from h2df_bringup.rig.plan import GraphPlan, NodeLaunch, Role
+from h2df_bringup.rig.record import CONFIG_FILE  # noqa: F401  (re-exported for the readers of a run)
+from h2df_bringup.rig.record import LOG_DIR, log_path, make_run_dir, node_entry, write_config
 from h2df_bringup.rig.watch import GraphWatch
 
-LOG_DIR = "logs"
-CONFIG_FILE = "config.json"
+STARTED_BY = "h2df rig run"
+"""``started_by`` of the runner's ``config.json``."""
 DRAIN_TIMEOUT_S = 5.0
 """Longest wait, after the source's last cycle, for the last decision and for the recorder to have made it safe."""
 BACKGROUND_ROLES = (Role.RECORDER, Role.REFERENCE)
@@ -56,10 +58,10 @@ class NodeDied(RuntimeError):
     """A node of the graph exited before the end of the run; the message names it and its log."""
 
 
-def command_line(launch: NodeLaunch, params_file: pathlib.Path) -> list[str]:
-    """The command line that starts ``launch``'s node, as ``ros2 run`` would."""
+def command_line(launch: NodeLaunch, params_file: pathlib.Path, namespace: str = "") -> list[str]:
+    """The command line that starts ``launch``'s node (in ``namespace``), as ``ros2 run`` would."""
     return [str(find_executable(launch.package, launch.executable)),
-            *ros_args(launch.parameters, params_file, launch.name)]
+            *ros_args(launch.parameters, params_file, launch.name, namespace)]
 
 
 @dataclass
@@ -128,12 +130,9 @@ class RigRun:
                 if record.died_at_cycle is not None}
 
     def __enter__(self) -> RigRun:
-        run_dir = self.plan.run_dir
-        if run_dir.exists():
-            raise FileExistsError(f"{run_dir} exists; a run never overwrites another: choose another --out")
-        (run_dir / LOG_DIR).mkdir(parents=True)
+        make_run_dir(self.plan.run_dir)
         rclpy.init(context=self._context)
-        self._watch = GraphWatch(self._context)
+        self._watch = GraphWatch(self._context, self.plan.config.namespace)
         try:
             for stage in self.plan.stages:
                 self._start(stage)
@@ -195,8 +194,8 @@ class RigRun:
             # It starts cycling once every node before it and this runner subscribe (see _start).
             launch = dataclasses.replace(launch, parameters={
                 "min_subscribers": self.watch.subscriber_count(ENGINE_CYCLE_TOPIC) + 1, **launch.parameters})
-        command = command_line(launch, self.plan.params_file)
-        log = self.plan.run_dir / LOG_DIR / f"{log_name or launch.name}.log"
+        command = command_line(launch, self.plan.params_file, self.plan.config.namespace)
+        log = log_path(self.plan, log_name or launch.name)
         realtime = self.plan.config.clock == "realtime"   # in lockstep every node must keep pace alike
         nice = BACKGROUND_NICE if realtime and launch.role in BACKGROUND_ROLES else 0
         critical = realtime and launch.role in CYCLE_CRITICAL_ROLES
@@ -208,7 +207,8 @@ class RigRun:
 
     def _wait_up(self, records: list[NodeRecord], stale: frozenset[tuple[int, ...]] = frozenset()) -> None:
         """Wait until the nodes are in the graph with their endpoints (not those in ``stale``, see
-        :meth:`GraphWatch.is_up`); read their parameters, check the given ones."""
+        :meth:`GraphWatch.is_up`); read their parameters. A node refuses a parameter it does not have itself
+        (exit status 2, ``h2df_plant.graph.check_parameters``): its log's tail then says which."""
         deadline = time.monotonic() + self.start_timeout_s
         waiting = list(records)
         while waiting:
@@ -223,11 +223,6 @@ class RigRun:
             time.sleep(0.02)
         for record in records:
             record.parameters = self.watch.parameters(record.launch.name)
-            given = set(record.launch.parameters) | set(self.plan.file_parameters.get(record.launch.name, {}))
-            unknown = sorted(given - set(record.parameters))
-            if unknown:
-                raise ValueError(f"{record.launch.name} has no parameter {', '.join(unknown)} (check --set and "
-                                 f"{self.plan.params_file}); its parameters: {', '.join(sorted(record.parameters))}")
 
     def _wait_recorder_hears_all(self) -> None:
         """Wait until the recorder's subscriptions matched every publisher the graph lists on its topics (as its
@@ -237,10 +232,8 @@ class RigRun:
         deadline = time.monotonic() + self.start_timeout_s
         while (unmatched := self.watch.recorder_unmatched()) != {}:
             if time.monotonic() > deadline:
-                missing = ("it sent no status" if unmatched is None else "; ".join(
-                    f"{topic}: {matched} of {listed} publishers" for topic, (matched, listed) in unmatched.items()))
                 raise TimeoutError(f"the recorder did not hear every publisher within {self.start_timeout_s} s "
-                                   f"({missing}); see {self.plan.run_dir / LOG_DIR}")
+                                   f"({describe_unmatched(unmatched)}); see {self.plan.run_dir / LOG_DIR}")
             time.sleep(0.02)
 
     def wait(self, until_cycle: int | None = None, progress: bool = True) -> None:
@@ -252,7 +245,7 @@ class RigRun:
         watch = self.watch
         last_count, last_progress_s = watch.cycles_seen, time.monotonic()
         with tqdm(total=self.plan.cycles or None, initial=watch.cycles_seen, unit="cycle", desc="rig",
-                  disable=not progress, leave=False, mininterval=0.5) as bar:
+                  disable=None if progress else True, leave=False, mininterval=0.5) as bar:
             while not self._source_finished:
                 time.sleep(0.05)
                 bar.update(watch.cycles_seen - bar.n)
@@ -262,8 +255,6 @@ class RigRun:
                 elif not self._source_finished and time.monotonic() - last_progress_s > self.stall_timeout_s:
                     raise TimeoutError(f"no engine cycle for {self.stall_timeout_s} s after cycle {watch.last_cycle}; "
                                        f"see the logs in {self.plan.run_dir / LOG_DIR}")
-                if self._source_done():
-                    self._finish()
                 if until_cycle is not None and (watch.last_cycle or 0) >= until_cycle:
                     return
 
@@ -272,7 +263,7 @@ class RigRun:
             status = record.process.poll()
             if status is None or record.died_at_cycle is not None or record.killed:
                 continue
-            if name == self.plan.source and status == 0:
+            if record.launch.exits_when_done and status == 0:
                 self._finish()
                 continue
             record.died_at_cycle = self.watch.last_cycle if self.watch.last_cycle is not None else -1
@@ -280,14 +271,6 @@ class RigRun:
             if record.launch.role is not Role.AGENT:
                 raise NodeDied(where)
             bar.write(f"warning: {where}; the selector goes on without it")
-
-    def _source_done(self) -> bool:
-        """Whether the source has run its cycles (one that exits when done says so by its exit, see
-        _check_processes)."""
-        watch, cycles, source = self.watch, self.plan.cycles, self.nodes[self.plan.source].launch
-        if source.role is Role.MABX:
-            return watch.virtual_mabx_finished or (cycles > 0 and (watch.last_cycle or 0) >= cycles - 1)
-        return not source.exits_when_done and cycles > 0 and watch.cycles_seen >= cycles
 
     def _finish(self) -> None:
         """The source is done: wait for the selector's answer to the last cycle and for the recorder to have made
@@ -326,14 +309,9 @@ class RigRun:
             rclpy.try_shutdown(context=self._context)
 
     def _write_config(self) -> None:
-        config = {"rig": dataclasses.asdict(self.plan.config), "cycles": self.plan.cycles,
-                  "params_file": str(self.plan.params_file), "source": self.plan.source,
-                  "nodes": {name: {"package": r.launch.package, "executable": r.launch.executable,
-                                   "role": r.launch.role.value, "command": r.command, "parameters": r.parameters,
-                                   "exit_status": r.process.returncode, "died_at_cycle": r.died_at_cycle,
-                                   "killed": r.killed, "kills": r.kills}
-                            for name, r in self.nodes.items()}}
-        (self.plan.run_dir / CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
+        write_config(self.plan, {name: node_entry(r.launch, r.command, r.parameters, r.process.returncode,
+                                                  died_at_cycle=r.died_at_cycle, killed=r.killed, kills=r.kills)
+                                 for name, r in self.nodes.items()}, STARTED_BY)
 
 
 def _tail(log: pathlib.Path, lines: int = 5) -> str:

@@ -18,10 +18,9 @@ from collections import Counter
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from h2df_mabx_bridge.virtual_mabx import DIAGNOSTIC_NAME as VIRTUAL_MABX_DIAGNOSTIC
 from h2df_msgs.msg import EngineCycle, SelectorStatus
 from h2df_plant.diagnostics import values_of
-from h2df_plant.graph import CYCLE_QOS
+from h2df_plant.graph import CYCLE_QOS, DIAGNOSTICS_QOS_DEPTH
 from h2df_plant.recorder_status import DIAGNOSTIC_NAME as RECORDER_DIAGNOSTIC
 from h2df_plant.recorder_status import RecorderStatus
 from h2df_plant.topics import DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, SELECTOR_STATUS_TOPIC
@@ -32,9 +31,6 @@ from rclpy.parameter import parameter_value_to_python
 
 from h2df_bringup.rig.plan import NodeLaunch
 
-DIAGNOSTICS_DEPTH = 50
-"""Queue of the runner's /diagnostics subscription: every node's status once a second, the recorder's more often."""
-
 
 class GraphWatch:
     """The runner's own ROS node: what it sees of the graph (nodes, endpoints, parameters, the recorder's status)
@@ -44,8 +40,9 @@ class GraphWatch:
     lockstep run at full speed whatever the runner does meanwhile.
     """
 
-    def __init__(self, context: Context) -> None:
-        self.node = rclpy.create_node("h2df_rig", context=context)
+    def __init__(self, context: Context, namespace: str = "") -> None:
+        """Its node ``h2df_rig`` in the graph's ``namespace`` (empty: the root), where it resolves every name."""
+        self.node = rclpy.create_node("h2df_rig", namespace=namespace or "/", context=context)
         self.executor = SingleThreadedExecutor(context=context)
         self.executor.add_node(self.node)
         self.cycles_seen = 0
@@ -62,13 +59,11 @@ class GraphWatch:
         """When the first engine cycle arrived (monotonic clock)."""
         self.last_cycle_s = 0.0
         """When the newest engine cycle arrived (monotonic clock)."""
-        self.virtual_mabx_finished = False
-        """The virtual MABX said on /diagnostics that it ran its cycles."""
         self.recorder_status: RecorderStatus | None = None
         """The recorder's newest status (None before the first)."""
         self.listening = False
         """Whether it subscribes to the engine cycles and decisions yet (:meth:`listen`)."""
-        self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, DIAGNOSTICS_DEPTH)
+        self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, DIAGNOSTICS_QOS_DEPTH)
         self._thread = threading.Thread(target=self.executor.spin, name="h2df_rig_watch", daemon=True)
         self._thread.start()
 
@@ -95,9 +90,7 @@ class GraphWatch:
     def _on_diagnostics(self, array: DiagnosticArray) -> None:
         if not array.status:
             return
-        if array.status[0].name == VIRTUAL_MABX_DIAGNOSTIC:
-            self.virtual_mabx_finished = values_of(array).get("finished") == "True"
-        elif array.status[0].name == RECORDER_DIAGNOSTIC:
+        if array.status[0].name == RECORDER_DIAGNOSTIC:
             self.recorder_status = RecorderStatus.from_values(values_of(array))
 
     def is_up(self, launch: NodeLaunch, stale: frozenset[tuple[int, ...]] = frozenset()) -> bool:
@@ -106,22 +99,25 @@ class GraphWatch:
         Endpoints whose GID is in ``stale`` (:meth:`endpoint_gids` of a killed
         process, which DDS lists for a while after its death) do not count.
         """
-        if launch.name not in self.node.get_node_names():
+        if (launch.name, self.node.get_namespace()) not in self.node.get_node_names_and_namespaces():
             return False
         return (all(self._has_endpoint(self.node.get_subscriptions_info_by_topic(t), launch.name, stale)
                     for t in launch.subscribes)
                 and all(self._has_endpoint(self.node.get_publishers_info_by_topic(t), launch.name, stale)
                         for t in launch.publishes))
 
-    @staticmethod
-    def _has_endpoint(infos, name: str, stale: frozenset[tuple[int, ...]]) -> bool:
-        return any(info.node_name == name and tuple(info.endpoint_gid) not in stale for info in infos)
+    def _has_endpoint(self, infos, name: str, stale: frozenset[tuple[int, ...]]) -> bool:
+        return any(self._ours(info, name) and tuple(info.endpoint_gid) not in stale for info in infos)
+
+    def _ours(self, info, name: str) -> bool:
+        """Whether the endpoint ``info`` is node ``name``'s of this graph's namespace."""
+        return info.node_name == name and info.node_namespace == self.node.get_namespace()
 
     def endpoint_gids(self, launch: NodeLaunch) -> frozenset[tuple[int, ...]]:
         """The GIDs of the endpoints that node ``launch.name`` has in the graph now on its topics."""
         infos = [*(i for t in launch.subscribes for i in self.node.get_subscriptions_info_by_topic(t)),
                  *(i for t in launch.publishes for i in self.node.get_publishers_info_by_topic(t))]
-        return frozenset(tuple(info.endpoint_gid) for info in infos if info.node_name == launch.name)
+        return frozenset(tuple(info.endpoint_gid) for info in infos if self._ours(info, launch.name))
 
     def subscriber_count(self, topic: str) -> int:
         """Subscriptions of ``topic`` in the graph, this node's own included."""
@@ -138,13 +134,13 @@ class GraphWatch:
     def recorded(self, topic: str) -> int | None:
         """Messages of ``topic`` the recorder made safe in its bag, as of its newest status (None: not known)."""
         status = self.recorder_status
-        return None if status is None else status.recorded.get(topic)
+        return None if status is None else status.recorded.get(self.node.resolve_topic_name(topic))
 
     def parameters(self, name: str, timeout_s: float = 10.0) -> dict[str, object]:
         """Every parameter of node ``name`` with its value now, asked through its parameter services."""
-        listing = self._call(ListParameters, f"/{name}/list_parameters", ListParameters.Request(), timeout_s)
+        listing = self._call(ListParameters, f"{name}/list_parameters", ListParameters.Request(), timeout_s)
         names = sorted(listing.result.names)
-        values = self._call(GetParameters, f"/{name}/get_parameters", GetParameters.Request(names=names), timeout_s)
+        values = self._call(GetParameters, f"{name}/get_parameters", GetParameters.Request(names=names), timeout_s)
         return {n: parameter_value_to_python(v) for n, v in zip(names, values.values)}
 
     def _call(self, service_type, service: str, request, timeout_s: float):
