@@ -60,7 +60,7 @@ def measure(agent: str, config: BenchConfig) -> dict:
 
     agent_core = AgentCore(PolicyController(policy))
     compute_us, call_us = np.empty(config.cycles), np.empty(config.cycles)
-    for k in tqdm(range(config.cycles), desc=agent, unit="cycle"):
+    for k in tqdm(range(config.cycles), desc=agent, unit="cycle", disable=None):
         start = time.perf_counter()
         agent_core.on_engine_cycle(k, measured[k], applied[k])
         candidate = agent_core.on_reference(k + 1, request[k])

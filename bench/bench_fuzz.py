@@ -337,7 +337,8 @@ def fuzz_receive_path(config: FuzzConfig, progress: bool = True) -> dict:
     crashes: Counter[str] = Counter()
     examples: list[dict] = []
     started = time.perf_counter()
-    for i in tqdm(range(config.inputs), desc="fuzz", unit="datagram", mininterval=1.0, disable=not progress):
+    for i in tqdm(range(config.inputs), desc="fuzz", unit="datagram", mininterval=1.0,
+                  disable=None if progress else True):
         if (left := config.inputs - 1 - i) < LINK.resync_after:   # the last numbering, up to the last cycle
             kind, datagram = "renumbered", stream.renumbered(LAST_CYCLE - left)
             expected = "implausible_jumps" if left else "accepted"

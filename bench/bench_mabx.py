@@ -103,7 +103,7 @@ def lockstep_udp_only(config: BenchConfig) -> dict:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as host:
         host.bind(("127.0.0.1", 0))
         host.settimeout(0.2)
-        with tqdm(total=config.cycles, desc="lockstep over UDP", unit="cycle") as progress:
+        with tqdm(total=config.cycles, desc="lockstep over UDP", unit="cycle", disable=None) as progress:
             while len(times) < config.cycles and mabx.poll() is None:
                 # A heartbeat tells the MABX where the host is; it starts cycling when it hears one.
                 host.sendto(encode(Heartbeat(cycle=0, timestamp_us=0, role=Role.HOST)), ("127.0.0.1", port))
@@ -156,7 +156,8 @@ def lockstep_through_bridge(config: BenchConfig, log_dir: pathlib.Path) -> dict:
                     raise RuntimeError(f"the bridge did not come up; see {log_dir / 'bridge_node.log'}")
             mabx = start_virtual_mabx(port, config)
             try:
-                with tqdm(total=config.cycles, desc="lockstep through the bridge", unit="cycle") as progress:
+                with tqdm(total=config.cycles, desc="lockstep through the bridge", unit="cycle",
+                          disable=None) as progress:
                     while len(received) < config.cycles and mabx.poll() is None:
                         executor.spin_once(timeout_sec=0.1)
                         progress.update(len(received) - progress.n)

@@ -357,7 +357,7 @@ def run(config: SuiteConfig, quick: bool, runs: pathlib.Path) -> dict:
              "sysid": lambda: sysid_figures(config, runs), "fuzz": lambda: fuzz_figures(config),
              "plant_fit": plant_fit_figures}
     figures, details = {}, {}
-    for name, step in tqdm(steps.items(), desc="bench suite", unit="measurement"):
+    for name, step in tqdm(steps.items(), desc="bench suite", unit="measurement", disable=None):
         new, details[name] = step()
         figures.update(new)
     return {"quick": quick, "started": started, "seconds": time.monotonic() - start, "config": asdict(config),

@@ -293,7 +293,7 @@ class TrainingMonitor(BaseCallback):
     def _on_training_start(self) -> None:
         self._began = time.perf_counter()
         self.bar = tqdm(total=self.config.total_timesteps, desc=f"train {self.config.algo}", unit="step",
-                        unit_scale=True)
+                        unit_scale=True, disable=None)
 
     def _evaluate(self) -> None:
         point = {"env_steps": int(self.num_timesteps), "wall_s": time.perf_counter() - self._began,

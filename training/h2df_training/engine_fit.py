@@ -254,7 +254,7 @@ def fit_engine(aligned: AlignedCycles, config: FitConfig = FitConfig(), start: V
 
     params = with_reference_energy(start or VirtualEngineParams())
     report: dict[str, float] = {}
-    with tqdm(stages, desc="engine fit", unit="stage", disable=not progress) as bar:
+    with tqdm(stages, desc="engine fit", unit="stage", disable=None if progress else True) as bar:
         for name, run in bar:
             bar.set_postfix_str(name)
             params, report[name] = run(params)

@@ -209,7 +209,7 @@ def train_network(data: Dataset, config: FitConfig, progress: bool = True) -> tu
     best_loss, best_epoch, best_state = math.inf, 0, None
     history, misses, stopped_because = [], 0, "max_epochs"
     began = time.perf_counter()
-    bar = tqdm(range(1, config.max_epochs + 1), desc="plant fit", unit="epoch", disable=not progress)
+    bar = tqdm(range(1, config.max_epochs + 1), desc="plant fit", unit="epoch", disable=None if progress else True)
     for epoch in bar:
         network.train()
         losses = []

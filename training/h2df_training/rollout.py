@@ -78,7 +78,7 @@ def run_closed_loop(act: Callable[[np.ndarray], np.ndarray], batch: H2dfBatch,
     terms = np.empty((n, cycles, len(RewardTerms.NAMES)))
     share = None if batch.core.h2_energy_share_pct is None else np.empty((n, cycles))
     compute_s = np.empty(cycles)
-    for t in tqdm(range(cycles), desc="closed loop", unit="cycle", disable=not progress):
+    for t in tqdm(range(cycles), desc="closed loop", unit="cycle", disable=None if progress else True):
         start = time.perf_counter()
         action[:, t] = act(observation)
         compute_s[t] = time.perf_counter() - start

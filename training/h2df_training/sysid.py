@@ -117,7 +117,7 @@ def run_sysid(config: SysidConfig, out: pathlib.Path, log_dir: pathlib.Path | No
 def _drive(driver: SysidDriver, config: SysidConfig) -> None:
     """Spin until the run has its cycles, with a progress bar; ``TimeoutError`` on a stalled rig."""
     last_progress, last_count = time.monotonic(), 0
-    with tqdm(total=config.cycles, unit="cycle", desc="sysid") as bar:
+    with tqdm(total=config.cycles, unit="cycle", desc="sysid", disable=None) as bar:
         while driver.recorded < config.cycles:
             rclpy.spin_once(driver.node, timeout_sec=0.1)
             if driver.recorded != last_count:
