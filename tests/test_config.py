@@ -76,6 +76,9 @@ def test_rig_options_come_from_the_config_fields():
         plant="mabx", agents=("ppo", "mpc"), replay_bag="runs/a/bag", cycles=20,
         overrides=("selector.deadline_s=1", "agent_ppo.fault=nan"))
     assert from_options(RigConfig, rig_parser().parse_args([])) == RigConfig()
+    assert from_options(RigConfig, rig_parser().parse_args(["--live", "--namespace", "/rig1"])) == RigConfig(
+        live=True, namespace="/rig1")
+    assert from_options(RigConfig, rig_parser().parse_args(["--no-live"])).live is False
     with pytest.raises(SystemExit):
         rig_parser().parse_args(["--plant", "hil"])
 
@@ -87,6 +90,9 @@ def test_rig_launch_arguments_come_from_the_same_fields():
     assert from_texts(RigConfig, {"cycles": "5000", "agents": "ppo td3 mpc", "set": "selector.deadline_s=1e-2"}) == \
         RigConfig(cycles=5000, agents=("ppo", "td3", "mpc"), overrides=("selector.deadline_s=1e-2",))
     assert all(description for _, description in arguments.values())
+    assert arguments["live"][0] == "false" and from_texts(RigConfig, {"live": "true"}).live is True
+    with pytest.raises(ValueError, match="live:='yes': give true or false, e.g. live:=true"):
+        from_texts(RigConfig, {"live": "yes"})
 
 
 @pytest.mark.parametrize("text", ["abc", "1.5", "true", ""])

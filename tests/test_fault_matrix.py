@@ -121,7 +121,7 @@ class FaultRun:
     def messages(self) -> dict[str, list]:
         """Topic -> its messages, in the order the recorder received them."""
         by_topic: dict[str, list] = {topic: [] for topic in MESSAGE_TYPES}
-        for topic, _, message in read_messages(self.run_dir / "bag"):
+        for topic, _, message in read_messages(self.run_dir / "bag", MESSAGE_TYPES):
             by_topic[topic].append(message)
         return by_topic
 
@@ -354,7 +354,7 @@ def back_in_the_loop(run: RigRun, agents: tuple[str, ...] = AGENTS) -> int:
 
 def recorded_until(run: RigRun, cycle: int) -> None:
     """Run until the recorder has flushed engine cycle ``cycle`` into its bag."""
-    while bag_message_counts(run.plan.run_dir / "bag")[ENGINE_CYCLE_TOPIC] <= cycle:
+    while bag_message_counts(run.plan.run_dir / "bag", [ENGINE_CYCLE_TOPIC])[ENGINE_CYCLE_TOPIC] <= cycle:
         run.wait(until_cycle=run.watch.last_cycle + 1, progress=False)
 
 

@@ -10,7 +10,6 @@ import signal
 import socket
 import struct
 import subprocess
-import sys
 import time
 
 import pytest
@@ -21,7 +20,7 @@ from h2df_plant.bag import message_class, message_definition, typestore
 from h2df_plant.topics import ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, resolved
 from websockets.sync.client import connect
 
-from ros_processes import ros_run, wait_until
+from ros_processes import H2DF, ros_run
 
 SUBPROTOCOL = "foxglove.sdk.v1"
 """The Foxglove WebSocket protocol as foxglove-sdk serves it."""
@@ -52,7 +51,7 @@ def connected(port: int):
 def test_a_websocket_client_receives_every_cycle_of_a_lockstep_run(plant_dir, tmp_path):
     port = free_tcp_port()
     log = (tmp_path / "live.log").open("w")
-    live = subprocess.Popen([sys.executable, "-m", "h2df_training.cli", "live", "--port", str(port)], stdout=log,
+    live = subprocess.Popen([H2DF, "live", "--port", str(port)], stdout=log,
                             stderr=subprocess.STDOUT)
     try:
         with connected(port) as client:

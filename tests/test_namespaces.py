@@ -6,14 +6,13 @@ from __future__ import annotations
 
 import json
 import subprocess
-import sys
 
 import pytest
 from h2df_plant.bag import BagWriter, bag_message_counts, read_messages
 from h2df_plant.topics import ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, find_recorded, resolved
 from h2df_training.report import missing_cycles, read_run
 
-from ros_processes import wait_until
+from ros_processes import H2DF, wait_until
 from test_report import engine_cycle
 
 CYCLES = 120
@@ -22,7 +21,7 @@ CYCLES = 120
 def rig_run(run_dir, *options: str) -> subprocess.Popen:
     """``h2df rig run --cycles CYCLES --out run_dir OPTIONS`` as its own process, its output in ``run_dir.log``."""
     log = open(f"{run_dir}.log", "w")
-    return subprocess.Popen([sys.executable, "-m", "h2df_training.cli", "rig", "run", "--cycles", str(CYCLES),
+    return subprocess.Popen([H2DF, "rig", "run", "--cycles", str(CYCLES),
                              "--out", str(run_dir), *options], stdout=log, stderr=subprocess.STDOUT)
 
 

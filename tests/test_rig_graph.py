@@ -110,7 +110,7 @@ def faults(runs):
 @pytest.mark.parametrize("plant, options, source_nodes", [
     ("gru", {}, ["plant"]),
     ("replay", {"replay_bag": "BAG"}, ["plant"]),
-    ("mabx", {}, ["mabx_bridge", "virtual_mabx"]),
+    ("mabx", {}, ["virtual_mabx", "mabx_bridge"]),   # the virtual MABX waits for the bridge's first heartbeat
     ("mabx", {"mabx_address": "192.168.140.2", "reference": "bench"}, ["mabx_bridge"]),
 ])
 def test_plan_starts_recorder_first_and_source_last(plant, options, source_nodes, tmp_path):
@@ -120,7 +120,7 @@ def test_plan_starts_recorder_first_and_source_last(plant, options, source_nodes
     names = [[node.name for node in stage] for stage in plan.stages]
     loop = ["agent_ppo", "agent_td3", "selector"] + ([] if options.get("reference") == "bench" else ["reference"])
     assert names == [["recorder"], loop, *([name] for name in source_nodes)]
-    assert plan.source == source_nodes[-1]
+    assert plan.source == source_nodes[0]
 
 
 def test_remote_agents_are_cascaded_but_not_started(tmp_path):
@@ -150,6 +150,8 @@ def test_shipped_yaml_is_the_validation_reference_and_names_only_graph_nodes(tmp
     (RigConfig(plant="mabx", reference="bench"), "virtual_mabx.load_request_bar"),
     (RigConfig(reference="no/such/file.csv"), "neither"),
     (RigConfig(plant="replay"), "--bag"),
+    (RigConfig(plant="replay", replay_bag="/no/such"), "--bag /no/such: no rosbag2 bag there"),
+    (RigConfig(namespace="rig1"), "absolute ROS namespace"),
     (RigConfig(overrides=("planet.mode=gru",)), "no node 'planet'"),
     (RigConfig(overrides=("selector.deadline_s",)), "NODE.PARAM=VALUE"),
 ])

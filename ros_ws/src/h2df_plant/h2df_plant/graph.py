@@ -133,10 +133,11 @@ class StartGate:
     :class:`~h2df_plant.recorder_status.RecorderStatus` (on ``diagnostics`` in
     this node's namespace) says that it matched every publisher the graph lists
     on each topic it records, the source's own included, both for
-    :data:`START_SETTLE_S` on end. However the nodes were started (the runner, ``ros2 launch``, by hand
-    in any order), no subscriber and no recorded topic then misses the first
-    cycle. Not ready after ``start_timeout_s``: ``TimeoutError`` naming what is
-    missing, which :func:`run_node` turns into exit status 1.
+    :data:`START_SETTLE_S` on end. However the nodes were started (the runner,
+    ``ros2 launch``, by hand in any order), no subscriber and no recorded topic
+    then misses the first cycle. Not ready after ``start_timeout_s``:
+    ``TimeoutError`` naming what is missing, which :func:`run_node` turns into
+    exit status 1.
     """
 
     def __init__(self, node: Node, publisher, start: Callable[[], None]) -> None:

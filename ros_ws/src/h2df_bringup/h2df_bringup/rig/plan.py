@@ -4,7 +4,7 @@ rclpy, no process).
 Every run is the same graph; each node has a :class:`Role`, and the roles
 say the start order (:data:`START_ORDER`)::
 
-    recorder, live view  ->  agent_<name> (one per agent), selector, reference  ->  the source  ->  the virtual MABX
+    recorder, live view  ->  agent_<name> (one per agent), selector, reference  ->  the virtual MABX  ->  the source
 
 The source is the plant node (``plant:=gru`` the GRU surrogate,
 ``plant:=replay`` a recorded bag) or, for ``plant:=mabx``, the MABX bridge, with
@@ -61,10 +61,11 @@ class Role(enum.Enum):
     SOURCE = "source"
     """Publishes the engine cycles: the plant node, or the MABX bridge."""
     MABX = "mabx"
-    """The virtual MABX behind the bridge: it clocks the cycles."""
+    """The virtual MABX behind the bridge: it clocks the cycles, from the bridge's first heartbeat on (so it starts
+    before the bridge and waits)."""
 
 
-START_ORDER = ((Role.RECORDER, Role.VIEWER), (Role.AGENT, Role.SELECTOR, Role.REFERENCE), (Role.SOURCE,), (Role.MABX,))
+START_ORDER = ((Role.RECORDER, Role.VIEWER), (Role.AGENT, Role.SELECTOR, Role.REFERENCE), (Role.MABX,), (Role.SOURCE,))
 """The roles of each start stage, in order: a stage starts once the nodes of the stages before are up."""
 
 
@@ -287,6 +288,9 @@ def _check(config: RigConfig) -> None:
                          f"or {FALLBACK}")
     if config.plant == "replay" and not config.replay_bag:
         raise ValueError("--plant replay needs the bag to replay (--bag DIR)")
+    if config.plant == "replay" and not pathlib.Path(config.replay_bag, "metadata.yaml").is_file():
+        raise FileNotFoundError(f"--bag {config.replay_bag}: no rosbag2 bag there (a directory with metadata.yaml, "
+                                "such as RUN_DIR/bag of a recorded run)")
     if config.mabx_address and config.plant != "mabx":
         raise ValueError("--mabx-address is the MABX of --plant mabx")
     if config.namespace and not re.fullmatch(r"(/[A-Za-z_][A-Za-z0-9_]*)+", config.namespace):

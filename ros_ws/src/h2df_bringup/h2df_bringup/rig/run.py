@@ -192,8 +192,9 @@ class RigRun:
         """Start ``launch``'s process, its output into ``logs/<log_name or name>.log``."""
         if launch.waits_for_subscribers:
             # It starts cycling once every node before it and this runner subscribe (see _start).
+            runner = 0 if self.watch.listening else 1   # this runner's subscription, made once it is up
             launch = dataclasses.replace(launch, parameters={
-                "min_subscribers": self.watch.subscriber_count(ENGINE_CYCLE_TOPIC) + 1, **launch.parameters})
+                "min_subscribers": self.watch.subscriber_count(ENGINE_CYCLE_TOPIC) + runner, **launch.parameters})
         command = command_line(launch, self.plan.params_file, self.plan.config.namespace)
         log = log_path(self.plan, log_name or launch.name)
         realtime = self.plan.config.clock == "realtime"   # in lockstep every node must keep pace alike
