@@ -43,12 +43,11 @@ if [ -f "$H2DF_ROOT/ros_ws/install/local_setup.bash" ]; then
     unset _h2df_nounset
 fi
 
-# DDS discovery stays on loopback: no packet leaves this machine.
+# DDS stays on this machine, no packet leaves it: Fast DDS over UDP on 127.0.0.1 only, no shared memory, and a dead
+# process dropped after 2 s (h2df_plant/data/fastdds.xml says why); ROS's own LOCALHOST range until then, and with
+# another middleware than Fast DDS.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
-# A process that died without a goodbye (SIGKILL, a crash) is dropped by the others after 2 s, not Fast DDS's 20 s,
-# before writing to it starts to cost every publish (ros_ws/src/h2df_bringup/config/fastdds.xml); a profile file of
-# the user's own wins.
-export FASTRTPS_DEFAULT_PROFILES_FILE="${FASTRTPS_DEFAULT_PROFILES_FILE:-$H2DF_ROOT/ros_ws/src/h2df_bringup/config/fastdds.xml}"
+eval "$(python -m h2df_plant.dds 2>/dev/null)"
 # The engine data folder, unless the user points elsewhere: the user folder that `h2df data fetch` fills if it
 # holds the data, else ../shared/data/h2df_engine beside the repository (h2df_training.data_files).
 export H2DF_DATA_DIR="${H2DF_DATA_DIR:-$(python -m h2df_training.data_files)}"

@@ -8,7 +8,7 @@ docs/faults.md). Measured per run, from its bag: the plant's fallback cycles aft
 0.2 s deadline), the longest time between two engine cycles after the kill, and the decisions after it that waited
 for the selector's 0.04 s deadline (one: the cycle TD3 did not answer; after it TD3 is silent and not waited for).
 
-    python bench/bench_agent_kill.py [--runs 50] [--kill-at 200] [--after 1500] [--json OUT.json]
+    python bench/bench_agent_kill.py [--runs 50] [--kill-at 200] [--after 1500] [--dds h2df] [--json OUT.json]
 """
 
 from __future__ import annotations
@@ -24,6 +24,7 @@ from h2df_plant.bag import message_class, read_messages
 from h2df_plant.stamps import ns_from_stamp
 from h2df_plant.topics import ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, SELECTOR_STATUS_TOPIC
 
+from bench_dead_reader import DDS_SETTINGS, DDS_VARIABLES
 from timing import machine, write_result
 
 EngineCycle = message_class(MESSAGE_TYPES[ENGINE_CYCLE_TOPIC])
@@ -56,10 +57,14 @@ def main() -> None:
     parser.add_argument("--runs", type=int, default=50)
     parser.add_argument("--kill-at", type=int, default=200, help="TD3 is killed once this engine cycle passed")
     parser.add_argument("--after", type=int, default=1500, help="engine cycles after the kill")
+    parser.add_argument("--dds", choices=sorted(DDS_SETTINGS), default="h2df",
+                        help="the DDS configuration (bench_dead_reader.DDS_SETTINGS; default %(default)s)")
     parser.add_argument("--out", type=pathlib.Path, default=None, help="folder for the runs (default: under /tmp)")
     parser.add_argument("--json", type=pathlib.Path, default=None, metavar="OUT.json")
     args = parser.parse_args()
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    for name in DDS_VARIABLES:
+        os.environ.pop(name, None)
+    os.environ.update(DDS_SETTINGS[args.dds])
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     out = args.out or pathlib.Path(tempfile.mkdtemp(prefix="bench_agent_kill_"))
     runs = []
@@ -67,7 +72,7 @@ def main() -> None:
         runs.append(one_run(out / f"run{i:02d}", args.kill_at, args.after))
         print(f"run {i}: {runs[-1]}", flush=True)
     stalled = [i for i, r in enumerate(runs) if r["plant_fallback_cycles_after_kill"]]
-    result = {"machine": machine(), "runs": len(runs), "kill_at": args.kill_at, "after": args.after,
+    result = {"machine": machine(), "dds": args.dds, "runs": len(runs), "kill_at": args.kill_at, "after": args.after,
               "plant_deadline_s": PLANT_DEADLINE_S, "runs_with_a_stall_past_the_deadline": len(stalled),
               "stalled_runs": stalled, "longest_gap_after_kill_ms": max(r["longest_gap_after_kill_ms"] for r in runs),
               "per_run": runs}

@@ -1,5 +1,6 @@
-"""What a SIGKILLed subscriber costs the publisher that still sends to it, with Fast DDS's default participant lease
-and with h2df's (ros_ws/src/h2df_bringup/config/fastdds.xml).
+"""What a SIGKILLed subscriber costs the publisher that still sends to it: with ROS's LOCALHOST range and Fast DDS's
+defaults (shared memory and UDP, a 20 s participant lease), the same with a 2 s lease, and with h2df's DDS (UDP on
+loopback only, the 2 s lease; h2df_plant/data/fastdds.xml).
 
 Per trial, three processes on loopback in a domain of their own: a publisher of ``EngineCycle`` at 100 Hz (the
 graph's engine-cycle writer, reliable, a queue of 50), a subscriber that lives and one that is SIGKILLed
@@ -7,9 +8,9 @@ graph's engine-cycle writer, reliable, a queue of 50), a subscriber that lives a
 the dead subscriber (its participant lease ran out), for ``--after-s`` after the kill, while the bench counts how
 often a shared-memory port of the trial's domain was made anew (a file ``/dev/shm/fastrtps_port<N>`` whose inode
 changed): the rebuilds of the dead reader's port that the writer does inside ``publish()`` until the dead one is
-dropped. Measured per profile: port rebuilds after the kill, publishes above 5 ms (and the largest) before and after
-the kill, and when the dead one was dropped. How long a rebuild takes depends on the load; how many there are does
-not.
+dropped. Measured per configuration: port rebuilds after the kill, publishes above 5 ms (and the largest) before and
+after the kill, and when the dead one was dropped. How long a rebuild takes depends on the load; how many there are
+does not.
 
     python bench/bench_dead_reader.py [--trials 2] [--before-s 2] [--after-s 12] [--json OUT.json]
 """
@@ -25,12 +26,21 @@ import subprocess
 import sys
 import time
 
+from h2df_plant.dds import FAST_DDS, NETWORK_PROFILE, loopback_environment
+
 from timing import machine, write_result
 
-PROFILE = pathlib.Path(__file__).resolve().parents[1] / "ros_ws/src/h2df_bringup/config/fastdds.xml"
-PROFILES = {"fast_dds_default": None, "h2df": PROFILE}
-"""Each configuration measured: its participant profile file (None: Fast DDS's defaults, a 20 s lease)."""
+DDS_SETTINGS = {
+    "fast_dds_default": {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"},
+    "lease_2s_shared_memory": {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST",
+                               "FASTRTPS_DEFAULT_PROFILES_FILE": str(NETWORK_PROFILE)},
+    "h2df": loopback_environment(FAST_DDS),
+}
+"""Each DDS configuration measured, as environment variables: ROS's LOCALHOST range with Fast DDS's defaults
+(shared memory and UDP, a 20 s lease); the same with h2df's 2 s lease; h2df's (UDP on loopback only, the 2 s
+lease). A variable a configuration leaves out is unset."""
 TOPIC = "bench/dead_reader"
+DDS_VARIABLES = ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE")
 SHM = pathlib.Path("/dev/shm")
 PORT_BASE, PORTS_PER_DOMAIN = 7400, 250
 """Fast DDS's ports: a domain's lie in PORT_BASE + PORTS_PER_DOMAIN x domain and the PORTS_PER_DOMAIN after; its
@@ -111,13 +121,11 @@ def count_rebuilds(domain: int, until_s: float) -> int:
     return rebuilds
 
 
-def trial(profile: pathlib.Path | None, before_s: float, after_s: float, work: pathlib.Path, domain: int) -> dict:
-    """One trial with ``profile``: the publisher's slow publishes before and after the kill, and when it dropped
-    the dead subscriber (seconds after the kill; None: not within ``after_s``)."""
-    env = {**os.environ, "ROS_DOMAIN_ID": str(domain), "ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"}
-    env.pop("FASTRTPS_DEFAULT_PROFILES_FILE", None)
-    if profile is not None:
-        env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
+def trial(settings: dict[str, str], before_s: float, after_s: float, work: pathlib.Path, domain: int) -> dict:
+    """One trial with the DDS ``settings``: the port rebuilds and the publisher's slow publishes before and after the
+    kill, and when it dropped the dead subscriber (seconds after the kill; None: not within ``after_s``)."""
+    env = {name: value for name, value in os.environ.items() if name not in DDS_VARIABLES}
+    env.update(settings, ROS_DOMAIN_ID=str(domain))
     kill_file = work / f"kill-{domain}"
     me = [sys.executable, __file__]
     living, dying = (subprocess.Popen([*me, "--role", "subscriber"], env=env) for _ in range(2))
@@ -152,7 +160,7 @@ def trial(profile: pathlib.Path | None, before_s: float, after_s: float, work: p
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--trials", type=int, default=2, help="trials per profile")
+    parser.add_argument("--trials", type=int, default=2, help="trials per DDS configuration")
     parser.add_argument("--before-s", type=float, default=2.0, help="seconds from both matched to the kill")
     parser.add_argument("--after-s", type=float, default=12.0, help="seconds measured after the kill")
     parser.add_argument("--json", type=pathlib.Path, default=None, metavar="OUT.json")
@@ -167,9 +175,9 @@ def main() -> None:
     work.mkdir()
     result = {"machine": machine(), "slow_ms": SLOW_S * 1e3, "period_ms": PERIOD_S * 1e3, "trials": {}}
     for i in range(args.trials):
-        for j, (name, profile) in enumerate(PROFILES.items()):
-            domain = 150 + (os.getpid() + len(PROFILES) * i + j) % 80   # a domain and a kill file of its own
-            figures = trial(profile, args.before_s, args.after_s, work, domain)
+        for j, (name, settings) in enumerate(DDS_SETTINGS.items()):
+            domain = 150 + (os.getpid() + len(DDS_SETTINGS) * i + j) % 80   # a domain and a kill file of its own
+            figures = trial(settings, args.before_s, args.after_s, work, domain)
             result["trials"].setdefault(name, []).append(figures)
             print(f"{name} trial {i}: {figures}", flush=True)
     write_result(result, args.json)

@@ -44,6 +44,7 @@ from h2df_bringup.rig.run import RigRun
 from h2df_mabx_bridge.bridge_node import DIAGNOSTIC_NAME as BRIDGE
 from h2df_mabx_bridge.virtual_mabx import DIAGNOSTIC_NAME as VIRTUAL_MABX
 from h2df_plant.bag import message_class, read_messages
+from h2df_plant.dds import loopback_environment
 from h2df_plant.diagnostics import values_of
 from h2df_plant.signals import CYCLE_TIME_S
 from h2df_plant.stamps import ns_from_stamp
@@ -267,7 +268,7 @@ def main() -> None:
     config = SoakConfig(args.minutes, args.sample_s, args.warmup_s, args.window_min)
     if config.cycles < 30 or not (config.sample_s > 0 and config.warmup_s >= 0 and config.window_min > 0):
         parser.error("give --minutes of at least 0.04, --sample-s and --window-min above 0, --warmup-s at least 0")
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    os.environ.update(loopback_environment())
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     run_dir = args.out or pathlib.Path(tempfile.mkdtemp(prefix="bench_soak_")) / "run"
 

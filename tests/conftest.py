@@ -7,9 +7,11 @@ import pathlib
 
 import pytest
 
+from h2df_plant.dds import loopback_environment
+
 # Every ROS process of the tests (this one and the nodes it starts) stays on
-# loopback, in a domain id no other test run on this machine uses at the same time.
-os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+# loopback as env.sh puts it there, in a domain id no other test run on this machine uses at the same time.
+os.environ.update(loopback_environment())
 os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
 
 from h2df_training.data_files import FETCH_COMMAND, TEST_502, default_data_dir, missing_files  # noqa: E402
