@@ -333,11 +333,20 @@ def test_every_selector_status_explains_the_choice(run, request):
     assert {s.chosen for s in statuses} & {"ppo", "td3"}, "no agent ever drove"
 
 
+@pytest.fixture(scope="module")
+def virtual_fallback(runs):
+    """The fallback map alone (forced) through the MABX bridge and the virtual MABX."""
+    return runs / "virtual_fallback", rig_run(runs / "virtual_fallback", "--plant", "mabx", "--force", FALLBACK)
+
+
 @pytest.mark.graph
-def test_cascade_tracks_better_than_the_fallback_alone(cascade, fallback):
-    assert cascade[1]["imep_rmse_bar"] < fallback[1]["imep_rmse_bar"]
-    assert set(fallback[1]["sources"]) == {FALLBACK}
-    assert set(cascade[1]["sources"]) <= {"ppo", "td3", FALLBACK}
+def test_cascade_tracks_better_than_the_fallback_alone_on_an_engine_the_map_was_not_fitted_to(virtual_mabx,
+                                                                                             virtual_fallback):
+    """The map is the GRU plant's steady-state inverse, open loop: on the GRU it is nearly exact in steady state,
+    on the virtual engine only the agents' feedback removes its error."""
+    assert virtual_mabx[1]["imep_rmse_bar"] < virtual_fallback[1]["imep_rmse_bar"]
+    assert set(virtual_fallback[1]["sources"]) == {FALLBACK}
+    assert set(virtual_mabx[1]["sources"]) <= {"ppo", "td3", FALLBACK}
 
 
 @pytest.mark.graph
