@@ -12,6 +12,12 @@
 
   A lease of 2 s: a participant announces itself every 0.5 s and is dropped by the others after 2 s of silence
   (Fast DDS's defaults: 3 s and 20 s), so a dead process leaves the graph, its endpoints with it, within 25 cycles.
+
+  What UDP asks for in return: a socket's queue can overflow while its process waits for a core (the recorder
+  takes every topic), and a reliable writer repairs a lost datagram only from what its history (50 messages, a
+  third of a second of lockstep cycles) still holds, when a reader answers its heartbeat. So the sockets get 4 MB
+  queues (as far as net.core.rmem_max and wmem_max allow; Fast DDS's default is the system's 208 KB) and the
+  writers a heartbeat every 50 ms (Fast DDS's default: 3 s, long after a lockstep writer's history moved on).
 -->
 <profiles xmlns="http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles">
   <transport_descriptors>
@@ -20,6 +26,8 @@
       <type>UDPv4</type>
       <interfaceWhiteList><address>127.0.0.1</address></interfaceWhiteList>
       <maxInitialPeersRange>64</maxInitialPeersRange>
+      <sendBufferSize>4194304</sendBufferSize>
+      <receiveBufferSize>4194304</receiveBufferSize>
     </transport_descriptor>
   </transport_descriptors>
   <participant profile_name="h2df_loopback" is_default_profile="true">
@@ -43,4 +51,9 @@
       </builtin>
     </rtps>
   </participant>
+  <data_writer profile_name="h2df_writer" is_default_profile="true">
+    <times>
+      <heartbeatPeriod><sec>0</sec><nanosec>50000000</nanosec></heartbeatPeriod>
+    </times>
+  </data_writer>
 </profiles>
