@@ -38,19 +38,21 @@ STARTED_BY = "h2df rig run"
 """``started_by`` of the runner's ``config.json``."""
 DRAIN_TIMEOUT_S = 5.0
 """Longest wait, after the source's last cycle, for the last decision and for the recorder to have made it safe."""
-BACKGROUND_ROLES = (Role.RECORDER, Role.REFERENCE)
+BACKGROUND_ROLES = (Role.RECORDER,)
 """With ``--clock realtime``, roles whose nodes start at a lower CPU priority (``BACKGROUND_NICE``), a deployment
-choice: on a busy computer the agents and the selector, whose turnaround counts, get the cores first; the recorder
-has a whole cycle to write and the reference answers two cycles ahead (docs/graph.md, Latency)."""
+choice: on a busy computer the nodes of the loop get the cores first; the recorder has a whole cycle to write and
+a queue of 1,000 messages (docs/graph.md, Latency)."""
 BACKGROUND_NICE = 10
 """How much lower (``nice -n``) the background nodes run."""
-CYCLE_CRITICAL_ROLES = (Role.AGENT, Role.SELECTOR, Role.SOURCE, Role.MABX)
+CYCLE_CRITICAL_ROLES = (Role.AGENT, Role.SELECTOR, Role.REFERENCE, Role.SOURCE, Role.MABX)
 """With ``--clock realtime``, roles whose nodes run under the real-time scheduler (SCHED_FIFO) at
 ``CYCLE_CRITICAL_PRIORITY`` where the runner may set it (root or CAP_SYS_NICE; else at the usual priority, with a
 warning), another deployment choice: no other process of the computer preempts them within a cycle. The agents
-and the selector answer each cycle; the plant node or the bridge with the virtual MABX stand for the engine's own
-real-time controller, which runs each cycle on time and drops a report older than the bridge's 0.04 s deadline (on
-a busy computer at the usual priority, a late tick or a late report was a cycle on the fallback)."""
+and the selector answer each cycle, from the reference's request (at nice 10 on a busy enough computer two cycles
+of lead were too few: the agents, without a request, offered nothing and the fallback map drove); the plant node
+or the bridge with the virtual MABX stand for the engine's own real-time controller, which runs each cycle on time
+and drops a report older than the bridge's 0.04 s deadline (on a busy computer at the usual priority, a late tick
+or a late report was a cycle on the fallback)."""
 CYCLE_CRITICAL_PRIORITY = 10
 
 
