@@ -20,7 +20,7 @@ them and decides as soon as all are in, else at the deadline. Each decision is p
 ``turnaround_us`` from the input that completed the decision (or the deadline) to the Actuation published, and
 ``loop_latency_us`` from engine cycle k received, which adds the agents and their DDS hops. ``/diagnostics``
 (``h2df_agent: selector``) once a second and at once on a switch to the fallback: the cycles per source, the
-rejections per agent and reason, late and dropped inputs.
+rejections per agent and reason, late and dropped inputs, the agents (and the request) it no longer waits for.
 
 A bad parameter or artifact is reported in one line and the node exits with status 2 before subscribing.
 """
