@@ -13,6 +13,8 @@ from h2df_plant.dds import loopback_environment
 # loopback as env.sh puts it there, in a domain id no other test run on this machine uses at the same time.
 os.environ.update(loopback_environment())
 os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+# A node that a test has to abort (SIGABRT) writes every thread's Python stack to its log first: where it hung.
+os.environ["PYTHONFAULTHANDLER"] = "1"
 
 from h2df_training.data_files import FETCH_COMMAND, TEST_502, default_data_dir, missing_files  # noqa: E402
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 import contextlib
 import random
 import signal
+import subprocess
 import time
 
 import pytest
@@ -31,7 +32,8 @@ SIGNALS = {
 """Ways a node is stopped: (signal, seconds after the one before) each."""
 NODES = {
     # node name -> (package, executable, parameters)
-    "plant": ("h2df_plant", "plant_node", {"n_cycles": 5, "min_subscribers": 3}),   # held at its start gate
+    # held at its start gate for the whole test: more subscribers than the graph has, and no timeout before the end
+    "plant": ("h2df_plant", "plant_node", {"n_cycles": 5, "min_subscribers": 99, "start_timeout_s": 600.0}),
     "mabx_bridge": ("h2df_mabx_bridge", "bridge_node", {"local_port": 0, "mabx_port": 9}),
     "virtual_mabx": ("h2df_mabx_bridge", "virtual_mabx", {"port": 0, "cycles": 10}),
     "reference": ("h2df_bringup", "reference_node", {}),
@@ -63,6 +65,18 @@ def stop_with(process, steps) -> None:
         process.send_signal(stop_signal)
 
 
+def exit_status(process, timeout_s: float) -> int | str:
+    """The process's exit status; "still running" if it did not end within ``timeout_s``, after its Python threads'
+    stacks were written to its log (faulthandler, on SIGABRT) to show where it hangs."""
+    try:
+        return process.wait(timeout_s)
+    except subprocess.TimeoutExpired:
+        process.send_signal(signal.SIGABRT)
+        with contextlib.suppress(subprocess.TimeoutExpired):
+            process.wait(5.0)
+        return "still running"
+
+
 def clean_end(log) -> None:
     """The log of a node that ended cleanly: no traceback, no KeyboardInterrupt."""
     text = log.read_text()
@@ -77,8 +91,9 @@ def test_each_node_ends_cleanly_however_it_is_stopped(way, graph_view, tmp_path)
         assert wait_until(lambda: set(NODES) <= names_in_graph(graph_view), 120.0), names_in_graph(graph_view)
         for process in processes.values():
             stop_with(process, SIGNALS[way])
-        statuses = {name: process.wait(30.0) for name, process in processes.items()}
-    assert statuses == dict.fromkeys(NODES, 0)
+        statuses = {name: exit_status(process, 30.0) for name, process in processes.items()}
+    assert statuses == dict.fromkeys(NODES, 0), {name: (tmp_path / f"{name}.log").read_text()[-3000:]
+                                                 for name, status in statuses.items() if status != 0}
     for name in NODES:
         clean_end(tmp_path / f"{name}.log")
 
