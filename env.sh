@@ -44,10 +44,10 @@ if [ -f "$H2DF_ROOT/ros_ws/install/local_setup.bash" ]; then
 fi
 
 # DDS stays on this machine, no packet leaves it: Fast DDS over UDP on 127.0.0.1 only, no shared memory, and a dead
-# process dropped after 2 s (h2df_plant/data/fastdds.xml says why); ROS's own LOCALHOST range until then, and with
+# process dropped after 2 s (h2df_common/data/fastdds.xml says why); ROS's own LOCALHOST range until then, and with
 # another middleware than Fast DDS.
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST
-eval "$(python -m h2df_plant.dds 2>/dev/null)"
+eval "$(python -m h2df_common.dds 2>/dev/null)"
 # The engine data folder, unless the user points elsewhere: the user folder that `h2df data fetch` fills if it
 # holds the data, else ../shared/data/h2df_engine beside the repository (h2df_training.data_files).
 export H2DF_DATA_DIR="${H2DF_DATA_DIR:-$(python -m h2df_training.data_files)}"

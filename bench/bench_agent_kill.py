@@ -22,9 +22,9 @@ import tempfile
 
 from h2df_bringup.rig.plan import RigConfig, plan_graph
 from h2df_bringup.rig.run import RigRun
-from h2df_plant.bag import message_class, read_messages
-from h2df_plant.stamps import ns_from_stamp
-from h2df_plant.topics import ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, SELECTOR_STATUS_TOPIC
+from h2df_common.bag import message_class, read_messages
+from h2df_common.stamps import ns_from_stamp
+from h2df_common.topics import ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, SELECTOR_STATUS_TOPIC
 
 from bench_dead_reader import DDS_SETTINGS, DDS_VARIABLES
 from timing import machine, write_result

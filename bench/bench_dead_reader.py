@@ -1,6 +1,6 @@
 """What a SIGKILLed subscriber costs the publisher that still sends to it: with ROS's LOCALHOST range and Fast DDS's
 defaults (shared memory and UDP, a 20 s participant lease), the same with a 2 s lease, and with h2df's DDS (UDP on
-loopback only, the 2 s lease; h2df_plant/data/fastdds.xml).
+loopback only, the 2 s lease; h2df_common/data/fastdds.xml).
 
 Per trial, three processes on loopback in a domain of their own: a publisher of ``EngineCycle`` at 100 Hz (the
 graph's engine-cycle writer, reliable, a queue of 50), a subscriber that lives and one that is SIGKILLed
@@ -26,7 +26,7 @@ import subprocess
 import sys
 import time
 
-from h2df_plant.dds import FAST_DDS, NETWORK_PROFILE, loopback_environment
+from h2df_common.dds import FAST_DDS, NETWORK_PROFILE, loopback_environment
 
 from timing import machine, write_result
 
@@ -57,7 +57,7 @@ def publisher(after_s: float, kill_file: pathlib.Path) -> None:
     the publish durations as JSON."""
     import rclpy
     from h2df_msgs.msg import EngineCycle
-    from h2df_plant.graph import CYCLE_QOS
+    from h2df_common.graph import CYCLE_QOS
 
     rclpy.init()
     node = rclpy.create_node("bench_dead_reader_publisher")
@@ -83,7 +83,7 @@ def subscriber() -> None:
     """Take the publisher's messages until stopped."""
     import rclpy
     from h2df_msgs.msg import EngineCycle
-    from h2df_plant.graph import CYCLE_QOS
+    from h2df_common.graph import CYCLE_QOS
     from rclpy.executors import ExternalShutdownException
 
     rclpy.init()

@@ -63,7 +63,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 from builtin_interfaces.msg import Time
 from h2df_msgs.msg import EngineCycle
-from h2df_plant import signals
+from h2df_common import signals
 from rclpy.serialization import serialize_message
 from tqdm import tqdm
 

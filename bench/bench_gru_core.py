@@ -17,9 +17,9 @@ import pathlib
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from h2df_plant.artifact import provenance
+from h2df_common.artifact import provenance
 from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, load_plant, plant_spec, weight_shapes
-from h2df_plant.signals import ACTUATOR_LOWER, ACTUATOR_UPPER
+from h2df_common.signals import ACTUATOR_LOWER, ACTUATOR_UPPER
 
 from h2df_training.data_files import MATLAB_MODELS, default_data_dir
 from timing import best_seconds, machine, write_result

@@ -38,13 +38,13 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from h2df_bringup.processes import free_udp_port, ros_run, stop
 from h2df_msgs.msg import Actuation, EngineCycle
-from h2df_plant import signals
-from h2df_plant.graph import ACTUATION_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC
+from h2df_common import signals
+from h2df_common.graph import ACTUATION_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC
 from tqdm import tqdm
 
 from h2df_mabx_bridge import bridge_node
 from h2df_mabx_bridge.codec import ActuationCommand, CycleReport, Heartbeat, Mode, Role, encode
-from h2df_plant.diagnostics import values_of
+from h2df_common.diagnostics import values_of
 from h2df_mabx_bridge.link import LinkConfig, ReceiveLink
 from bench_fuzz import FuzzConfig, fuzz_receive_path
 from timing import write_result

@@ -30,11 +30,11 @@ import numpy as np
 import rclpy
 from h2df_bringup.processes import ros_run
 from h2df_msgs.msg import EngineCycle
-from h2df_plant.bag import BagWriter, bag_message_counts, read_messages, recover_bag
-from h2df_plant.graph import CYCLE_QOS, ENGINE_CYCLE_TOPIC
+from h2df_common.bag import BagWriter, bag_message_counts, read_messages, recover_bag
+from h2df_common.graph import CYCLE_QOS, ENGINE_CYCLE_TOPIC
 from h2df_plant.gru import DEFAULT_PLANT_DIR
-from h2df_plant.stamps import ns_from_stamp
-from h2df_plant.topics import MESSAGE_TYPES
+from h2df_common.stamps import ns_from_stamp
+from h2df_common.topics import MESSAGE_TYPES
 from rclpy.serialization import serialize_message
 from tqdm import tqdm
 

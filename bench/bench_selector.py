@@ -34,7 +34,7 @@ from h2df_agent.fallback_map import load_fallback_map
 from h2df_agent.policy import load_policy
 from h2df_agent.reference import generate_load_reference
 from h2df_agent.selector import FALLBACK, OPERATING_STATES, EngineInput, Selector, SelectorConfig
-from h2df_plant import signals
+from h2df_common import signals
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 from h2df_plant.plant_core import GruPlantSimulation
 from timing import machine, write_result

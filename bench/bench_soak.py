@@ -43,12 +43,12 @@ from h2df_bringup.rig.plan import RigConfig, plan_graph
 from h2df_bringup.rig.run import RigRun
 from h2df_mabx_bridge.bridge_node import DIAGNOSTIC_NAME as BRIDGE
 from h2df_mabx_bridge.virtual_mabx import DIAGNOSTIC_NAME as VIRTUAL_MABX
-from h2df_plant.bag import message_class, read_messages
-from h2df_plant.dds import loopback_environment
-from h2df_plant.diagnostics import values_of
-from h2df_plant.signals import CYCLE_TIME_S
-from h2df_plant.stamps import ns_from_stamp
-from h2df_plant.topics import (CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES,
+from h2df_common.bag import message_class, read_messages
+from h2df_common.dds import loopback_environment
+from h2df_common.diagnostics import values_of
+from h2df_common.signals import CYCLE_TIME_S
+from h2df_common.stamps import ns_from_stamp
+from h2df_common.topics import (CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES,
                                SELECTOR_STATUS_TOPIC)
 from h2df_training.report import read_run, run_metrics
 

@@ -26,7 +26,7 @@ import pathlib  # noqa: E402
 from dataclasses import asdict, dataclass  # noqa: E402
 
 import numpy as np  # noqa: E402
-from h2df_plant.signals import (  # noqa: E402
+from h2df_common.signals import (  # noqa: E402
     ACTUATOR_FIELDS,
     ACTUATOR_LOWER,
     ACTUATOR_UPPER,

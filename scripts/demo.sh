@@ -18,7 +18,7 @@ set -euo pipefail
 run="${1:+$(realpath -m "$1")}"
 cd "$(dirname "$0")/.."
 : "${VIRTUAL_ENV:?source env.sh first (make demo does)}"
-eval "$(python -m h2df_plant.dds)"   # DDS on loopback, as env.sh puts it
+eval "$(python -m h2df_common.dds)"   # DDS on loopback, as env.sh puts it
 
 have_data=1
 data_dir="$(python -m h2df_training.data_files)" || have_data=0

@@ -4,7 +4,7 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 : "${VIRTUAL_ENV:?source env.sh first (make test does)}"
-eval "$(python -m h2df_plant.dds)"   # DDS on loopback, as env.sh puts it (tests/conftest.py does it again)
+eval "$(python -m h2df_common.dds)"   # DDS on loopback, as env.sh puts it (tests/conftest.py does it again)
 python -m pytest "$@"
 status=$?
 if [ "$status" -eq 5 ]; then

@@ -7,7 +7,7 @@ import pathlib
 
 import pytest
 
-from h2df_plant.dds import loopback_environment
+from h2df_common.dds import loopback_environment
 
 # Every ROS process of the tests (this one and the nodes it starts) stays on
 # loopback as env.sh puts it there, in a domain id no other test run on this machine uses at the same time.

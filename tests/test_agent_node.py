@@ -15,10 +15,10 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from h2df_agent.agent_core import shipped_policy
 from h2df_msgs.msg import Actuation, EngineCycle, LoadReference, PolicyAction
-from h2df_plant import signals
-from h2df_plant.graph import (ACTUATION_TOPIC, CANDIDATE_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC,
+from h2df_common import signals
+from h2df_common.graph import (ACTUATION_TOPIC, CANDIDATE_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC,
                               REFERENCE_TOPIC)
-from h2df_plant.stamps import ns_from_stamp
+from h2df_common.stamps import ns_from_stamp
 
 from ros_processes import ros_run, wait_until
 

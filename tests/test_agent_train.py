@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 from h2df_agent.policy import load_policy, plant_sha256, policy_layout
 from h2df_agent.reference import ReferenceConfig
-from h2df_plant import signals
-from h2df_plant.bag import read_messages
+from h2df_common import signals
+from h2df_common.bag import read_messages
 
 from h2df_training import cli
 from h2df_training.agent_train import LEARNING_CURVE_TOPIC, PpoConfig, TrainConfig, Td3Config, train_agent

@@ -45,12 +45,12 @@ from h2df_mabx_bridge.bridge_node import LAST_CYCLE, cycle_messages
 from h2df_mabx_bridge.codec import (CRC, HEADER, MAGIC, MESSAGE_TYPES, VERSION, ActuationCommand, CycleReport,
                                     Heartbeat, Mode, Reason, Role, encode)
 from h2df_mabx_bridge.link import LinkConfig, ReceiveLink
-from h2df_plant import signals
-from h2df_plant.artifact import SPEC_FILE, WEIGHTS_FILE
-from h2df_plant.bag import BagWriter, message_class
-from h2df_plant.graph import ENGINE_CYCLE_TOPIC
+from h2df_common import signals
+from h2df_common.artifact import SPEC_FILE, WEIGHTS_FILE
+from h2df_common.bag import BagWriter, message_class
+from h2df_common.graph import ENGINE_CYCLE_TOPIC
 from h2df_plant.gru import DEFAULT_PLANT_DIR
-from h2df_plant.topics import MESSAGE_TYPES as TOPIC_TYPES
+from h2df_common.topics import MESSAGE_TYPES as TOPIC_TYPES
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from rcl_interfaces.srv import GetParameters, SetParameters

@@ -1,4 +1,4 @@
-"""A bag of h2df_msgs written by h2df_plant.bag (rosbag2 layout, MCAP, metadata version 9) reads back equal
+"""A bag of h2df_msgs written by h2df_common.bag (rosbag2 layout, MCAP, metadata version 9) reads back equal
 with rosbags and with the mcap library's ROS 2 decoder; a damaged one fails with one ValueError that names it."""
 
 from __future__ import annotations
@@ -11,8 +11,8 @@ import struct
 
 import numpy as np
 import pytest
-from h2df_plant.bag import BagWriter, bag_custom_data, message_class, read_messages, typestore
-from h2df_plant.yaml12 import read_yaml, read_yaml_file
+from h2df_common.bag import BagWriter, bag_custom_data, message_class, read_messages, typestore
+from h2df_common.yaml12 import read_yaml, read_yaml_file
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 from rosbags.rosbag2 import Reader
@@ -164,7 +164,7 @@ def test_topics_that_the_bag_does_not_have_read_nothing(bag):
 
 # -- damaged bags: the MCAP file's bytes changed after writing ---------------------------------------------------
 
-DAMAGED = (r"(cannot be read|is damaged: reading stopped after \d+ messages).*h2df_plant\.bag\.recover_bag.*"
+DAMAGED = (r"(cannot be read|is damaged: reading stopped after \d+ messages).*h2df_common\.bag\.recover_bag.*"
            r"record it again or import it again with `h2df data import`")
 """What a damaged bag's error says: where reading stopped, and what to do for a cut file and for a corrupt one."""
 

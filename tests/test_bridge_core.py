@@ -9,8 +9,8 @@ import threading
 
 import numpy as np
 import pytest
-from h2df_plant import signals
-from h2df_plant.diagnostics import ERROR, OK, WARN
+from h2df_common import signals
+from h2df_common.diagnostics import ERROR, OK, WARN
 
 from h2df_mabx_bridge.bridge_core import DIAGNOSTICS_PERIOD_S, BridgeConfig, BridgeCore
 from h2df_mabx_bridge.codec import ActuationCommand, CodecError, CycleReport, Heartbeat, Mode, Role, decode, encode

@@ -20,9 +20,9 @@ import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from h2df_msgs.msg import Actuation, EngineCycle, LoadReference
-from h2df_plant import signals
-from h2df_plant.diagnostics import values_of
-from h2df_plant.graph import ACTUATION_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
+from h2df_common import signals
+from h2df_common.diagnostics import values_of
+from h2df_common.graph import ACTUATION_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
 
 from h2df_mabx_bridge import bridge_node, virtual_mabx
 from h2df_mabx_bridge.codec import ActuationCommand, CycleReport, Heartbeat, Mode, Role, encode

@@ -13,10 +13,10 @@ from h2df_agent.agent_core import AgentCore, PolicyController, shipped_policy
 from h2df_agent.fallback_map import load_fallback_map
 from h2df_agent.policy import load_policy
 from h2df_agent.selector import EngineInput, Selector, SelectorConfig
-from h2df_plant import signals
-from h2df_plant.bag import read_messages
+from h2df_common import signals
+from h2df_common.bag import read_messages
 from h2df_plant.gru import load_plant
-from h2df_plant.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
+from h2df_common.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
 
 from h2df_training import cli
 from h2df_training.comparison import COLUMNS, CONTROLLERS

@@ -1,5 +1,5 @@
 """Settings: one YAML 1.2 reader wherever a file or a value is read (``1e-4`` is a number in each), and one way from a
-config dataclass to command-line options and launch arguments (h2df_plant.config, h2df_plant.yaml12).
+config dataclass to command-line options and launch arguments (h2df_common.config, h2df_common.yaml12).
 
 The entry points that start processes (a node's parameter file, ``--set``, as the nodes report them) are in
 test_rig_graph.py; the training configs' own test in test_agent_train.py."""
@@ -13,9 +13,9 @@ import pytest
 from h2df_agent.mpc_node import read_nmpc_config
 from h2df_agent.nmpc import NmpcConfig
 from h2df_bringup.rig.plan import RigConfig
-from h2df_plant.config import (add_options, from_options, from_texts, launch_arguments, load_config, option_fields,
+from h2df_common.config import (add_options, from_options, from_texts, launch_arguments, load_config, option_fields,
                                overridden)
-from h2df_plant.yaml12 import read_yaml
+from h2df_common.yaml12 import read_yaml
 from h2df_training.agent_train import TrainConfig
 from h2df_training.validation import ValidationConfig
 

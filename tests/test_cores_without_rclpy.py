@@ -16,7 +16,7 @@ pytestmark = pytest.mark.graph
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 PACKAGES = (*sorted((ROOT / "ros_ws" / "src").glob("*/h2df_*")), ROOT / "training" / "h2df_training")
 ROS_EDGES = {
-    "h2df_plant.graph": "what the nodes share: QoS, parameters, diagnostics, the main loop",
+    "h2df_common.graph": "what the nodes share: QoS, parameters, diagnostics, the main loop",
     "h2df_bringup.rig.run": "starts the graph and watches it",
     "h2df_bringup.rig.watch": "watches the graph as a node of it",
     "h2df_training.sysid": "drives the rig as a node of the graph",
@@ -77,7 +77,7 @@ def test_every_core_module_imports_without_rclpy():
     cores = [name for name in names if name not in ROS_EDGES and name not in nodes]
     assert len(cores) > 40 and "h2df_agent.selector_core" in cores and "h2df_mabx_bridge.bridge_core" in cores
     assert failed_imports(cores) == {}
-    assert set(failed_imports(["h2df_plant.graph", *nodes])) == {"h2df_plant.graph", *nodes}   # the blocker blocks
+    assert set(failed_imports(["h2df_common.graph", *nodes])) == {"h2df_common.graph", *nodes}   # the blocker blocks
 
 
 def test_the_virtual_mabx_the_bag_path_and_the_h2df_command_run_without_rclpy(tmp_path):
@@ -91,9 +91,9 @@ status = virtual_mabx.run_plain(["--port", "0", "--clock", "lockstep", "--deadli
                                  "--status-period-s", "0.05"])
 assert status == 0, status
 
-from h2df_plant.bag import BagWriter, message_class, read_messages
-from h2df_plant.stamps import stamp_from_ns
-from h2df_plant.topics import MESSAGE_TYPES, REFERENCE_TOPIC
+from h2df_common.bag import BagWriter, message_class, read_messages
+from h2df_common.stamps import stamp_from_ns
+from h2df_common.topics import MESSAGE_TYPES, REFERENCE_TOPIC
 LoadReference, Header = message_class(MESSAGE_TYPES[REFERENCE_TOPIC]), message_class("std_msgs/msg/Header")
 with BagWriter(sys.argv[1]) as bag:
     bag.add_topic(REFERENCE_TOPIC, MESSAGE_TYPES[REFERENCE_TOPIC])

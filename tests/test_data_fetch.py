@@ -110,7 +110,7 @@ def leftovers(folder: pathlib.Path) -> list[str]:
 
 
 def test_the_recorded_checksums_are_those_of_the_published_files(engine_data_dir):
-    from h2df_plant.artifact import file_sha256
+    from h2df_common.artifact import file_sha256
 
     for file in DATA_FILES:
         path = engine_data_dir / file.path

@@ -7,7 +7,7 @@ import pytest
 import rclpy
 from h2df_agent.reference import generate_load_reference
 from h2df_msgs.msg import EngineCycle, LoadReference
-from h2df_plant.graph import CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
+from h2df_common.graph import CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
 
 from ros_processes import find_executable, ros_run, wait_until
 

@@ -1,4 +1,4 @@
-"""The DDS every h2df process talks on one computer (h2df_plant.dds): the Fast DDS profile keeps every locator on
+"""The DDS every h2df process talks on one computer (h2df_common.dds): the Fast DDS profile keeps every locator on
 127.0.0.1, over UDP only, with the 2 s participant lease; another middleware gets ROS's LOCALHOST range."""
 
 from __future__ import annotations
@@ -9,7 +9,7 @@ import sys
 import xml.etree.ElementTree as ElementTree
 
 import pytest
-from h2df_plant.dds import FAST_DDS, NETWORK_PROFILE, PROFILE, loopback_environment
+from h2df_common.dds import FAST_DDS, NETWORK_PROFILE, PROFILE, loopback_environment
 
 NS = {"p": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
 
@@ -48,6 +48,6 @@ def test_fast_dds_takes_the_profile_as_it_is_and_another_middleware_gets_localho
 
 
 def test_the_command_prints_what_env_sh_evaluates():
-    printed = subprocess.run([sys.executable, "-m", "h2df_plant.dds"], capture_output=True, text=True, check=True,
+    printed = subprocess.run([sys.executable, "-m", "h2df_common.dds"], capture_output=True, text=True, check=True,
                              env={**os.environ, "RMW_IMPLEMENTATION": FAST_DDS}).stdout.splitlines()
     assert printed == [f"export {name}={value}" for name, value in loopback_environment(FAST_DDS).items()]

@@ -11,7 +11,7 @@ from gymnasium.utils.env_checker import check_env
 from h2df_agent.observation import observation_names
 from h2df_agent.reference import ReferenceConfig
 from h2df_agent.shield import NON_FINITE
-from h2df_plant import signals
+from h2df_common import signals
 from h2df_plant.gru import GruPlant, load_plant
 from h2df_plant.plant_core import GruPlantSimulation
 from h2df_plant.virtual_engine import VirtualEngineParams

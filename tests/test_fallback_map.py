@@ -12,8 +12,8 @@ from h2df_agent.fallback_map import (ACTUATION_KEY, DEFAULT_FALLBACK_MAP_DIR, KN
                                      fallback_map_spec, load_fallback_map, save_fallback_map)
 from h2df_agent.policy import plant_sha256
 from h2df_agent.selector import output_ceiling
-from h2df_plant import signals
-from h2df_plant.artifact import SPEC_FILE, WEIGHTS_FILE
+from h2df_common import signals
+from h2df_common.artifact import SPEC_FILE, WEIGHTS_FILE
 from h2df_plant.gru import load_plant
 
 from h2df_training.cli import main as h2df

@@ -14,8 +14,8 @@ import time
 import pytest
 import rclpy
 from h2df_bringup.rig.plan import shipped_params_file
-from h2df_plant.bag import bag_message_counts, read_messages
-from h2df_plant.topics import ACTUATION_TOPIC, CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
+from h2df_common.bag import bag_message_counts, read_messages
+from h2df_common.topics import ACTUATION_TOPIC, CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
 from h2df_training.report import missing_cycles, read_run
 
 from ros_processes import free_udp_port, ros_run, wait_until

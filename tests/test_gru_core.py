@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from h2df_plant.artifact import SPEC_FILE, WEIGHTS_FILE, provenance
+from h2df_common.artifact import SPEC_FILE, WEIGHTS_FILE, provenance
 from h2df_plant.gru import (DEFAULT_ARCHITECTURE, GruPlant, PlantArtifactError, load_plant, plant_spec, save_plant,
                             weight_shapes)
 

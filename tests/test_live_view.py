@@ -15,9 +15,9 @@ import time
 import pytest
 from h2df_bringup.live_view import CYCLE_SCRIPT_TOPIC, LAYOUT_FILE, TURNAROUND_SCRIPT_TOPIC, layout, layout_json
 from h2df_bringup.rig.plan import shipped_params_file
-from h2df_plant import signals
-from h2df_plant.bag import message_class, message_definition, typestore
-from h2df_plant.topics import ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, resolved
+from h2df_common import signals
+from h2df_common.bag import message_class, message_definition, typestore
+from h2df_common.topics import ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, resolved
 from websockets.sync.client import connect
 
 from ros_processes import H2DF, ros_run

@@ -10,7 +10,7 @@ import zlib
 
 import pytest
 from h2df_msgs.msg import EngineCycle
-from h2df_plant import signals
+from h2df_common import signals
 from hypothesis import given, settings
 from hypothesis import strategies as st
 

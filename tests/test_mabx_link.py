@@ -6,7 +6,7 @@ import dataclasses
 import math
 
 import pytest
-from h2df_plant import signals
+from h2df_common import signals
 from hypothesis import given
 from hypothesis import strategies as st
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import scipy.io
 from h2df_plant.gru import GruPlant, load_plant
-from h2df_plant.signals import ACTUATORS, OUTPUTS
+from h2df_common.signals import ACTUATORS, OUTPUTS
 
 from h2df_training import cli
 from h2df_training.data_files import TEST_502

@@ -8,8 +8,8 @@ import json
 import subprocess
 
 import pytest
-from h2df_plant.bag import BagWriter, bag_message_counts, read_messages
-from h2df_plant.topics import ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, find_recorded, resolved
+from h2df_common.bag import BagWriter, bag_message_counts, read_messages
+from h2df_common.topics import ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, find_recorded, resolved
 from h2df_training.report import missing_cycles, read_run
 
 from ros_processes import H2DF, wait_until

@@ -9,10 +9,10 @@ import json
 import numpy as np
 import pytest
 from h2df_agent.nmpc import GruNmpc, NmpcConfig, gru_function
-from h2df_plant import signals
-from h2df_plant.bag import read_messages
+from h2df_common import signals
+from h2df_common.bag import read_messages
 from h2df_plant.gru import load_plant
-from h2df_plant.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC
+from h2df_common.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC
 
 from h2df_training import cli
 

@@ -7,7 +7,7 @@ import math
 
 import pytest
 import rclpy
-from h2df_plant.graph import declare_parameter
+from h2df_common.graph import declare_parameter
 from rcl_interfaces.srv import DescribeParameters, SetParameters
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import Parameter

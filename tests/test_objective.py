@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from h2df_agent.objective import Objective, ObjectiveConfig, RewardTerms, staging_bonus
-from h2df_plant.signals import ACTUATOR_LOWER, ACTUATOR_MAX_STEP, ACTUATOR_UPPER, actuator, output
+from h2df_common.signals import ACTUATOR_LOWER, ACTUATOR_MAX_STEP, ACTUATOR_UPPER, actuator, output
 
 CONFIG = ObjectiveConfig(alpha=2.0, q_tracking=3.0, q_tracking_abs=13.0, q_mprr=5.0, q_emissions=7.0, beta=0.5,
                          r_actuators=(1.0, 2.0, 3.0, 4.0), c_change=(0.1, 0.2, 0.3, 0.4), zeta=11.0)

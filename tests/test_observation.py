@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from h2df_agent.observation import (DEFAULT_LAYOUT, DIFFERENCE_GAIN, ERROR_MEAN_CYCLES, GruObserver,
                                     ObservationBuilder, layout_of, observation_names, observation_scaling)
-from h2df_plant.artifact import provenance
+from h2df_common.artifact import provenance
 from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, plant_spec, weight_shapes
-from h2df_plant.signals import BASE_CALIBRATION, output
+from h2df_common.signals import BASE_CALIBRATION, output
 
 PAPER_LAYOUT = ("imep", "nox", "mprr", "imep_change", "nox_change", "imep_ref", "imep_ref_prev", "imep_error_prev")
 

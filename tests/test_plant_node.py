@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import rclpy
 from h2df_msgs.msg import Actuation, EngineCycle
-from h2df_plant import signals
-from h2df_plant.bag import BagWriter, message_class
-from h2df_plant.graph import ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC
+from h2df_common import signals
+from h2df_common.bag import BagWriter, message_class
+from h2df_common.graph import ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC
 
 from ros_processes import ros_run, wait_until
 

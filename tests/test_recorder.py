@@ -13,12 +13,12 @@ import time
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from h2df_plant.bag import BagWriter, bag_message_counts, message_class, read_messages, recover_bag
-from h2df_plant.diagnostics import values_of
-from h2df_plant.recorder_status import DIAGNOSTIC_NAME, RecorderStatus
-from h2df_plant.topics import (ACTUATION_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC,
+from h2df_common.bag import BagWriter, bag_message_counts, message_class, read_messages, recover_bag
+from h2df_common.diagnostics import values_of
+from h2df_common.recorder_status import DIAGNOSTIC_NAME, RecorderStatus
+from h2df_common.topics import (ACTUATION_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC,
                                resolved)
-from h2df_plant.yaml12 import read_yaml_file
+from h2df_common.yaml12 import read_yaml_file
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
 
@@ -31,7 +31,7 @@ LOCKSTEP = {"clock": "lockstep", "deadline_s": 0.02}   # no actuation arrives: t
 
 
 def rosbags_cycles(bag) -> list[int]:
-    """Cycle counters of the bag's EngineCycle messages, read with rosbags (h2df_plant.bag)."""
+    """Cycle counters of the bag's EngineCycle messages, read with rosbags (h2df_common.bag)."""
     return [m.cycle for _, _, m in read_messages(bag, [ENGINE_CYCLE_TOPIC])]
 
 

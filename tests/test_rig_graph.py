@@ -24,10 +24,10 @@ from h2df_bringup.rig.plan import (START_ORDER, RigConfig, Role, parse_overrides
                                    shipped_params_file)
 from h2df_bringup.rig.run import CONFIG_FILE, RigRun
 from h2df_msgs.msg import EngineCycle, LoadReference
-from h2df_plant import signals
-from h2df_plant.bag import BagWriter, message_class, read_messages
-from h2df_plant.graph import CYCLE_QOS
-from h2df_plant.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC,
+from h2df_common import signals
+from h2df_common.bag import BagWriter, message_class, read_messages
+from h2df_common.graph import CYCLE_QOS
+from h2df_common.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC,
                                SELECTOR_STATUS_TOPIC, resolved)
 from h2df_training import cli
 from h2df_training.report import report_run

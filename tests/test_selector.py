@@ -12,8 +12,8 @@ from h2df_agent.objective import Objective
 from h2df_agent.observation import GruObserver
 from h2df_agent.selector import (FALLBACK, HOLD, NEAR_LIMIT, STEADY, TRANSIENT, Decision, EngineInput, Selector,
                                  SelectorConfig, operating_state)
-from h2df_plant import signals
-from h2df_plant.bag import message_class
+from h2df_common import signals
+from h2df_common.bag import message_class
 from h2df_plant.gru import load_plant
 from h2df_plant.plant_core import GruPlantSimulation
 from hypothesis import HealthCheck, given, settings

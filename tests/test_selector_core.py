@@ -11,9 +11,9 @@ import pytest
 from h2df_agent.fallback_map import load_fallback_map
 from h2df_agent.selector import FALLBACK, EngineInput, Selector, SelectorConfig
 from h2df_agent.selector_core import WINDOW, SelectorCore, inputs_record
-from h2df_plant.diagnostics import OK, WARN
+from h2df_common.diagnostics import OK, WARN
 from h2df_plant.gru import load_plant
-from h2df_plant.signals import ACTUATOR_FIELDS
+from h2df_common.signals import ACTUATOR_FIELDS
 from h2df_plant.plant_core import GruPlantSimulation
 
 DEADLINE_S = 0.04

@@ -12,8 +12,8 @@ import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from h2df_msgs.msg import Actuation, EngineCycle, PolicyAction, SelectorStatus
-from h2df_plant import signals
-from h2df_plant.graph import (ACTUATION_TOPIC, CANDIDATE_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC,
+from h2df_common import signals
+from h2df_common.graph import (ACTUATION_TOPIC, CANDIDATE_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC,
                               REFERENCE_TOPIC, SELECTOR_STATUS_TOPIC)
 from rcl_interfaces.srv import SetParameters
 from rclpy.parameter import Parameter

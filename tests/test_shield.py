@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from h2df_agent.shield import (CLIPPED_BOUNDS, NON_FINITE, RATE_LIMITED, action_to_actuation, actuation_to_action,
                                bound_and_rate_limit)
-from h2df_plant import signals
-from h2df_plant.bag import message_class
+from h2df_common import signals
+from h2df_common.bag import message_class
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays

@@ -7,9 +7,9 @@ import json
 
 import numpy as np
 import pytest
-from h2df_plant import signals
-from h2df_plant.bag import bag_custom_data, read_messages
-from h2df_plant.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC
+from h2df_common import signals
+from h2df_common.bag import bag_custom_data, read_messages
+from h2df_common.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC
 from h2df_training.dataset import load_dataset
 from h2df_training.excitation import Excitation, ExcitationConfig
 from h2df_training.sysid import SysidConfig, run_sysid

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 from h2df_agent.observation import observation_scaling
 from h2df_agent.policy import PolicyArtifactError, plant_sha256
-from h2df_plant import signals
-from h2df_plant.bag import read_messages
-from h2df_plant.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
+from h2df_common import signals
+from h2df_common.bag import read_messages
+from h2df_common.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
 
 from h2df_training import cli
 from h2df_training.agent_train import TrainConfig, make_model

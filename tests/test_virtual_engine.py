@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from h2df_plant.signals import ACTUATOR_LOWER, ACTUATOR_UPPER, BASE_CALIBRATION, clip_to_bounds
+from h2df_common.signals import ACTUATOR_LOWER, ACTUATOR_UPPER, BASE_CALIBRATION, clip_to_bounds
 from h2df_plant.virtual_engine import (
     VirtualEngine,
     VirtualEngineParams,

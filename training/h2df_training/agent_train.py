@@ -50,12 +50,12 @@ import numpy as np
 import torch
 from h2df_agent.observation import observation_scaling
 from h2df_agent.policy import load_policy, plant_sha256
-from h2df_plant import signals
-from h2df_plant.bag import BagWriter, message_class
-from h2df_plant.artifact import provenance
+from h2df_common import signals
+from h2df_common.bag import BagWriter, message_class
+from h2df_common.artifact import provenance
 from h2df_plant.gru import load_plant
-from h2df_plant.stamps import stamp_from_ns
-from h2df_plant.topics import BAG_DIR
+from h2df_common.stamps import stamp_from_ns
+from h2df_common.topics import BAG_DIR
 from stable_baselines3 import PPO, TD3
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.noise import NormalActionNoise

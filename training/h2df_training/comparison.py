@@ -34,8 +34,8 @@ from dataclasses import dataclass
 import matplotlib
 import numpy as np
 from h2df_agent.agent_core import shipped_policy
-from h2df_plant import signals
-from h2df_plant.topics import BAG_DIR
+from h2df_common import signals
+from h2df_common.topics import BAG_DIR
 
 from h2df_training.report import RunRecord, read_run
 from h2df_training.run_files import write_json

@@ -1,12 +1,12 @@
 """Run configurations: a dataclass of defaults, overridden by a YAML 1.2 or JSON file or the command line
-(:mod:`h2df_plant.config`, which the nodes use too), and the tests of its values."""
+(:mod:`h2df_common.config`, which the nodes use too), and the tests of its values."""
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
 
-from h2df_plant.config import load_config, overridden  # noqa: F401  (the training commands' entry points)
+from h2df_common.config import load_config, overridden  # noqa: F401  (the training commands' entry points)
 
 
 def whole_number(low: int) -> Callable[[object], bool]:

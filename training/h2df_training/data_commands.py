@@ -7,7 +7,7 @@ import collections
 import os
 import pathlib
 
-from h2df_plant.bag import bag_custom_data, read_messages
+from h2df_common.bag import bag_custom_data, read_messages
 
 from h2df_training.cli import UserError
 from h2df_training.data_fetch import BASE_URL_VARIABLE, FetchError, fetch_file

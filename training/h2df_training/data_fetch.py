@@ -16,7 +16,7 @@ import urllib.error
 import urllib.parse
 import urllib.request
 
-from h2df_plant.artifact import file_sha256
+from h2df_common.artifact import file_sha256
 from tqdm import tqdm
 
 from h2df_training.data_files import FETCH_COMMAND, DataFile

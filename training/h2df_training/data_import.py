@@ -13,11 +13,11 @@ from __future__ import annotations
 
 import pathlib
 
-from h2df_plant.artifact import file_sha256
-from h2df_plant.bag import BagWriter, message_class
-from h2df_plant.signals import ACTUATOR_FIELDS, CYCLE_TIME_S, OUTPUT_FIELDS
-from h2df_plant.stamps import stamp_from_ns
-from h2df_plant.topics import ENGINE_CYCLE_TOPIC
+from h2df_common.artifact import file_sha256
+from h2df_common.bag import BagWriter, message_class
+from h2df_common.signals import ACTUATOR_FIELDS, CYCLE_TIME_S, OUTPUT_FIELDS
+from h2df_common.stamps import stamp_from_ns
+from h2df_common.topics import ENGINE_CYCLE_TOPIC
 
 from h2df_training.engine_data import ALIGNMENT, ROW_FILTER, read_test_file
 

@@ -19,9 +19,9 @@ import pathlib
 from dataclasses import dataclass
 
 import numpy as np
-from h2df_plant.bag import bag_topic_types, read_messages
-from h2df_plant.signals import ACTUATOR_FIELDS, OUTPUT_FIELDS
-from h2df_plant.topics import ENGINE_CYCLE_TOPIC
+from h2df_common.bag import bag_topic_types, read_messages
+from h2df_common.signals import ACTUATOR_FIELDS, OUTPUT_FIELDS
+from h2df_common.topics import ENGINE_CYCLE_TOPIC
 
 SPLIT_FRACTIONS = (0.80, 0.15, 0.05)
 """Train, validation and test shares of a bag's samples, in this order in time (the paper's split)."""

@@ -8,7 +8,7 @@ import json
 import pathlib
 
 import numpy as np
-from h2df_plant.artifact import file_sha256, provenance
+from h2df_common.artifact import file_sha256, provenance
 from h2df_plant.virtual_engine import DEFAULT_PARAMS_FILE, VirtualEngineParams
 
 from h2df_training.cli import refuse_existing

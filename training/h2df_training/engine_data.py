@@ -13,7 +13,7 @@ The file layout, the row filter and the one-row alignment follow
   ``fpga_lastCycle_engine_speed``: the published model was trained on it (the
   logged ``mabx_P2M`` differs by about 7.5 us, and scores soot 1.8 % worse).
 
-Everything is converted to the units of the ROS messages (``h2df_plant.signals``).
+Everything is converted to the units of the ROS messages (``h2df_common.signals``).
 """
 
 from __future__ import annotations

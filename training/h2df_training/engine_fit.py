@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import matplotlib
 import numpy as np
-from h2df_plant.signals import ACTUATORS, BASE_CALIBRATION, OUTPUTS
+from h2df_common.signals import ACTUATORS, BASE_CALIBRATION, OUTPUTS
 from h2df_plant.virtual_engine import VirtualEngine, VirtualEngineParams, fuel_energy, open_loop, steady_state
 from scipy.optimize import least_squares
 from tqdm import tqdm

@@ -56,7 +56,7 @@ from h2df_agent.observation import DEFAULT_LAYOUT, GruObserver, ObservationBuild
 from h2df_agent.policy import Policy, policy_layout
 from h2df_agent.reference import ReferenceConfig, generate_load_reference
 from h2df_agent.shield import ACTION_MODES, DEFAULT_ACTION_MODE, bound_and_rate_limit, to_actuation
-from h2df_plant import signals
+from h2df_common import signals
 from h2df_plant.gru import GruPlant
 from stable_baselines3.common.vec_env import VecEnv
 

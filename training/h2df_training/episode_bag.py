@@ -6,10 +6,10 @@ from collections.abc import Sequence
 
 import numpy as np
 from h2df_agent.selector import Decision
-from h2df_plant import signals
-from h2df_plant.bag import BagWriter, message_class
-from h2df_plant.stamps import stamp_from_ns
-from h2df_plant.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC
+from h2df_common import signals
+from h2df_common.bag import BagWriter, message_class
+from h2df_common.stamps import stamp_from_ns
+from h2df_common.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC
 
 from h2df_training.rollout import Rollout
 

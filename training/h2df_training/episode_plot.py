@@ -6,7 +6,7 @@ import pathlib
 
 import matplotlib
 import numpy as np
-from h2df_plant import signals
+from h2df_common import signals
 
 from h2df_training.rollout import Rollout
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
-from h2df_plant import signals
+from h2df_common import signals
 
 
 @dataclass(frozen=True)

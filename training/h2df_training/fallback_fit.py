@@ -39,8 +39,8 @@ import numpy as np
 from h2df_agent.fallback_map import ACTUATION_KEY, KNOTS_KEY, FallbackMap, fallback_map_spec, save_fallback_map
 from h2df_agent.policy import plant_sha256
 from h2df_agent.selector import DEFAULT_MARGIN, output_ceiling
-from h2df_plant import signals
-from h2df_plant.artifact import file_sha256, provenance
+from h2df_common import signals
+from h2df_common.artifact import file_sha256, provenance
 from h2df_plant.gru import GruPlant, load_plant
 
 from h2df_training.dataset import read_cycles

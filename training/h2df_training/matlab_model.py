@@ -29,9 +29,9 @@ import pathlib
 
 import numpy as np
 import scipy.io
-from h2df_plant.artifact import file_sha256, provenance
+from h2df_common.artifact import file_sha256, provenance
 from h2df_plant.gru import DEFAULT_ARCHITECTURE, INPUT_SIGNALS, OUTPUT_SIGNALS, GruPlant, plant_spec, weight_shapes
-from h2df_plant.signals import ACTUATOR_NAMES, OUTPUT_NAMES
+from h2df_common.signals import ACTUATOR_NAMES, OUTPUT_NAMES
 
 from h2df_training.data_files import FETCH_COMMAND
 from h2df_training.dataset import Cycles, Scaling, split_chronological

@@ -10,8 +10,8 @@ and per load band, limits, emissions, fuel, actuator travel, shield activity.
 from __future__ import annotations
 
 import numpy as np
-from h2df_plant.bag import message_class
-from h2df_plant.signals import ACTUATOR_MAX_STEP, ACTUATORS, OUTPUT_HARD_LIMITS, OUTPUT_SOFT_LIMITS, OUTPUTS
+from h2df_common.bag import message_class
+from h2df_common.signals import ACTUATOR_MAX_STEP, ACTUATORS, OUTPUT_HARD_LIMITS, OUTPUT_SOFT_LIMITS, OUTPUTS
 
 
 def fit_metrics(predicted: np.ndarray, measured: np.ndarray, train_range: np.ndarray) -> dict[str, dict[str, float]]:

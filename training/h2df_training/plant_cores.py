@@ -17,7 +17,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from h2df_agent.observation import GruObserver
-from h2df_plant import signals
+from h2df_common import signals
 from h2df_plant.gru import DEFAULT_PLANT_DIR, GruPlant, load_plant
 from h2df_plant.plant_core import WARMUP_START_IMEP_BAR
 from h2df_plant.virtual_engine import VirtualEngine, VirtualEngineParams

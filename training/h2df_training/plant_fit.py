@@ -48,10 +48,10 @@ from dataclasses import dataclass
 import matplotlib
 import numpy as np
 import torch
-from h2df_plant.bag import bag_custom_data
-from h2df_plant.artifact import provenance
+from h2df_common.bag import bag_custom_data
+from h2df_common.artifact import provenance
 from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, plant_spec, save_plant
-from h2df_plant.signals import OUTPUTS
+from h2df_common.signals import OUTPUTS
 from torch import nn
 from tqdm import tqdm
 

@@ -59,10 +59,10 @@ from dataclasses import dataclass
 
 import matplotlib
 import numpy as np
-from h2df_plant import signals
-from h2df_plant.bag import bag_message_counts, message_class, read_messages, recover_bag
-from h2df_plant.stamps import ns_from_stamp
-from h2df_plant.topics import (ACTUATION_TOPIC, BAG_DIR, CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES,
+from h2df_common import signals
+from h2df_common.bag import bag_message_counts, message_class, read_messages, recover_bag
+from h2df_common.stamps import ns_from_stamp
+from h2df_common.topics import (ACTUATION_TOPIC, BAG_DIR, CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES,
                                REFERENCE_TOPIC, SELECTOR_STATUS_TOPIC)
 from tqdm import tqdm
 
@@ -363,7 +363,7 @@ def report_run(run_dir: pathlib.Path, json_path: pathlib.Path | None = None) -> 
     """Report the run at ``run_dir``: write ``metrics.json`` and the plots there (and the metrics to ``json_path``).
 
     A bag whose recorder was killed inside a flush is first recovered
-    (:func:`h2df_plant.bag.recover_bag`). Raises ``FileNotFoundError`` when
+    (:func:`h2df_common.bag.recover_bag`). Raises ``FileNotFoundError`` when
     ``run_dir`` has no bag, ``ValueError`` when the bag has no engine cycles
     or ``run_dir/metrics.json`` is another command's and no ``json_path`` was
     given. Returns the metrics.

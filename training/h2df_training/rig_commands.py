@@ -9,8 +9,8 @@ import pathlib
 import time
 
 from h2df_bringup.rig.plan import RigConfig, plan_graph
-from h2df_plant.config import add_options, from_options, option_fields
-from h2df_plant.topics import BAG_DIR
+from h2df_common.config import add_options, from_options, option_fields
+from h2df_common.topics import BAG_DIR
 
 from h2df_training.cli import UserError
 from h2df_training.excitation import ExcitationConfig, SysidConfig

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 from h2df_agent.objective import RewardTerms
-from h2df_plant import signals
+from h2df_common import signals
 from h2df_plant.virtual_engine import fuel_energy, open_loop
 from tqdm import tqdm
 

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 
 from h2df_agent.reference import read_load_cycle_csv
 from h2df_plant.gru import DEFAULT_PLANT_DIR
-from h2df_plant.yaml12 import read_yaml_file
+from h2df_common.yaml12 import read_yaml_file
 
 from h2df_training.agent_train import TrainConfig
 from h2df_training.config import overridden

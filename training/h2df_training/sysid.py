@@ -20,10 +20,10 @@ import numpy as np
 import rclpy
 from h2df_bringup.processes import find_executable, free_udp_port, ros_run, running
 from h2df_msgs.msg import Actuation, EngineCycle
-from h2df_plant import signals
-from h2df_plant.bag import BagWriter
-from h2df_plant.graph import CYCLE_QOS
-from h2df_plant.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES
+from h2df_common import signals
+from h2df_common.bag import BagWriter
+from h2df_common.graph import CYCLE_QOS
+from h2df_common.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES
 from rclpy.serialization import deserialize_message, serialize_message
 from tqdm import tqdm
 

@@ -43,9 +43,9 @@ from h2df_agent.policy import load_policy, observer_model, plant_sha256, policy_
 from h2df_agent.reference import ReferenceConfig, generate_load_reference, read_load_cycle_csv
 from h2df_agent.selector import FALLBACK, HOLD, OPERATING_STATES, Decision, EngineInput, Selector, SelectorConfig
 from h2df_agent.shield import ABSOLUTE, actuation_to_action
-from h2df_plant.bag import BagWriter
+from h2df_common.bag import BagWriter
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
-from h2df_plant.topics import BAG_DIR
+from h2df_common.topics import BAG_DIR
 
 from h2df_training.env import EnvConfig, H2dfBatch, policy_env_config
 from h2df_training.episode_bag import EngineCycle, LoadReference, declare_episode_topics, write_episode

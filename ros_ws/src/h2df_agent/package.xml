@@ -9,6 +9,7 @@
 
   <exec_depend>rclpy</exec_depend>
   <exec_depend>h2df_msgs</exec_depend>
+  <exec_depend>h2df_common</exec_depend>
   <exec_depend>h2df_plant</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>diagnostic_msgs</exec_depend>

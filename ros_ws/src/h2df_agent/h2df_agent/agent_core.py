@@ -45,7 +45,7 @@ from dataclasses import dataclass
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
-from h2df_plant.signals import ACTUATORS, OUTPUTS
+from h2df_common.signals import ACTUATORS, OUTPUTS
 
 from h2df_agent.observation import GruObserver, ObservationBuilder, observation_scaling
 from h2df_agent.policy import Policy, observer_model, policy_layout
@@ -170,7 +170,7 @@ class Candidate:
     answers_cycle: int
     """The engine cycle it was computed from, k."""
     actuation: np.ndarray
-    """(4,) the unshielded actuation in message units (``h2df_plant.signals.ACTUATORS`` order)."""
+    """(4,) the unshielded actuation in message units (``h2df_common.signals.ACTUATORS`` order)."""
     compute_time_us: float
     """Time the controller took for it (policy: observer, observation and policy; NMPC: observer and solve), us."""
     resynced: bool
@@ -228,7 +228,7 @@ class AgentCore:
     def on_engine_cycle(self, cycle: int, measured, applied, received_ns: int | None = None) -> Candidate | None:
         """Take engine cycle ``cycle``: outputs ``measured`` (4,) and the actuation ``applied`` (4,) in it.
 
-        Message units, signal order of ``h2df_plant.signals``. Returns the
+        Message units, signal order of ``h2df_common.signals``. Returns the
         candidate for ``cycle + 1`` if its load request is already here, else
         ``None``. ``received_ns`` is handed back with the candidate.
         """

@@ -38,11 +38,11 @@ import re
 import numpy as np
 from builtin_interfaces.msg import Time
 from h2df_msgs.msg import EngineCycle, LoadReference, PolicyAction
-from h2df_plant import signals
-from h2df_plant.diagnostics import OK, WARN, Health
-from h2df_plant.graph import (CANDIDATE_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, DiagnosticsPublisher,
+from h2df_common import signals
+from h2df_common.diagnostics import OK, WARN, Health
+from h2df_common.graph import (CANDIDATE_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, DiagnosticsPublisher,
                               declare_parameter, run_node)
-from h2df_plant.stamps import stamp_from_ns
+from h2df_common.stamps import stamp_from_ns
 from rclpy.node import Node
 
 from h2df_agent.agent_core import AgentCore, Candidate, Controller, PolicyController, shipped_policy

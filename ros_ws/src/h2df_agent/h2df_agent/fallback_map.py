@@ -4,16 +4,16 @@ candidate passes.
 The map is a table of K knots, load requests ``imep_ref_bar`` (strictly
 increasing) and the actuation for each (K, 4), evaluated by piecewise-linear
 interpolation between the knots and held constant beyond the first and last.
-Every knot lies inside the actuator bounds of ``h2df_plant.signals``, so every
+Every knot lies inside the actuator bounds of ``h2df_common.signals``, so every
 value of the map does too (an interpolation of points inside a box stays in it).
 
-The artifact is a directory in the layout of ``h2df_plant.artifact``:
+The artifact is a directory in the layout of ``h2df_common.artifact``:
 ``weights.npz`` with ``imep_ref_bar`` (K,) and ``actuation`` (K, 4), and
 ``spec.json``::
 
     format, version      "h2df-fallback-map", 1
     knots                K
-    actuators            the four actuators with name, unit, lower, upper (must equal h2df_plant.signals)
+    actuators            the four actuators with name, unit, lower, upper (must equal h2df_common.signals)
     margin               the fit kept every steady-state output at most (1 - margin) x its hard limit
     plant                the GRU plant artifact the map was verified with: path, sha256
     fit                  how it was fitted: method in words, configuration, data
@@ -33,9 +33,9 @@ import pathlib
 from collections.abc import Mapping
 
 import numpy as np
-from h2df_plant.artifact import (SPEC_FILE, WEIGHTS_FILE, check_spec_header, check_weights, read_artifact,
+from h2df_common.artifact import (SPEC_FILE, WEIGHTS_FILE, check_spec_header, check_weights, read_artifact,
                                  write_artifact)
-from h2df_plant.signals import ACTUATORS, clip_to_bounds
+from h2df_common.signals import ACTUATORS, clip_to_bounds
 
 FORMAT = "h2df-fallback-map"
 """The ``format`` field of every fallback map spec."""
@@ -45,7 +45,7 @@ FORMAT_VERSION = 1
 KNOTS_KEY = "imep_ref_bar"
 """``weights.npz`` key of the knots' load requests (K,), bar."""
 ACTUATION_KEY = "actuation"
-"""``weights.npz`` key of the knots' actuation (K, 4), message units in ``h2df_plant.signals.ACTUATORS`` order."""
+"""``weights.npz`` key of the knots' actuation (K, 4), message units in ``h2df_common.signals.ACTUATORS`` order."""
 
 DEFAULT_FALLBACK_MAP_DIR = pathlib.Path(__file__).resolve().parent / "data" / "fallback_map"
 """The map shipped with h2df_agent: fitted to Test_502 and verified with the shipped GRU plant."""
@@ -88,7 +88,7 @@ def _check_spec(spec, where: str) -> int:
     if not (isinstance(knots, int) and not isinstance(knots, bool) and knots >= 1):
         fail(f"'knots' is {knots!r}, expected a positive integer")
     if spec.get("actuators") != actuator_signals():
-        fail(f"'actuators' is {spec.get('actuators')!r}, but the actuators of h2df_plant.signals are "
+        fail(f"'actuators' is {spec.get('actuators')!r}, but the actuators of h2df_common.signals are "
              f"{actuator_signals()} (a map fitted for other bounds)")
     margin = spec.get("margin")
     if not (isinstance(margin, (int, float)) and not isinstance(margin, bool) and math.isfinite(margin)

@@ -27,8 +27,8 @@ import pathlib
 import sys
 from collections.abc import Iterator
 
-from h2df_plant.config import load_config
-from h2df_plant.graph import declare_parameter, run_node
+from h2df_common.config import load_config
+from h2df_common.graph import declare_parameter, run_node
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 
 from h2df_agent.agent_core import Controller, NmpcController

@@ -3,7 +3,7 @@
 The formulation is the public code's (``construct_C2C_NMPC_H2DF_LSTM_GRU.m``
 and its defaults in ``run_SS_H2DF_control.m``), in its scaled units: every
 signal as ``(x - scale_mean) / scale_std`` with the published scaling of
-``h2df_plant.signals``. After engine cycle k, with horizon N = 3::
+``h2df_common.signals``. After engine cycle k, with horizon N = 3::
 
     state      x_i = [h_i, u_i, y_i]: the GRU's hidden state, the controls applied in cycle k+i, its outputs;
                x_0 = [the GRU observer's state after k, the actuation applied in k, the outputs measured in k]
@@ -56,7 +56,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 from h2df_plant.gru import GruPlant
-from h2df_plant.signals import (ACTUATOR_LOWER, ACTUATOR_MAX_STEP, ACTUATOR_UPPER, ACTUATORS, OUTPUT_HARD_LIMITS,
+from h2df_common.signals import (ACTUATOR_LOWER, ACTUATOR_MAX_STEP, ACTUATOR_UPPER, ACTUATORS, OUTPUT_HARD_LIMITS,
                                 OUTPUT_SOFT_LIMITS, OUTPUTS)
 
 from h2df_agent.observation import GruObserver

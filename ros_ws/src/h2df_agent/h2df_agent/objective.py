@@ -2,7 +2,7 @@
 
 For one cycle with load request ``ref``, outputs ``y`` = [IMEP, NOx, soot,
 MPRR] and applied actuation ``u`` (message units), with ``s(.)`` the published
-scaling of ``h2df_plant.signals``, ``(x - scale_mean) / scale_std``, and
+scaling of ``h2df_common.signals``, ``(x - scale_mean) / scale_std``, and
 differences divided by ``scale_std``::
 
     tracking  = -alpha * (q_tracking * e^2 + q_tracking_abs * |e|),  e = (ref - IMEP) / std_imep
@@ -41,7 +41,7 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-from h2df_plant.signals import ACTUATOR_MAX_STEP, ACTUATORS, OUTPUT_HARD_LIMITS, OUTPUTS
+from h2df_common.signals import ACTUATOR_MAX_STEP, ACTUATORS, OUTPUT_HARD_LIMITS, OUTPUTS
 
 PA_PER_BAR = 1e5
 

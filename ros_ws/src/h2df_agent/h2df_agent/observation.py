@@ -25,7 +25,7 @@ tracking controller: a steady offset of a few hundredths of a bar drowns in
 one cycle's measurement noise and variability, but not in their mean over a
 dozen cycles, so the policy can see it and remove it.
 
-Scaling. Levels use the published scaling of ``h2df_plant.signals``,
+Scaling. Levels use the published scaling of ``h2df_common.signals``,
 ``(x - scale_mean) / scale_std`` (about 0..1 over the data); the references
 are scaled as IMEP. Changes and the tracking error are divided by the same
 ``scale_std`` and multiplied by :data:`DIFFERENCE_GAIN`, since per-cycle
@@ -52,7 +52,7 @@ from collections.abc import Sequence
 
 import numpy as np
 from h2df_plant.gru import GruPlant
-from h2df_plant.signals import ACTUATOR_LOWER, ACTUATOR_NAMES, ACTUATOR_UPPER, OUTPUT_NAMES, output
+from h2df_common.signals import ACTUATOR_LOWER, ACTUATOR_NAMES, ACTUATOR_UPPER, OUTPUT_NAMES, output
 
 DIFFERENCE_GAIN = 10.0
 """Factor on the changes and the tracking error after dividing by the published ``scale_std``."""

@@ -14,7 +14,7 @@ per layer: ``layers.0.weight`` (out, in), ``layers.0.bias`` (out,), ...) and
                          (``h2df_agent.shield.ACTION_MODES``) and its mapping in words
     plant                the GRU plant artifact it was trained on (and whose model is its state observer):
                          path, sha256 (see :func:`plant_sha256`)
-    provenance           config, seed, git revision, creation time (``h2df_plant.artifact.provenance``)
+    provenance           config, seed, git revision, creation time (``h2df_common.artifact.provenance``)
     metrics              any summary of training and validation
 
 The action is deterministic, for an observation x as the builder makes it::
@@ -30,7 +30,7 @@ action in ``[-1, 1]^4`` becomes an actuation by the spec's action mode
 ``lower + (action + 1) / 2 * (upper - lower)``, or ``increment``, a step of at
 most the rate limit from the last applied actuation; the spec records the
 bounds it was trained with, and loading refuses a policy whose bounds differ
-from ``h2df_plant.signals`` (its actions would mean other actuations). The
+from ``h2df_common.signals`` (its actions would mean other actuations). The
 observation's scaling is recorded, not applied: the builder applies it, and
 :meth:`Policy.require_layout` refuses a builder whose layout or scaling differ.
 
@@ -46,10 +46,10 @@ import pathlib
 from collections.abc import Mapping, Sequence
 
 import numpy as np
-from h2df_plant.artifact import (SPEC_FILE, WEIGHTS_FILE, check_spec_header, check_weights, read_artifact,
+from h2df_common.artifact import (SPEC_FILE, WEIGHTS_FILE, check_spec_header, check_weights, read_artifact,
                                  write_artifact)
 from h2df_plant.gru import DEFAULT_PLANT_DIR, GruPlant, load_plant
-from h2df_plant.signals import ACTUATORS
+from h2df_common.signals import ACTUATORS
 
 from h2df_agent.observation import layout_of
 from h2df_agent.shield import ABSOLUTE, ACTION_MODES, INCREMENT
@@ -105,7 +105,7 @@ def policy_spec(algorithm: str, layer_sizes: Sequence[int], activations: Sequenc
     ``observation_offset`` and ``observation_scale`` are the builder's
     scaling of each entry; ``plant`` is ``{"path": ..., "sha256": ...}`` of
     the plant artifact trained on; ``provenance`` comes from
-    ``h2df_plant.artifact.provenance``.
+    ``h2df_common.artifact.provenance``.
     """
     return {
         "format": FORMAT,
@@ -161,7 +161,7 @@ def _check_spec(spec, where: str) -> None:
     action = spec.get("action")
     if not isinstance(action, dict) or action.get("signals") != action_signals():
         found = action.get("signals") if isinstance(action, dict) else action
-        fail(f"'action.signals' is {found!r}, but the actuators of h2df_plant.signals are {action_signals()} "
+        fail(f"'action.signals' is {found!r}, but the actuators of h2df_common.signals are {action_signals()} "
              "(a policy trained for other bounds maps its actions onto other actuations)")
     mode = action.get("mode", ABSOLUTE if spec["version"] == 1 else None)
     if mode not in ACTION_MODES:

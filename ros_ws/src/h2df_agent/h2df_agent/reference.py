@@ -13,8 +13,8 @@ import pathlib
 from dataclasses import dataclass
 
 import numpy as np
-from h2df_plant.bag import read_messages
-from h2df_plant.topics import ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
+from h2df_common.bag import read_messages
+from h2df_common.topics import ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
 
 CSV_COLUMN = "imep_ref_bar"
 """The one column a load-cycle CSV must have: requested IMEP per cycle, bar."""

@@ -74,9 +74,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
-from h2df_plant.bag import message_class
+from h2df_common.bag import message_class
 from h2df_plant.gru import GruPlant
-from h2df_plant.signals import BASE_CALIBRATION, OUTPUT_HARD_LIMITS, OUTPUT_SOFT_LIMITS, OUTPUTS, clip_to_bounds
+from h2df_common.signals import BASE_CALIBRATION, OUTPUT_HARD_LIMITS, OUTPUT_SOFT_LIMITS, OUTPUTS, clip_to_bounds
 
 from h2df_agent.fallback_map import FallbackMap
 from h2df_agent.objective import Objective, ObjectiveConfig

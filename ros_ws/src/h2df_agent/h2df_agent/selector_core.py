@@ -37,8 +37,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
-from h2df_plant.diagnostics import OK, WARN, Health
-from h2df_plant.signals import ACTUATOR_FIELDS
+from h2df_common.diagnostics import OK, WARN, Health
+from h2df_common.signals import ACTUATOR_FIELDS
 
 from h2df_agent.selector import FALLBACK, Decision, EngineInput, Selector
 

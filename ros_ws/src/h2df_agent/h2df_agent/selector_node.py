@@ -33,8 +33,8 @@ from dataclasses import fields
 
 import numpy as np
 from h2df_msgs.msg import Actuation, EngineCycle, LoadReference, PolicyAction, SelectorStatus
-from h2df_plant import signals
-from h2df_plant.graph import (ACTUATION_TOPIC, CANDIDATE_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC,
+from h2df_common import signals
+from h2df_common.graph import (ACTUATION_TOPIC, CANDIDATE_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC,
                               SELECTOR_STATUS_TOPIC, DiagnosticsPublisher, declare_parameter, run_node)
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 from rcl_interfaces.msg import SetParametersResult

@@ -3,7 +3,7 @@
 A policy acts in ``[-1, 1]^4``, in one of two action modes (:data:`ACTION_MODES`):
 
 - ``absolute`` (the paper's): :func:`action_to_actuation` maps the action
-  linearly onto the actuator bounds of ``h2df_plant.signals``
+  linearly onto the actuator bounds of ``h2df_common.signals``
   (``lower + (action + 1) / 2 * (upper - lower)``), and :func:`actuation_to_action`
   back (for a controller that gives actuation, such as the NMPC, in a loop
   that takes actions);
@@ -35,8 +35,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from h2df_plant.bag import message_class
-from h2df_plant.signals import ACTUATOR_LOWER, ACTUATOR_MAX_STEP, ACTUATOR_UPPER, clip_to_bounds, limit_rate
+from h2df_common.bag import message_class
+from h2df_common.signals import ACTUATOR_LOWER, ACTUATOR_MAX_STEP, ACTUATOR_UPPER, clip_to_bounds, limit_rate
 
 Actuation = message_class("h2df_msgs/msg/Actuation")
 """The rosbags Actuation class, for its SHIELD_* constants (defined once, in the .msg file)."""

@@ -4,7 +4,7 @@
 
 - ``host``, ``port``: where the WebSocket server listens (``127.0.0.1``: this computer only; ``0.0.0.0`` for
   every interface; port 0: a free one, named in the log).
-- ``topics``: the topics to serve (relative names of ``h2df_plant.topics.MESSAGE_TYPES``, resolved in the node's
+- ``topics``: the topics to serve (relative names of ``h2df_common.topics.MESSAGE_TYPES``, resolved in the node's
   namespace; default: all of them).
 
 Each message is passed on as it arrived, serialised (``raw=True``, never deserialised), on a channel named,
@@ -16,8 +16,8 @@ parameter is reported in one line and the node exits with status 2.
 
 from __future__ import annotations
 
-from h2df_plant.graph import declare_parameter, run_node
-from h2df_plant.topics import MESSAGE_TYPES, topic_types
+from h2df_common.graph import declare_parameter, run_node
+from h2df_common.topics import MESSAGE_TYPES, topic_types
 from rclpy.node import Node
 
 from h2df_bringup.live_view import DEFAULT_HOST, DEFAULT_PORT, LiveServer

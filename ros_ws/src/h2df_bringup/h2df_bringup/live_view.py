@@ -4,14 +4,14 @@ Foxglove layout that shows a live rig and a recorded bag alike (pure: no rclpy).
 :class:`LiveServer` serves each topic as a channel under its resolved name (``/h2df/engine_cycle``;
 ``/rig1/h2df/engine_cycle`` under a namespace), with the messages as the recorder writes them into its bag:
 message encoding ``cdr``, the schema named by the ROS type (``h2df_msgs/msg/EngineCycle``) in encoding
-``ros2msg`` with its definition (:func:`h2df_plant.bag.message_definition`). These are the channels and schemas
+``ros2msg`` with its definition (:func:`h2df_common.bag.message_definition`). These are the channels and schemas
 of the recorder's MCAP file, so the one layout of :func:`layout` (shipped as ``config/foxglove_layout.json``)
 opens both (docs/live_view.md).
 
 The layout shows IMEP and its reference, the four actuators against their bounds, NOx, soot and MPRR against
 their hard and soft limits, the active source, and the latencies. Two user scripts in it compute in Foxglove what
 the messages do not carry: ``/studio_script/h2df_cycle`` pairs each engine cycle with the load request for that
-cycle and carries the bounds and limits of :mod:`h2df_plant.signals`; ``/studio_script/h2df_agent_turnaround``
+cycle and carries the bounds and limits of :mod:`h2df_common.signals`; ``/studio_script/h2df_agent_turnaround``
 is each candidate's agent turnaround.
 """
 
@@ -22,9 +22,9 @@ import pathlib
 
 import foxglove
 import foxglove.layouts as fl
-from h2df_plant import signals
-from h2df_plant.bag import message_definition
-from h2df_plant.topics import (CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, SELECTOR_STATUS_TOPIC,
+from h2df_common import signals
+from h2df_common.bag import message_definition
+from h2df_common.topics import (CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, SELECTOR_STATUS_TOPIC,
                                resolved)
 
 DEFAULT_HOST = "127.0.0.1"
@@ -82,7 +82,7 @@ def _cycle_script() -> fl.UserScript:
     engine, reference = resolved(ENGINE_CYCLE_TOPIC), resolved(REFERENCE_TOPIC)
     return _script("h2df cycle: the request of each engine cycle, bounds and limits", f"""
 // Pairs each engine cycle with the load request for that cycle and adds the actuator bounds and the
-// output limits of h2df_plant/signals.py (written by h2df_bringup/live_view.py; edit that, not this).
+// output limits of h2df_common/signals.py (written by h2df_bringup/live_view.py; edit that, not this).
 import {{ Input }} from "./types.ts";
 
 export const inputs = ["{reference}", "{engine}"];

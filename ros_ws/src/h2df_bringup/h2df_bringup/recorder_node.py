@@ -6,7 +6,7 @@
   existing ``bag/`` that is not empty is refused (exit status 2): a bag is
   never overwritten.
 - ``topics``: the topics to record, at least one, each one of
-  ``h2df_plant.topics.MESSAGE_TYPES`` (default: all of them), relative names
+  ``h2df_common.topics.MESSAGE_TYPES`` (default: all of them), relative names
   resolved in the node's namespace (``-r __ns:=/rig1`` records
   ``/rig1/h2df/engine_cycle``); the bag and the status name them resolved.
 - ``flush_period_s``: how often what was received is made safe in the files
@@ -19,18 +19,18 @@ Each topic's ``offered_qos_profiles`` in the bag are those its publishers in
 the graph offer (one per publisher), as the ROS 2 recorder writes them.
 
 The recorder tells the graph what it hears and what it made safe: a
-:class:`h2df_plant.recorder_status.RecorderStatus` on ``/diagnostics`` whenever
+:class:`h2df_common.recorder_status.RecorderStatus` on ``/diagnostics`` whenever
 one of its subscriptions matched or lost a publisher, and after every flush.
 
 Stopping: on SIGINT or SIGTERM (once or more often, ``ros2 launch``'s shutdown
 included) it stops after the callback that runs, takes what is still on its
-way to it (``h2df_plant.graph.run_node``'s drain), closes the bag (indexed
+way to it (``h2df_common.graph.run_node``'s drain), closes the bag (indexed
 summary and final ``metadata.yaml``) and exits with status 0. Crash safety: every
-``flush_period_s`` the bag is flushed as :mod:`h2df_plant.bag` describes, so a
+``flush_period_s`` the bag is flushed as :mod:`h2df_common.bag` describes, so a
 recorder killed with SIGKILL leaves a bag that rosbags and the mcap library
 open, holding everything received up to the last flush (at most
 ``flush_period_s`` lost). In the rare case that the kill tore the last write,
-``h2df_plant.bag.recover_bag`` (run by ``h2df report``) cuts the torn record off.
+``h2df_common.bag.recover_bag`` (run by ``h2df report``) cuts the torn record off.
 """
 
 from __future__ import annotations
@@ -40,11 +40,11 @@ import json
 import pathlib
 
 import rclpy.logging
-from h2df_plant.bag import BagWriter
-from h2df_plant.diagnostics import OK, Health
-from h2df_plant.graph import CYCLE_QOS, DiagnosticsPublisher, check_parameters, declare_parameter, run_node
-from h2df_plant.recorder_status import DIAGNOSTIC_NAME, RecorderStatus
-from h2df_plant.topics import BAG_DIR, MESSAGE_TYPES, topic_types
+from h2df_common.bag import BagWriter
+from h2df_common.diagnostics import OK, Health
+from h2df_common.graph import CYCLE_QOS, DiagnosticsPublisher, check_parameters, declare_parameter, run_node
+from h2df_common.recorder_status import DIAGNOSTIC_NAME, RecorderStatus
+from h2df_common.topics import BAG_DIR, MESSAGE_TYPES, topic_types
 from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import QoSProfile

@@ -27,7 +27,7 @@ from __future__ import annotations
 import numpy as np
 from h2df_agent.reference import generate_load_reference, read_bag_reference, read_load_cycle_csv
 from h2df_msgs.msg import EngineCycle, LoadReference
-from h2df_plant.graph import CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, declare_parameter, run_node
+from h2df_common.graph import CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, declare_parameter, run_node
 from rclpy.node import Node
 
 SOURCES = {"generated": LoadReference.ORIGIN_GENERATED, "csv": LoadReference.ORIGIN_CSV,

@@ -26,8 +26,8 @@ import time
 
 from h2df_bringup.rig.plan import RigConfig, plan_graph
 from h2df_bringup.rig.record import log_path, make_run_dir, node_entry, write_config
-from h2df_plant.config import from_texts, launch_arguments
-from h2df_plant.topics import ENGINE_CYCLE_TOPIC
+from h2df_common.config import from_texts, launch_arguments
+from h2df_common.topics import ENGINE_CYCLE_TOPIC
 from launch import LaunchDescription
 from launch.actions import DeclareLaunchArgument, EmitEvent, GroupAction, OpaqueFunction, RegisterEventHandler
 from launch.event_handlers import OnProcessExit, OnProcessIO, OnProcessStart

@@ -8,7 +8,7 @@ own, waits on the socket for at most :data:`MAX_WAIT_S` at a time, and
   datagram is counted by the :class:`~h2df_mabx_bridge.link.ReceiveLink` and dropped; a silent MABX sends
   nothing to pass on);
 - sends a heartbeat to the MABX every ``heartbeat_period_s``;
-- reports the link's :class:`~h2df_plant.diagnostics.Health` every :data:`DIAGNOSTICS_PERIOD_S`, and at once
+- reports the link's :class:`~h2df_common.diagnostics.Health` every :data:`DIAGNOSTICS_PERIOD_S`, and at once
   when the MABX falls silent (ERROR) or talks again. Before its first datagram the MABX is not silent but awaited
   (OK, WARN once the timeout passed): a MABX that has not started yet is no fault.
 
@@ -31,8 +31,8 @@ import time
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 
-from h2df_plant import signals
-from h2df_plant.diagnostics import ERROR, OK, WARN, Health
+from h2df_common import signals
+from h2df_common.diagnostics import ERROR, OK, WARN, Health
 
 from h2df_mabx_bridge.codec import ActuationCommand, CodecError, CycleReport, Heartbeat, Mode, Role, encode
 from h2df_mabx_bridge.link import LinkConfig, LinkState, ReceiveLink

@@ -7,7 +7,7 @@ after forwarding the report of this many cycles from the first one, counted by
 the MABX's cycle counter, then exit with status 0; 0: run until stopped), and
 ``min_subscribers``, ``wait_for_recorder``, ``start_timeout_s``: nothing is
 forwarded, and no heartbeat (which starts a virtual MABX) sent, until the
-graph is ready (:class:`h2df_plant.graph.StartGate`).
+graph is ready (:class:`h2df_common.graph.StartGate`).
 
 - Each fresh :class:`~h2df_mabx_bridge.codec.CycleReport` becomes an
   ``EngineCycle`` on ``/h2df/engine_cycle`` (``SOURCE_MABX``); when the bench
@@ -32,9 +32,9 @@ import threading
 
 from builtin_interfaces.msg import Time
 from h2df_msgs.msg import Actuation, EngineCycle, LoadReference
-from h2df_plant import signals
-from h2df_plant.diagnostics import ERROR, Health
-from h2df_plant.graph import (ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, DiagnosticsPublisher,
+from h2df_common import signals
+from h2df_common.diagnostics import ERROR, Health
+from h2df_common.graph import (ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, DiagnosticsPublisher,
                               StartGate, declare_parameter, finish, run_node)
 from rclpy.node import Node
 

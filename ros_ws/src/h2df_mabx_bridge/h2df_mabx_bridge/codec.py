@@ -32,8 +32,8 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
-from h2df_plant import signals
-from h2df_plant.bag import message_class
+from h2df_common import signals
+from h2df_common.bag import message_class
 
 MAGIC = b"H2MX"
 """First four bytes of every datagram."""

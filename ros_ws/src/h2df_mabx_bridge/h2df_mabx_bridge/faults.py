@@ -13,7 +13,7 @@ import heapq
 from dataclasses import dataclass, field
 
 import numpy as np
-from h2df_plant.config import HELP
+from h2df_common.config import HELP
 
 
 

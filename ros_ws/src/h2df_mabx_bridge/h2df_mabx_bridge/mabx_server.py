@@ -30,9 +30,9 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
-from h2df_plant import signals
-from h2df_plant.bag import message_class
-from h2df_plant.config import HELP
+from h2df_common import signals
+from h2df_common.bag import message_class
+from h2df_common.config import HELP
 from h2df_plant.virtual_engine import VirtualEngine, VirtualEngineParams
 
 from h2df_mabx_bridge.codec import ActuationCommand, CycleReport, Heartbeat, Mode, Role, encode

@@ -22,7 +22,7 @@ import sys
 import threading
 from collections.abc import Callable
 
-from h2df_plant.config import add_options
+from h2df_common.config import add_options
 
 from h2df_mabx_bridge.mabx_server import VirtualMabx, VirtualMabxConfig
 

@@ -8,9 +8,9 @@ stopped, as an idle MABX does)::
 
 from __future__ import annotations
 
-from h2df_plant.config import HELP
-from h2df_plant.diagnostics import ERROR, OK, WARN, Health
-from h2df_plant.graph import DiagnosticsPublisher, declare_parameter, finish, run_node
+from h2df_common.config import HELP
+from h2df_common.diagnostics import ERROR, OK, WARN, Health
+from h2df_common.graph import DiagnosticsPublisher, declare_parameter, finish, run_node
 from rclpy.node import Node
 
 from h2df_mabx_bridge.mabx_server import VirtualMabxConfig

@@ -36,9 +36,9 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from h2df_plant.artifact import (SPEC_FILE, WEIGHTS_FILE, check_spec_header, check_weights, read_artifact,
+from h2df_common.artifact import (SPEC_FILE, WEIGHTS_FILE, check_spec_header, check_weights, read_artifact,
                                  write_artifact)
-from h2df_plant.signals import ACTUATORS, OUTPUTS, output
+from h2df_common.signals import ACTUATORS, OUTPUTS, output
 
 FORMAT = "h2df-gru-plant"
 """The ``format`` field of every plant spec."""

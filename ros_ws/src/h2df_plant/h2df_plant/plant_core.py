@@ -13,9 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from h2df_plant import bag, signals
+from h2df_common import bag, signals
 from h2df_plant.gru import GruPlant
-from h2df_plant.topics import ENGINE_CYCLE_TOPIC, MESSAGE_TYPES
+from h2df_common.topics import ENGINE_CYCLE_TOPIC, MESSAGE_TYPES
 
 ENGINE_CYCLE_TYPE = MESSAGE_TYPES[ENGINE_CYCLE_TOPIC]
 EngineCycle = bag.message_class(ENGINE_CYCLE_TYPE)

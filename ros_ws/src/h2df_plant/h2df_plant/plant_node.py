@@ -18,7 +18,7 @@
 - ``min_subscribers``, ``wait_for_recorder``, ``start_timeout_s``: the first
   cycle waits until this many subscribers listen to ``h2df/engine_cycle`` and,
   with ``wait_for_recorder`` (``config/rig.yaml`` sets it), until the recorder
-  matched every publisher of the graph (:class:`h2df_plant.graph.StartGate`).
+  matched every publisher of the graph (:class:`h2df_common.graph.StartGate`).
 
 A bad artifact or bag is reported in one line and the node exits with status 2
 before anything is published.
@@ -32,9 +32,9 @@ import numpy as np
 from h2df_msgs.msg import Actuation, EngineCycle
 from rclpy.node import Node
 
-from h2df_plant import signals
-from h2df_plant.diagnostics import OK, WARN, Health
-from h2df_plant.graph import (ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, DiagnosticsPublisher, StartGate,
+from h2df_common import signals
+from h2df_common.diagnostics import OK, WARN, Health
+from h2df_common.graph import (ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, DiagnosticsPublisher, StartGate,
                               declare_parameter, finish, run_node)
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 from h2df_plant.plant_core import BagReplay, CycleRecord, GruPlantSimulation

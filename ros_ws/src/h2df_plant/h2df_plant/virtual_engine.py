@@ -94,7 +94,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.signal import lfilter
 
-from h2df_plant.signals import BASE_CALIBRATION, ENGINE_SPEED_RPM, clip_to_bounds
+from h2df_common.signals import BASE_CALIBRATION, ENGINE_SPEED_RPM, clip_to_bounds
 
 DEFAULT_PARAMS_FILE = pathlib.Path(__file__).resolve().parent / "data" / "virtual_engine_test502.json"
 """The parameters fitted to Test_502, shipped with the package."""

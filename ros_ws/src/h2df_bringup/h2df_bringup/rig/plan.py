@@ -28,11 +28,11 @@ from ament_index_python.packages import get_package_share_directory
 from h2df_agent.reference import read_bag_reference, read_load_cycle_csv
 from h2df_agent.selector import FALLBACK
 from h2df_mabx_bridge.mabx_server import VirtualMabxConfig
-from h2df_plant.config import CLI, HELP, OPTION
+from h2df_common.config import CLI, HELP, OPTION
 from h2df_plant.plant_core import BagReplay
-from h2df_plant.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC,
+from h2df_common.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC,
                                MESSAGE_TYPES, REFERENCE_TOPIC, SELECTOR_STATUS_TOPIC)
-from h2df_plant.yaml12 import read_yaml, read_yaml_file
+from h2df_common.yaml12 import read_yaml, read_yaml_file
 
 from h2df_bringup.processes import free_udp_port
 
@@ -79,7 +79,7 @@ class RigConfig:
     """What one rig run is: the plant, the clock, the agents, the reference; the rest comes from the YAML.
 
     Each field is an option of ``h2df rig run`` and an argument of
-    ``rig.launch.py`` (:mod:`h2df_plant.config`).
+    ``rig.launch.py`` (:mod:`h2df_common.config`).
     """
 
     plant: str = field(default="gru", metadata={HELP: (
@@ -138,7 +138,7 @@ class NodeLaunch:
     """Topics the node publishes once it is up."""
     waits_for_subscribers: bool = False
     """Whether it holds its first engine cycle until ``min_subscribers`` subscriptions matched (the runner and the
-    launch file set it; the plant node and the bridge, ``h2df_plant.graph.StartGate``)."""
+    launch file set it; the plant node and the bridge, ``h2df_common.graph.StartGate``)."""
     exits_when_done: bool = False
     """Whether it exits (status 0) once it ran the run's cycles, which ends the run (the plant node, the virtual
     MABX, the bridge to a real MABX)."""

@@ -23,8 +23,8 @@ import time
 from dataclasses import dataclass, field
 
 import rclpy
-from h2df_plant.recorder_status import describe_unmatched
-from h2df_plant.topics import ENGINE_CYCLE_TOPIC, SELECTOR_STATUS_TOPIC
+from h2df_common.recorder_status import describe_unmatched
+from h2df_common.topics import ENGINE_CYCLE_TOPIC, SELECTOR_STATUS_TOPIC
 from rclpy.context import Context
 from tqdm import tqdm
 
@@ -211,7 +211,7 @@ class RigRun:
     def _wait_up(self, records: list[NodeRecord], stale: frozenset[tuple[int, ...]] = frozenset()) -> None:
         """Wait until the nodes are in the graph with their endpoints (not those in ``stale``, see
         :meth:`GraphWatch.is_up`); read their parameters. A node refuses a parameter it does not have itself
-        (exit status 2, ``h2df_plant.graph.check_parameters``): its log's tail then says which."""
+        (exit status 2, ``h2df_common.graph.check_parameters``): its log's tail then says which."""
         deadline = time.monotonic() + self.start_timeout_s
         waiting = list(records)
         while waiting:

@@ -6,7 +6,7 @@ from files: a node is up when the graph lists its node and every endpoint it
 makes (:meth:`GraphWatch.is_up`); the recorder hears the graph when its
 subscriptions matched every publisher the graph lists on its topics
 (:meth:`GraphWatch.recorder_unmatched`, from its
-:class:`~h2df_plant.recorder_status.RecorderStatus`), and it has made a
+:class:`~h2df_common.recorder_status.RecorderStatus`), and it has made a
 message safe in its bag when its status counts it (:meth:`GraphWatch.recorded`).
 """
 
@@ -19,11 +19,11 @@ from collections import Counter
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from h2df_msgs.msg import EngineCycle, SelectorStatus
-from h2df_plant.diagnostics import values_of
-from h2df_plant.graph import CYCLE_QOS, DIAGNOSTICS_QOS_DEPTH
-from h2df_plant.recorder_status import DIAGNOSTIC_NAME as RECORDER_DIAGNOSTIC
-from h2df_plant.recorder_status import RecorderStatus
-from h2df_plant.topics import DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, SELECTOR_STATUS_TOPIC
+from h2df_common.diagnostics import values_of
+from h2df_common.graph import CYCLE_QOS, DIAGNOSTICS_QOS_DEPTH
+from h2df_common.recorder_status import DIAGNOSTIC_NAME as RECORDER_DIAGNOSTIC
+from h2df_common.recorder_status import RecorderStatus
+from h2df_common.topics import DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, SELECTOR_STATUS_TOPIC
 from rcl_interfaces.srv import GetParameters, ListParameters
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor

@@ -1,14 +1,14 @@
 """What a node reports on ``/diagnostics``, without rclpy: the levels, and one status as plain values.
 
 A core describes its state as a :class:`Health`; the node sends it with
-:class:`h2df_plant.graph.DiagnosticsPublisher`, readers take it apart with :func:`values_of`.
+:class:`h2df_common.graph.DiagnosticsPublisher`, readers take it apart with :func:`values_of`.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from h2df_plant.bag import message_class
+from h2df_common.bag import message_class
 
 _STATUS = message_class("diagnostic_msgs/msg/DiagnosticStatus")
 OK, WARN, ERROR = _STATUS.OK, _STATUS.WARN, _STATUS.ERROR

@@ -1,4 +1,4 @@
-"""What every h2df node shares: topic names (from :mod:`h2df_plant.topics`), the QoS of cycle-level topics,
+"""What every h2df node shares: topic names (from :mod:`h2df_common.topics`), the QoS of cycle-level topics,
 parameter declaration and checking, the ``/diagnostics`` publisher, the sources' start gate and the node main loop.
 
 This is the only module of the pure packages that imports rclpy; the cores
@@ -25,10 +25,10 @@ from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 
-from h2df_plant.diagnostics import Health, values_of
-from h2df_plant.recorder_status import DIAGNOSTIC_NAME as RECORDER_DIAGNOSTIC_NAME
-from h2df_plant.recorder_status import RecorderStatus, describe_unmatched
-from h2df_plant.topics import (  # noqa: F401  (re-exported for the nodes)
+from h2df_common.diagnostics import Health, values_of
+from h2df_common.recorder_status import DIAGNOSTIC_NAME as RECORDER_DIAGNOSTIC_NAME
+from h2df_common.recorder_status import RecorderStatus, describe_unmatched
+from h2df_common.topics import (  # noqa: F401  (re-exported for the nodes)
     ACTUATION_TOPIC, CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, SELECTOR_STATUS_TOPIC)
 
 
@@ -104,7 +104,7 @@ def declare_parameter(node: Node, name: str, default, description: str, *,
 
 
 class DiagnosticsPublisher:
-    """Publishes one node's :class:`~h2df_plant.diagnostics.Health` on ``/diagnostics``, always under the same
+    """Publishes one node's :class:`~h2df_common.diagnostics.Health` on ``/diagnostics``, always under the same
     ``name`` and ``hardware_id`` (what the node runs or talks to)."""
 
     def __init__(self, node: Node, name: str, hardware_id: str) -> None:
@@ -130,7 +130,7 @@ class StartGate:
 
     Ready means: ``min_subscribers`` subscriptions listen to ``publisher``'s
     topic and, with ``wait_for_recorder``, a recorder's
-    :class:`~h2df_plant.recorder_status.RecorderStatus` (on ``diagnostics`` in
+    :class:`~h2df_common.recorder_status.RecorderStatus` (on ``diagnostics`` in
     this node's namespace) says that it matched every publisher the graph lists
     on each topic it records, the source's own included, both for
     :data:`START_SETTLE_S` on end. However the nodes were started (the runner,

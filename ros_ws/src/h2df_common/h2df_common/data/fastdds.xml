@@ -1,6 +1,6 @@
 <?xml version="1.0" encoding="UTF-8" ?>
 <!--
-  The Fast DDS participant profile of every h2df process on one computer (h2df_plant.dds; env.sh and the tests set
+  The Fast DDS participant profile of every h2df process on one computer (h2df_common.dds; env.sh and the tests set
   it with ROS_AUTOMATIC_DISCOVERY_RANGE=SYSTEM_DEFAULT, so that ROS takes DDS's settings from here). Two choices,
   both about a process that dies without saying goodbye (SIGKILL, a crash); docs/faults.md has the measurements.
 

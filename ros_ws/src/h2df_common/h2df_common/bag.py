@@ -52,8 +52,8 @@ from rosbags.rosbag2 import Reader, ReaderError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
-from h2df_plant.topics import find_recorded, resolved
-from h2df_plant.yaml12 import read_yaml_file
+from h2df_common.topics import find_recorded, resolved
+from h2df_common.yaml12 import read_yaml_file
 
 MESSAGE_PACKAGE = "h2df_msgs"
 METADATA_VERSION = 9
@@ -253,7 +253,7 @@ class BagWriter:
         os.replace(partial, self.path / METADATA_FILE)
 
 
-WHAT_TO_DO = ("if its recorder was killed while writing, h2df_plant.bag.recover_bag (or `h2df report`) cuts off "
+WHAT_TO_DO = ("if its recorder was killed while writing, h2df_common.bag.recover_bag (or `h2df report`) cuts off "
               "the torn record; if the file is corrupt, record it again or import it again with `h2df data import`")
 """What a damaged bag's error says to do."""
 
@@ -277,7 +277,7 @@ def _reason(error: Exception) -> str:
 
 def by_asked_name(recorded: Iterable[str], topics: Iterable[str] | None) -> dict[str, str]:
     """Recorded name -> the name it was asked for (each of ``topics`` found under any namespace,
-    :func:`h2df_plant.topics.find_recorded`; a topic the bag lacks is left out); every name as itself when
+    :func:`h2df_common.topics.find_recorded`; a topic the bag lacks is left out); every name as itself when
     ``topics`` is ``None``."""
     recorded = list(recorded)
     if topics is None:

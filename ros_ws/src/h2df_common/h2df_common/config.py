@@ -10,7 +10,7 @@ the dataclass of their values; :func:`launch_arguments` and :func:`from_texts` d
 arguments (``name:=text``); a node declares its ROS parameters from the same
 fields (:func:`option_fields`, each with ``metadata[HELP]`` as its
 description). Files are read with the one YAML 1.2 reader
-(:mod:`h2df_plant.yaml12`): ``1e-4`` is a number wherever it is written.
+(:mod:`h2df_common.yaml12`): ``1e-4`` is a number wherever it is written.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import dataclasses
 import pathlib
 from collections.abc import Iterable
 
-from h2df_plant.yaml12 import read_yaml, read_yaml_file
+from h2df_common.yaml12 import read_yaml, read_yaml_file
 
 HELP = "help"
 """Key of a field's metadata: what it is (``--help``, launch's ``--show-args``, ROS parameter descriptions)."""

@@ -1,7 +1,7 @@
 """How an h2df process talks DDS on one computer: Fast DDS over UDP on 127.0.0.1 only, no shared memory, a 2 s
 participant lease (``data/fastdds.xml`` says why). Pure: it only names environment variables.
 
-``python -m h2df_plant.dds`` prints them as ``export`` lines (``env.sh`` evaluates them); the tests and the benches
+``python -m h2df_common.dds`` prints them as ``export`` lines (``env.sh`` evaluates them); the tests and the benches
 put :func:`loopback_environment` into ``os.environ`` before any rclpy starts.
 """
 
