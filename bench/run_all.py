@@ -10,7 +10,9 @@ script's measuring function:
     NumPy GRU core, single and batched    bench_gru_core.measure: the shipped plant
     NumPy policy runtime                  bench_policy.measure: the shipped PPO policy, one observation per call
     agent and selector turnaround         bench_graph.realtime: a real-time graph run (0.08 s cycles), from its bag
-    lockstep graph cycles per second      bench_graph.lockstep: the whole graph with the GRU plant, and over UDP
+    lockstep graph cycles per second      bench_graph.lockstep: the whole graph with the GRU plant, and over UDP;
+                                          each as a ratio to its limit, bench_relay.measure: a bare rclpy relay
+                                          with the graph's topology, the same executor, in the same run
     lockstep through the bridge           bench_mabx.lockstep_through_bridge: virtual MABX, bridge, one answering node
     env throughput, single and batched    bench_env.measure: H2DF-v0 on one core
     plant fit time and accuracy           docs/plant_test502/metrics.json, as ``make plant-model`` recorded it
@@ -43,10 +45,12 @@ import bench_gru_core
 import bench_mabx
 import bench_nmpc
 import bench_policy
+import bench_relay
 from h2df_agent.agent_core import shipped_policy
 from h2df_agent.policy import load_policy
+from h2df_common.dds import loopback_environment
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
-from h2df_plant.signals import CYCLE_TIME_S
+from h2df_common.signals import CYCLE_TIME_S
 from h2df_training.sysid import SysidConfig, run_sysid
 from timing import machine
 from tqdm import tqdm
@@ -82,6 +86,8 @@ class SuiteConfig:
     """bench_policy's sizes."""
     graph: bench_graph.BenchConfig = field(default_factory=bench_graph.BenchConfig)
     """bench_graph's sizes (lockstep and real-time cycles)."""
+    relay: bench_relay.RelayConfig = field(default_factory=bench_relay.RelayConfig)
+    """bench_relay's sizes: the limit of the lockstep graph."""
     bridge_cycles: int = 10_000
     """Lockstep cycles through the bridge alone (bench_mabx)."""
     env: bench_env.BenchConfig = field(default_factory=bench_env.BenchConfig)
@@ -93,14 +99,15 @@ class SuiteConfig:
 
 
 FIGURES = ("policy_vs_nmpc", "agent_step_vs_nmpc_step", "policy_runtime", "agent_turnaround", "selector_turnaround",
-           "loop_latency", "lockstep_gru", "lockstep_mabx", "lockstep_bridge", "env_single", "env_batched",
-           "gru_core_single", "gru_core_batched", "plant_fit_time", "plant_fit_accuracy", "sysid", "codec_fuzz")
+           "loop_latency", "lockstep_relay", "lockstep_gru", "lockstep_mabx", "lockstep_bridge", "env_single",
+           "env_batched", "gru_core_single", "gru_core_batched", "plant_fit_time", "plant_fit_accuracy", "sysid",
+           "codec_fuzz")
 """Every figure's key in ``results.json``, in table order."""
 
 QUICK = SuiteConfig(
     nmpc_cycles=40, gru_core=bench_gru_core.BenchConfig(single_steps=500, batch_steps=50, repeats=1),
     policy=bench_policy.BenchConfig(single_actions=500, batch_calls=50, repeats=1),
-    graph=bench_graph.BenchConfig(lockstep_cycles=60, realtime_cycles=25), bridge_cycles=100,
+    graph=bench_graph.BenchConfig(lockstep_cycles=60, realtime_cycles=25), relay=bench_relay.QUICK, bridge_cycles=100,
     env=bench_env.BenchConfig(single_episodes=1, batch_sizes=(16,), repeats=1), sysid_cycles=150, fuzz_inputs=2_000)
 """``--quick``: every figure from runs of seconds."""
 
@@ -192,8 +199,10 @@ def policy_figures(config: SuiteConfig) -> tuple[dict[str, Figure], dict]:
 
 
 def graph_figures(config: SuiteConfig, runs: pathlib.Path) -> tuple[dict[str, Figure], dict]:
-    """Agent and selector turnaround in real time, and lockstep cycles per second (GRU plant; bridge over UDP)."""
-    result = bench_graph.measure(config.graph, runs)
+    """Agent and selector turnaround in real time, and lockstep cycles per second (GRU plant; bridge over UDP), each
+    lockstep figure as a ratio to its limit: the bare relay with the graph's executor, the GRU-plant graph."""
+    relay = bench_relay.measure(config.relay)
+    result = bench_graph.measure(config.graph, runs) | {"relay": relay}
     real, goals = result["realtime"], bench_graph.GOALS
     agents = real["agent_turnaround_us"]
     worst = max(figures["p99"] for figures in agents.values())
@@ -218,12 +227,27 @@ def graph_figures(config: SuiteConfig, runs: pathlib.Path) -> tuple[dict[str, Fi
             loop["p99"], "µs", f"p99 {_us(loop['p99'])} (median {_us(loop['median'])}, max {_us(loop['max'])})", "",
             None, command, how),
     }
+    relays = {executor: by_agents["2"] for executor, by_agents in relay["relay"].items() if "2" in by_agents}
+    limit = relays[bench_relay.GRAPH_EXECUTOR]["cycles_per_s"]
+    figures["lockstep_relay"] = Figure(
+        "the limit: a bare rclpy relay with the graph's topology (source, two agents, selector, recorder): cycles "
+        "per second", limit, "cycles/s", ", ".join(
+            f"{executor} executor {figures_['cycles_per_s']:,.0f} cycles/s" for executor, figures_ in relays.items())
+        + f"; every cycle recorded: {all(figures_['every_cycle_recorded'] for figures_ in relays.values())}", "",
+        None, "python bench/bench_relay.py", f"measured: {config.relay.cycles:,} cycles per relay, five processes, "
+        "reliable QoS, nothing but the relaying")
+    limits = {"gru": (limit, "the bare relay", bench_relay.GOAL_GRAPH_OVER_RELAY),
+              "mabx": (result["lockstep"]["gru"]["cycles_per_s"], "the GRU-plant graph",
+                       bench_relay.GOAL_MABX_OVER_GRAPH)}
     for plant, what in (("gru", "GRU plant node"), ("mabx", "bridge and virtual MABX over UDP")):
         run = result["lockstep"][plant]
+        over, name, goal = limits[plant]
+        ratio = run["cycles_per_s"] / over
         figures[f"lockstep_{plant}"] = Figure(
             f"lockstep graph, {what}: cycles per second", run["cycles_per_s"], "cycles/s",
-            f"{run['cycles_per_s']:,.0f} cycles/s, {run['missing_cycles']} cycles missing of {run['cycles']:,}",
-            "every cycle in the bag", run["every_cycle_recorded"] and run["missing_cycles"] == 0, command,
+            f"{run['cycles_per_s']:,.0f} cycles/s = {ratio:.2f} of {name} ({over:,.0f}), {run['missing_cycles']} "
+            f"cycles missing of {run['cycles']:,}", f"every cycle in the bag, >= {goal} of {name}",
+            run["every_cycle_recorded"] and run["missing_cycles"] == 0 and ratio >= goal, command,
             f"measured: {config.graph.lockstep_cycles:,} lockstep cycles of the whole graph (agents, selector, "
             "reference, recorder)")
     return figures, result
@@ -370,7 +394,7 @@ def main() -> None:
     parser.add_argument("--out", type=pathlib.Path, default=pathlib.Path(__file__).resolve().parent,
                         help="folder for results.json and results.md (default: bench/)")
     args = parser.parse_args()
-    os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+    os.environ.update(loopback_environment())   # DDS on loopback, as env.sh puts it
     os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))   # apart from other runs on this machine
     with tempfile.TemporaryDirectory(prefix="bench_runs_") as runs:
         results = run(QUICK if args.quick else SuiteConfig(), args.quick, pathlib.Path(runs))

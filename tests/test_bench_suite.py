@@ -23,8 +23,9 @@ readme_results = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(readme_results)
 COMPARISONS, GOALS = readme_results.COMPARISONS, readme_results.GOALS
 FIGURES = ("policy_vs_nmpc", "agent_step_vs_nmpc_step", "policy_runtime", "agent_turnaround", "selector_turnaround",
-           "loop_latency", "lockstep_gru", "lockstep_mabx", "lockstep_bridge", "env_single", "env_batched",
-           "gru_core_single", "gru_core_batched", "plant_fit_time", "plant_fit_accuracy", "sysid", "codec_fuzz")
+           "loop_latency", "lockstep_relay", "lockstep_gru", "lockstep_mabx", "lockstep_bridge", "env_single",
+           "env_batched", "gru_core_single", "gru_core_batched", "plant_fit_time", "plant_fit_accuracy", "sysid",
+           "codec_fuzz")
 """The figures the suite promises (the README's Results)."""
 
 
@@ -53,6 +54,13 @@ def test_quick_run_produces_every_figure(quick_results):
     rows = [line for line in table.splitlines() if line.startswith("| ")][1:]
     assert len(rows) == len(FIGURES)
     assert all(len(row.split(" | ")) == 7 for row in rows)
+
+
+def test_the_quick_relay_relays_every_cycle_on_every_topic(quick_results):
+    results, _ = quick_results
+    relay = results["details"]["graph"]["relay"]["relay"]["single"]["2"]   # the limit the graph is a ratio to
+    assert relay["recorded"] == dict.fromkeys(("cycle", "candidate", "actuation"), relay["cycles"])
+    assert relay["every_cycle_recorded"] and relay["cycles_per_s"] > 0
 
 
 @pytest.fixture

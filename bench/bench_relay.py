@@ -1,0 +1,249 @@
+"""The limit of the lockstep graph: a bare rclpy relay with the graph's topology and nothing else.
+
+Five processes as the graph has them, each a node that only relays: a source
+publishing one engine cycle of 16 floats and waiting for its answer, the
+agents (two; one with ``--agents 1``) answering each cycle with a candidate,
+a selector waiting for the cycle and every candidate and answering the
+source, and a recorder subscribed to all three topics. Reliable QoS, depth
+10, as the graph's cycle topics. Each relay runs its cycles after 50 warm-up
+cycles and reports the cycles per second between its first and last timed
+cycle, and whether the recorder heard every cycle on every topic.
+
+What runs: every executor rclpy offers (``SingleThreadedExecutor``,
+``MultiThreadedExecutor``, ``rclpy.experimental.EventsExecutor``), with two
+agents and with one. The graph's own lockstep figures (bench_graph.py) are
+then read as a ratio to the relay with the same executor, measured in the same
+run (``make bench`` prints both).
+
+    python bench/bench_relay.py [--quick] [--executor NAME ...] [--agents N ...] [--json OUT.json]
+
+``--quick`` relays 200 cycles with the single-threaded executor and two agents
+(the test suite runs it: that the relay completes, not how fast).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass
+
+from h2df_common.dds import loopback_environment
+
+from timing import machine, write_result
+
+EXECUTORS = ("single", "multi", "events")
+"""The executors rclpy offers, by the name this script gives them."""
+WARMUP_CYCLES = 50
+"""Cycles relayed before the clock starts (discovery settles, caches warm)."""
+RESEND_S = 0.5
+"""A warm-up cycle not answered within this is sent again (a candidate published before its reader matched)."""
+CYCLE_FLOATS = 16
+"""Floats of the engine cycle, as h2df_msgs/EngineCycle carries them."""
+GRAPH_EXECUTOR = "single"
+"""The executor the graph's nodes spin (h2df_common.graph.run_node): the relay its figures are a ratio to."""
+GOAL_GRAPH_OVER_RELAY = 0.8
+"""The goal: the lockstep graph on the GRU plant at least this fraction of the relay with its executor."""
+GOAL_MABX_OVER_GRAPH = 0.8
+"""The goal: the lockstep graph through the bridge and the virtual MABX at least this fraction of the GRU-plant
+graph's rate."""
+STOP = -1.0
+"""The index that ends the relay: each node passes it on and ends."""
+TOPICS = ("cycle", "candidate", "actuation")
+
+
+@dataclass(frozen=True)
+class RelayConfig:
+    """What to relay."""
+
+    cycles: int = 3000
+    """Timed cycles of each relay."""
+    executors: tuple[str, ...] = EXECUTORS
+    """The executors to measure."""
+    agent_counts: tuple[int, ...] = (2, 1)
+    """How many agents answer each cycle, one relay each."""
+
+
+QUICK = RelayConfig(cycles=200, executors=("single",), agent_counts=(2,))
+"""``--quick``'s sizes."""
+
+
+def make_executor(name: str):
+    """A new rclpy executor of the kind ``name`` (one of :data:`EXECUTORS`)."""
+    from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
+    from rclpy.experimental import EventsExecutor
+    return {"single": SingleThreadedExecutor, "multi": MultiThreadedExecutor, "events": EventsExecutor}[name]()
+
+
+def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int, out: pathlib.Path) -> None:
+    """Run one node of the relay until the stop index passed through it; the source and the recorder write what
+    they measured as JSON to ``out``."""
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from std_msgs.msg import Float64MultiArray
+
+    rclpy.init()
+    node = rclpy.create_node(f"relay_{role}{index}")
+    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    done = rclpy.task.Future()
+
+    def message(values: list[float]) -> Float64MultiArray:
+        return Float64MultiArray(data=values)
+
+    if role == "source":
+        publisher = node.create_publisher(Float64MultiArray, "cycle", qos)
+        state = {"next": 0, "sent_s": 0.0, "start_s": None, "resent": 0, "started": False}
+        total = WARMUP_CYCLES + cycles
+
+        def send(cycle: float) -> None:
+            state["sent_s"] = time.perf_counter()
+            publisher.publish(message([cycle] + [0.5] * (CYCLE_FLOATS - 1)))
+
+        def on_actuation(msg: Float64MultiArray) -> None:
+            cycle = msg.data[0]
+            if cycle == STOP:
+                done.set_result(True)
+                return
+            if cycle != state["next"]:
+                return   # an answer to a warm-up cycle sent twice
+            state["next"] += 1
+            if state["next"] == WARMUP_CYCLES:
+                state["start_s"] = time.perf_counter()
+            if state["next"] == total:
+                state["seconds"] = time.perf_counter() - state["start_s"]
+                send(STOP)
+            else:
+                send(float(state["next"]))
+
+        def on_timer() -> None:
+            listening = publisher.get_subscription_count() >= agents + 2   # agents, selector, recorder
+            if not state["started"] and listening and node.count_publishers("actuation") >= 1:
+                state["started"] = True
+                send(0.0)
+            elif state["started"] and state["next"] < WARMUP_CYCLES and time.perf_counter() - state["sent_s"] > RESEND_S:
+                state["resent"] += 1
+                send(float(state["next"]))
+
+        node.create_subscription(Float64MultiArray, "actuation", on_actuation, qos)
+        node.create_timer(0.05, on_timer)
+    elif role == "agent":
+        publisher = node.create_publisher(Float64MultiArray, "candidate", qos)
+
+        def on_cycle(msg: Float64MultiArray) -> None:
+            publisher.publish(message([msg.data[0], float(index), 0.1, 0.2, 0.3, 0.4]))
+            if msg.data[0] == STOP:
+                done.set_result(True)
+
+        node.create_subscription(Float64MultiArray, "cycle", on_cycle, qos)
+    elif role == "selector":
+        publisher = node.create_publisher(Float64MultiArray, "actuation", qos)
+        heard: dict[float, int] = {}   # cycle -> the cycle and candidates heard of it
+
+        def on_input(msg: Float64MultiArray) -> None:
+            cycle = msg.data[0]
+            heard[cycle] = heard.get(cycle, 0) + 1
+            if heard[cycle] == agents + 1:
+                del heard[cycle]
+                publisher.publish(message([cycle, 0.1, 0.2, 0.3, 0.4]))
+                if cycle == STOP:
+                    done.set_result(True)
+
+        node.create_subscription(Float64MultiArray, "cycle", on_input, qos)
+        node.create_subscription(Float64MultiArray, "candidate", on_input, qos)
+    else:   # recorder
+        seen = {topic: set() for topic in TOPICS}
+        stops: set[str] = set()
+
+        def recorder_callback(topic: str):
+            def on_message(msg: Float64MultiArray) -> None:
+                if msg.data[0] == STOP:
+                    stops.add(topic)
+                    if len(stops) == len(TOPICS):
+                        done.set_result(True)
+                elif msg.data[0] >= WARMUP_CYCLES:
+                    seen[topic].add(msg.data[0])
+            return on_message
+
+        for topic in TOPICS:
+            node.create_subscription(Float64MultiArray, topic, recorder_callback(topic), qos)
+
+    executor = make_executor(executor_name)
+    executor.add_node(node)
+    executor.spin_until_future_complete(done)
+    if role == "source":
+        out.write_text(json.dumps({"seconds": state["seconds"], "resent": state["resent"]}))
+    elif role == "recorder":
+        out.write_text(json.dumps({topic: len(seen[topic]) for topic in TOPICS}))
+    executor.shutdown()
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+def relay(executor: str, agents: int, cycles: int, folder: pathlib.Path) -> dict:
+    """Run one relay of ``cycles`` with ``agents`` agents, every node on ``executor``: its cycles per second and
+    whether every cycle was recorded on every topic."""
+    roles = [("recorder", 0), ("selector", 0), *(("agent", i) for i in range(agents)), ("source", 0)]
+    environment = os.environ | loopback_environment() | {"ROS_DOMAIN_ID": os.environ.get("ROS_DOMAIN_ID", "77")}
+    load = os.getloadavg()[0]
+    processes = []
+    for role, index in roles:
+        out = folder / f"{executor}_{agents}_{role}{index}.json"
+        command = [sys.executable, __file__, "--role", role, "--index", str(index), "--agents", str(agents),
+                   "--cycles", str(cycles), "--executor", executor, "--role-out", str(out)]
+        processes.append((role, index, out, subprocess.Popen(command, env=environment)))
+    try:
+        for role, index, _, process in processes:
+            if process.wait(120.0 + cycles / 50.0) != 0:
+                raise RuntimeError(f"relay {executor}/{agents}: the {role} exited with {process.returncode}")
+    finally:
+        for *_, process in processes:
+            if process.poll() is None:
+                process.kill()
+                process.wait()
+    source = json.loads((folder / f"{executor}_{agents}_source0.json").read_text())
+    recorded = json.loads((folder / f"{executor}_{agents}_recorder0.json").read_text())
+    # cycles heard per topic (the candidate topic: one message per agent and cycle, counted once per cycle)
+    complete = all(recorded[topic] == cycles for topic in TOPICS)
+    return {"load_average_1min": load, "cycles": cycles, "seconds": round(source["seconds"], 3),
+            "cycles_per_s": round((cycles - 1) / source["seconds"], 1), "warmup_resent": source["resent"],
+            "every_cycle_recorded": complete, "recorded": {topic: recorded[topic] for topic in TOPICS}}
+
+
+def measure(config: RelayConfig) -> dict:
+    """Every relay of ``config``: executor -> agents -> its figures."""
+    with tempfile.TemporaryDirectory(prefix="bench_relay_") as folder:
+        relays = {executor: {str(agents): relay(executor, agents, config.cycles, pathlib.Path(folder))
+                             for agents in config.agent_counts}
+                  for executor in config.executors}
+    return {"config": asdict(config), "machine": machine(), "relay": relays}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="200 cycles, single-threaded executor, two agents")
+    parser.add_argument("--executor", nargs="+", choices=EXECUTORS, default=None, help="executors to measure")
+    parser.add_argument("--agents", nargs="+", type=int, default=None, help="agent counts to measure")
+    parser.add_argument("--cycles", type=int, default=None, help="timed cycles of each relay")
+    parser.add_argument("--json", type=pathlib.Path, default=None, metavar="OUT.json", help="write the results here")
+    parser.add_argument("--role", choices=("source", "agent", "selector", "recorder"), help=argparse.SUPPRESS)
+    parser.add_argument("--index", type=int, default=0, help=argparse.SUPPRESS)
+    parser.add_argument("--role-out", type=pathlib.Path, help=argparse.SUPPRESS)
+    args = parser.parse_args()
+    if args.role:
+        run_role(args.role, args.agents[0], args.cycles, args.executor[0], args.index, args.role_out)
+        return
+    config = QUICK if args.quick else RelayConfig()
+    config = RelayConfig(cycles=args.cycles or config.cycles, executors=tuple(args.executor or config.executors),
+                         agent_counts=tuple(args.agents or config.agent_counts))
+    result = measure(config)
+    print(json.dumps(result["relay"], indent=2))
+    write_result(result, args.json)
+
+
+if __name__ == "__main__":
+    main()
