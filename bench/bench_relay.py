@@ -9,11 +9,13 @@ source, and a recorder subscribed to all three topics. Reliable QoS, depth
 cycles and reports the cycles per second between its first and last timed
 cycle, and whether the recorder heard every cycle on every topic.
 
-What runs: every executor rclpy offers (``SingleThreadedExecutor``,
-``MultiThreadedExecutor``, ``rclpy.experimental.EventsExecutor``), with two
-agents and with one. The graph's own lockstep figures (bench_graph.py) are
-then read as a ratio to the relay with the same executor, measured in the same
-run (``make bench`` prints both).
+What runs: the single-threaded executor the graph's nodes spin and
+``rclpy.experimental.EventsExecutor``, with two agents and with one;
+``--executor multi`` adds ``MultiThreadedExecutor``, which relays so slowly
+here (28 cycles/s with two agents, 200 cycles) that it is left out
+of the default. The graph's own lockstep figures (bench_graph.py) are read as a
+ratio to the relay with the same executor, measured in the same run (``make
+bench`` prints both).
 
     python bench/bench_relay.py [--quick] [--executor NAME ...] [--agents N ...] [--json OUT.json]
 
@@ -63,8 +65,8 @@ class RelayConfig:
 
     cycles: int = 3000
     """Timed cycles of each relay."""
-    executors: tuple[str, ...] = EXECUTORS
-    """The executors to measure."""
+    executors: tuple[str, ...] = ("single", "events")
+    """The executors to measure (of :data:`EXECUTORS`)."""
     agent_counts: tuple[int, ...] = (2, 1)
     """How many agents answer each cycle, one relay each."""
 
@@ -174,7 +176,8 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
 
     executor = make_executor(executor_name)
     executor.add_node(node)
-    executor.spin_until_future_complete(done)
+    while not done.done():   # as h2df_common.graph.run_node spins (EventsExecutor's spin_until_future_complete
+        executor.spin_once(timeout_sec=0.1)   # without a timeout never returns in this rclpy)
     if role == "source":
         out.write_text(json.dumps({"seconds": state["seconds"], "resent": state["resent"]}))
     elif role == "recorder":

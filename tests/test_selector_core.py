@@ -255,3 +255,25 @@ def test_a_missing_request_costs_one_deadline_and_a_late_one_makes_it_awaited_ag
     core.on_reference(3, 7.0, t + 4 * MS)   # for a cycle decided already: late, but the reference is back
     assert core.counts["late_references"] == 1 and not core.reference_silent
     assert core.health().values["reference_silent"] is False
+
+
+def test_the_observer_steps_when_the_engine_cycle_arrives_and_decides_as_if_it_stepped_in_the_decision(
+        plant, engine_cycles):
+    """The GRU observer takes cycle k on its arrival, while the agents compute, so the decision does not wait for
+    it; the decisions are those of a selector that steps it inside the decision (Selector.decide alone)."""
+    core = SelectorCore(Selector(SelectorConfig(agents=AGENTS), plant, load_fallback_map()), DEADLINE_S)
+    alone = Selector(SelectorConfig(agents=AGENTS), plant, load_fallback_map())
+    for engine in engine_cycles[:30]:
+        t = (engine.cycle + 1) * 80 * MS
+        hidden_before = core.selector.observer.hidden.copy()
+        assert core.on_engine_cycle(engine, t) is None
+        if engine.cycle > 0:   # stepped already: the state has moved on before any candidate came
+            assert not np.array_equal(core.selector.observer.hidden, hidden_before)
+        offers = {"ppo": engine.applied, "td3": engine.applied * 1.01}
+        core.on_reference(engine.cycle + 1, request(engine), t + MS)
+        core.on_candidate("td3", engine.cycle + 1, offers["td3"], t + 2 * MS)
+        decided = core.on_candidate("ppo", engine.cycle + 1, offers["ppo"], t + 3 * MS)
+        expected = alone.decide(engine, request(engine), offers)
+        np.testing.assert_array_equal(decided.decision.actuation, expected.actuation)
+        np.testing.assert_array_equal(decided.decision.predicted, expected.predicted)
+        assert decided.decision.chosen == expected.chosen

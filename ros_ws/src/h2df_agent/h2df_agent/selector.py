@@ -292,6 +292,12 @@ class Selector:
                              f" nor 'fallback'; use one of those, or '' to let the cascade decide")
         self._force = name
 
+    def observe(self, engine: EngineInput) -> None:
+        """Step the GRU observer with engine cycle k as soon as it is measured, before the candidates for k+1 came:
+        the decision then does not wait for it (:meth:`decide` steps it itself for a cycle not observed yet)."""
+        if not engine.problem() and engine.cycle != self._synced_cycle:
+            self._track(engine)
+
     def decide(self, engine: EngineInput, reference: float | None,
                candidates: Mapping[str, np.ndarray]) -> Decision:
         """The actuation for cycle ``engine.cycle + 1`` and why.
@@ -307,7 +313,8 @@ class Selector:
             base = self._last_actuation
         else:
             base = clip_to_bounds(np.asarray(engine.applied, dtype=float))
-            self._track(engine)
+            if engine.cycle != self._synced_cycle:
+                self._track(engine)
         if reference is None or not math.isfinite(reference):
             reference = self._last_reference   # a missing request repeats the last one
         if reference is None:

@@ -130,7 +130,10 @@ class SelectorCore:
             self.counts["dropped_decisions"] += 1
         self._last_engine_cycle = engine.cycle
         self._pending = _Pending(engine, now_ns, now_ns + round(self.deadline_s * 1e9))
-        return self._decide_if_complete(now_ns)
+        decided = self._decide_if_complete(now_ns)
+        if decided is None:
+            self.selector.observe(engine)   # while the agents compute, not inside the decision
+        return decided
 
     def on_reference(self, cycle: int, imep_ref_bar: float, now_ns: int) -> Decided | None:
         """Take the load request for ``cycle``; the pending decision if it completes it. Any request, a late one too,
