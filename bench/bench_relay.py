@@ -5,7 +5,7 @@ publishing one engine cycle of 16 floats and waiting for its answer, the
 agents (two; one with ``--agents 1``) answering each cycle with a candidate,
 a selector waiting for the cycle and every candidate and answering the
 source, and a recorder subscribed to all three topics. Reliable QoS, depth
-10, as the graph's cycle topics. Each relay runs its cycles after 50 warm-up
+50, as the graph's cycle topics (``h2df_common.graph.CYCLE_QOS``). Each relay runs its cycles after 50 warm-up
 cycles and reports the cycles per second between its first and last timed
 cycle, and whether the recorder heard every cycle on every topic.
 
@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import pathlib
 import subprocess
@@ -45,6 +46,8 @@ WARMUP_CYCLES = 50
 """Cycles relayed before the clock starts (discovery settles, caches warm)."""
 RESEND_S = 0.5
 """A warm-up cycle not answered within this is sent again (a candidate published before its reader matched)."""
+STALL_S = 5.0
+"""A timed cycle not answered within this ends the relay as stalled (a message lost for good): the figure says so."""
 CYCLE_FLOATS = 16
 """Floats of the engine cycle, as h2df_msgs/EngineCycle carries them."""
 GRAPH_EXECUTOR = "single"
@@ -86,12 +89,11 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
     """Run one node of the relay until the stop index passed through it; the source and the recorder write what
     they measured as JSON to ``out``."""
     import rclpy
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from h2df_common.graph import CYCLE_QOS as qos   # the graph's cycle topics' QoS
     from std_msgs.msg import Float64MultiArray
 
     rclpy.init()
     node = rclpy.create_node(f"relay_{role}{index}")
-    qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
     done = rclpy.task.Future()
 
     def message(values: list[float]) -> Float64MultiArray:
@@ -99,7 +101,7 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
 
     if role == "source":
         publisher = node.create_publisher(Float64MultiArray, "cycle", qos)
-        state = {"next": 0, "sent_s": 0.0, "start_s": None, "resent": 0, "started": False}
+        state = {"next": 0, "sent_s": 0.0, "start_s": None, "resent": 0, "started": False, "stalled_at": None}
         total = WARMUP_CYCLES + cycles
 
         def send(cycle: float) -> None:
@@ -130,6 +132,11 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
             elif state["started"] and state["next"] < WARMUP_CYCLES and time.perf_counter() - state["sent_s"] > RESEND_S:
                 state["resent"] += 1
                 send(float(state["next"]))
+            elif (state["next"] > WARMUP_CYCLES and state["stalled_at"] is None and "seconds" not in state
+                  and time.perf_counter() - state["sent_s"] > STALL_S):
+                state["stalled_at"] = state["next"]
+                state["seconds"] = state["sent_s"] - state["start_s"]
+                send(STOP)
 
         node.create_subscription(Float64MultiArray, "actuation", on_actuation, qos)
         node.create_timer(0.05, on_timer)
@@ -144,18 +151,19 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
         node.create_subscription(Float64MultiArray, "cycle", on_cycle, qos)
     elif role == "selector":
         publisher = node.create_publisher(Float64MultiArray, "actuation", qos)
-        heard: dict[float, int] = {}   # cycle -> the cycle and candidates heard of it
+        heard: dict[float, set[float]] = {}   # cycle -> who was heard of it: the source (-1) and each agent
 
-        def on_input(msg: Float64MultiArray) -> None:
+        def on_input(msg: Float64MultiArray, sender: float | None = None) -> None:
             cycle = msg.data[0]
-            heard[cycle] = heard.get(cycle, 0) + 1
-            if heard[cycle] == agents + 1:
+            who = heard.setdefault(cycle, set())
+            who.add(msg.data[1] if sender is None else sender)
+            if len(who) == agents + 1:
                 del heard[cycle]
                 publisher.publish(message([cycle, 0.1, 0.2, 0.3, 0.4]))
                 if cycle == STOP:
                     done.set_result(True)
 
-        node.create_subscription(Float64MultiArray, "cycle", on_input, qos)
+        node.create_subscription(Float64MultiArray, "cycle", lambda msg: on_input(msg, -1.0), qos)
         node.create_subscription(Float64MultiArray, "candidate", on_input, qos)
     else:   # recorder
         seen = {topic: set() for topic in TOPICS}
@@ -179,7 +187,7 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
     while not done.done():   # as h2df_common.graph.run_node spins (EventsExecutor's spin_until_future_complete
         executor.spin_once(timeout_sec=0.1)   # without a timeout never returns in this rclpy)
     if role == "source":
-        out.write_text(json.dumps({"seconds": state["seconds"], "resent": state["resent"]}))
+        out.write_text(json.dumps({key: state[key] for key in ("seconds", "resent", "stalled_at")}))
     elif role == "recorder":
         out.write_text(json.dumps({topic: len(seen[topic]) for topic in TOPICS}))
     executor.shutdown()
@@ -199,10 +207,17 @@ def relay(executor: str, agents: int, cycles: int, folder: pathlib.Path) -> dict
         command = [sys.executable, __file__, "--role", role, "--index", str(index), "--agents", str(agents),
                    "--cycles", str(cycles), "--executor", executor, "--role-out", str(out)]
         processes.append((role, index, out, subprocess.Popen(command, env=environment)))
+    deadline_s = time.monotonic() + 60.0 + cycles / 50.0
     try:
         for role, index, _, process in processes:
-            if process.wait(120.0 + cycles / 50.0) != 0:
-                raise RuntimeError(f"relay {executor}/{agents}: the {role} exited with {process.returncode}")
+            try:
+                status = process.wait(max(0.1, deadline_s - time.monotonic()))
+            except subprocess.TimeoutExpired:   # a node that never saw the stop: the relay hung
+                hung = [f"{r}{i}" for r, i, _, p in processes if p.poll() is None]
+                return {"load_average_1min": load, "cycles": cycles, "cycles_per_s": math.nan,
+                        "hung": hung, "every_cycle_recorded": False}
+            if status != 0:
+                raise RuntimeError(f"relay {executor}/{agents}: the {role} exited with {status}")
     finally:
         for *_, process in processes:
             if process.poll() is None:
@@ -212,9 +227,11 @@ def relay(executor: str, agents: int, cycles: int, folder: pathlib.Path) -> dict
     recorded = json.loads((folder / f"{executor}_{agents}_recorder0.json").read_text())
     # cycles heard per topic (the candidate topic: one message per agent and cycle, counted once per cycle)
     complete = all(recorded[topic] == cycles for topic in TOPICS)
+    relayed = cycles if source["stalled_at"] is None else source["stalled_at"] - WARMUP_CYCLES
     return {"load_average_1min": load, "cycles": cycles, "seconds": round(source["seconds"], 3),
-            "cycles_per_s": round((cycles - 1) / source["seconds"], 1), "warmup_resent": source["resent"],
-            "every_cycle_recorded": complete, "recorded": {topic: recorded[topic] for topic in TOPICS}}
+            "cycles_per_s": round((relayed - 1) / source["seconds"], 1), "warmup_resent": source["resent"],
+            "stalled_at_cycle": source["stalled_at"], "every_cycle_recorded": complete,
+            "recorded": {topic: recorded[topic] for topic in TOPICS}}
 
 
 def measure(config: RelayConfig) -> dict:

@@ -9,7 +9,7 @@ train:                       # every trial: TrainConfig overrides, as in `h2df a
 grid:                        # every combination once: 3 x 3 trials
   seed: [0, 1, 2]
   env.objective.c_change:
-    - [0.05, 0.01, 0.01, 0.05]     # the default
+    - [0.05, 0.01, 0.01, 0.3]      # the default
     - [0.2, 0.01, 0.01, 0.2]
     - [0.01, 0.01, 0.01, 0.01]
 metric: bench_imep_rmse_bar  # <reference>_<score>: see docs/sweeps.md
