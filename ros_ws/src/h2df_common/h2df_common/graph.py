@@ -45,11 +45,12 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 """What stops a node (:func:`run_node`): Ctrl-C, and ``kill`` or launch's escalation."""
 WAKE_S = 0.1
 """Longest the node's loop waits for work before it looks whether a stop signal came."""
-ACK_TIMEOUT_S = 0.2
-"""Longest a stopping node waits for its subscribers to acknowledge what it published (a reliable publisher's data
-goes out at once; this gives a lost datagram its resend)."""
-FINISH_ACK_TIMEOUT_S = 2.0
-"""Longest a source that ran its cycles waits for its subscribers to acknowledge the last one (:func:`finish`)."""
+ACK_TIMEOUT_S = 2.0
+"""Longest a stopping node, or a source that ran its cycles (:func:`finish`), waits for its subscribers to
+acknowledge what it published; it goes on as soon as they did. A reliable publisher's data goes out at once, but a
+subscriber the computer keeps waiting (the recorder at nice 10 with every core busy) can take longer than a moment
+to acknowledge it: with 0.2 s, the last engine cycle of a source stopped by SIGINT was missing from the bag while
+the selector's decision on it was there."""
 DRAIN_QUIET_S = 0.2
 DRAIN_LIMIT_S = 2.0
 """A draining node (the recorder) takes messages until none came for ``DRAIN_QUIET_S``, for at most
@@ -209,7 +210,7 @@ def check_parameters(node: Node) -> None:
 
 
 def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle_critical: bool = False,
-             drain: bool = False) -> None:
+             drain: bool = False, stop_producing: Callable[[Node], None] | None = None) -> None:
     """Create the node, run it until it is stopped, and exit: status 0; 2 if it could not be made; 1 if the graph its
     :class:`StartGate` waited for did not come.
 
@@ -222,7 +223,10 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     shutdown), and when the node shuts rclpy down itself (a plant that ran its
     cycles). The first signal ends the spin after the callback that runs; every
     later one, also one that lands during the shutdown (a terminal's Ctrl-C
-    reaches a node under ``ros2 launch`` twice), is ignored. The node then waits
+    reaches a node under ``ros2 launch`` twice), is ignored. A node that
+    publishes from a thread of its own (the bridge's receive loop) stops it
+    first (``stop_producing``), so that nothing is published after the wait
+    that follows. The node then waits
     until its subscribers acknowledged what it published (at most
     :data:`ACK_TIMEOUT_S`), with ``drain`` takes the messages already on their
     way to it until none came for :data:`DRAIN_QUIET_S` (at most
@@ -251,6 +255,8 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
             gc.freeze()
         while not stopping.is_set() and rclpy.ok():
             executor.spin_once(timeout_sec=WAKE_S)
+        if stop_producing is not None:
+            stop_producing(node)
         if rclpy.ok():
             _settle(node, executor if drain else None)
     except ExternalShutdownException:
@@ -273,9 +279,9 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
 
 def finish(node: Node) -> None:
     """End a source that ran its cycles: once its subscribers acknowledged what it published (reliable QoS; at most
-    :data:`FINISH_ACK_TIMEOUT_S`), shut its context down, which ends :func:`run_node` with exit status 0. Callable
+    :data:`ACK_TIMEOUT_S`), shut its context down, which ends :func:`run_node` with exit status 0. Callable
     from any thread."""
-    wait_for_acks(node, FINISH_ACK_TIMEOUT_S)
+    wait_for_acks(node, ACK_TIMEOUT_S)
     node.context.try_shutdown()
 
 

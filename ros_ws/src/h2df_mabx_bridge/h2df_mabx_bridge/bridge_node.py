@@ -145,14 +145,19 @@ class BridgeNode(Node):
             self.get_logger().info(f"MABX talking again: {health.message}")
         self._diagnostics.publish(health)
 
-    def destroy_node(self) -> None:
+    def stop_receiving(self) -> None:
+        """End the receive loop: no cycle is published after this returns."""
         self._stop.set()
         self._thread.join()
+
+    def destroy_node(self) -> None:
+        self.stop_receiving()
         super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(BridgeNode, args)
+    # stopped, it forwards no report after its subscribers acknowledged the last one
+    run_node(BridgeNode, args, stop_producing=BridgeNode.stop_receiving)
 
 
 if __name__ == "__main__":
