@@ -294,7 +294,8 @@ class Selector:
 
     def observe(self, engine: EngineInput) -> None:
         """Step the GRU observer with engine cycle k as soon as it is measured, before the candidates for k+1 came:
-        the decision then does not wait for it (:meth:`decide` steps it itself for a cycle not observed yet)."""
+        the decision then does not wait for it. :meth:`decide` calls it too; a cycle observed already is not stepped
+        again."""
         if not engine.problem() and engine.cycle != self._synced_cycle:
             self._track(engine)
 
@@ -313,8 +314,7 @@ class Selector:
             base = self._last_actuation
         else:
             base = clip_to_bounds(np.asarray(engine.applied, dtype=float))
-            if engine.cycle != self._synced_cycle:
-                self._track(engine)
+            self.observe(engine)
         if reference is None or not math.isfinite(reference):
             reference = self._last_reference   # a missing request repeats the last one
         if reference is None:
