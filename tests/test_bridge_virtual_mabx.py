@@ -19,6 +19,7 @@ import numpy as np
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from h2df_bringup.processes import EPHEMERAL_PORTS
 from h2df_msgs.msg import Actuation, EngineCycle, LoadReference
 from h2df_common import signals
 from h2df_common.diagnostics import values_of
@@ -388,3 +389,13 @@ def test_a_silent_mabx_is_a_fault_announced_and_nothing_stale_is_forwarded(loop,
     errors = [(message, seen) for level, message, seen in loop.bridge_history if level == DiagnosticStatus.ERROR]
     assert errors and all("silent" in message for message, _ in errors)
     assert all(loop.cycles[seen - 1].cycle == 59 for _, seen in errors)  # nothing forwarded while silent
+
+
+@pytest.mark.skipif(not EPHEMERAL_PORTS.exists(), reason="the system's own port range is known on Linux only")
+def test_a_port_chosen_for_a_node_lies_above_the_range_the_system_hands_out_and_is_free():
+    # a port the system hands out may go to another socket (a DDS participant starting) before the node binds it
+    highest_ephemeral = int(EPHEMERAL_PORTS.read_text().split()[1])
+    ports = {free_udp_port() for _ in range(20)}
+    assert all(highest_ephemeral < port <= 65535 for port in ports) and len(ports) > 1
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as node:
+        node.bind(("127.0.0.1", ports.pop()))   # free: the node it is meant for can bind it

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import random
+import shutil
 import signal
 import subprocess
 import time
@@ -65,16 +66,33 @@ def stop_with(process, steps) -> None:
         process.send_signal(stop_signal)
 
 
-def exit_status(process, timeout_s: float) -> int | str:
-    """The process's exit status; "still running" if it did not end within ``timeout_s``, after its Python threads'
-    stacks were written to its log (faulthandler, on SIGABRT) to show where it hangs."""
+def exit_status(process, timeout_s: float, log) -> int | str:
+    """The process's exit status; "still running" if it did not end within ``timeout_s``, after the native stacks
+    of its threads were written beside ``log`` (``.gdb``, where gdb is installed: a hang inside rcl or DDS holds
+    the GIL, so no Python frame shows where) and its Python stacks to ``log`` (faulthandler, on SIGABRT)."""
     try:
         return process.wait(timeout_s)
     except subprocess.TimeoutExpired:
+        if gdb := shutil.which("gdb"):
+            native = subprocess.run([gdb, "-p", str(process.pid), "-batch", "-ex", "thread apply all bt"],
+                                    capture_output=True, text=True, timeout=60.0)
+            log.with_suffix(".gdb").write_text(native.stdout)
         process.send_signal(signal.SIGABRT)
         with contextlib.suppress(subprocess.TimeoutExpired):
             process.wait(5.0)
         return "still running"
+
+
+def where_it_ended(log) -> str:
+    """The log of a node that did not end cleanly: from its Python stacks on if it hung (without the list of
+    extension modules that faulthandler writes last, which would push the stacks out of sight) with its native
+    stacks, else its end."""
+    text = log.read_text()
+    if (start := text.find("Fatal Python error")) < 0:
+        return f"--- {log.name}:\n{text[-3000:]}"
+    native = log.with_suffix(".gdb")
+    return (f"--- {log.name}:\n" + text[start:].split("\nExtension modules:")[0]
+            + (f"\n--- {native.name}:\n{native.read_text()}" if native.exists() else ""))
 
 
 def clean_end(log) -> None:
@@ -91,9 +109,9 @@ def test_each_node_ends_cleanly_however_it_is_stopped(way, graph_view, tmp_path)
         assert wait_until(lambda: set(NODES) <= names_in_graph(graph_view), 120.0), names_in_graph(graph_view)
         for process in processes.values():
             stop_with(process, SIGNALS[way])
-        statuses = {name: exit_status(process, 30.0) for name, process in processes.items()}
-    assert statuses == dict.fromkeys(NODES, 0), {name: (tmp_path / f"{name}.log").read_text()[-3000:]
-                                                 for name, status in statuses.items() if status != 0}
+        statuses = {name: exit_status(process, 30.0, tmp_path / f"{name}.log") for name, process in processes.items()}
+    assert statuses == dict.fromkeys(NODES, 0), f"{statuses}\n" + "\n".join(
+        where_it_ended(tmp_path / f"{name}.log") for name, status in statuses.items() if status != 0)
     for name in NODES:
         clean_end(tmp_path / f"{name}.log")
 

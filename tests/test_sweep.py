@@ -62,9 +62,9 @@ def test_an_interrupted_grid_resumes_without_rerunning_its_finished_trial(tmp_pa
                             early_stopping={"grace_steps": 2048}, resources={"max_concurrent_trials": 1})
     sweep_dir = tmp_path / "sweep"
     process = sweep_process("--config", str(sweep_file), "--out", str(sweep_dir))
-    deadline = time.monotonic() + 240
-    while not list(sweep_dir.glob(f"{sweep.TRIALS_DIR}/*/{sweep.TRIAL_FILE}")):   # the first trial is scored
-        assert process.poll() is None and time.monotonic() < deadline, process.communicate()[0]
+    # the first trial is scored (a sweep that hangs instead is stopped by the suite's per-test timeout)
+    while not list(sweep_dir.glob(f"{sweep.TRIALS_DIR}/*/{sweep.TRIAL_FILE}")):
+        assert process.poll() is None, process.communicate()[0]
         time.sleep(0.2)
     process.send_signal(signal.SIGINT)   # Ctrl-C while the second one trains
     output = process.communicate(timeout=120)[0]

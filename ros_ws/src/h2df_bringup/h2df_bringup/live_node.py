@@ -42,14 +42,13 @@ class LiveNode(Node):
     def _forward(self, topic: str, cdr: bytes) -> None:
         self._server.forward(topic, cdr, self.get_clock().now().nanoseconds)
 
-    def destroy_node(self) -> None:
-        """Stop the server, then destroy the node."""
+    def stop_server(self) -> None:
+        """Stop the server: its clients' connections closed; the last thing the node does."""
         self._server.stop()
-        super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(LiveNode, args)
+    run_node(LiveNode, args, release=LiveNode.stop_server)
 
 
 if __name__ == "__main__":

@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import os
 import pathlib
+import random
 import signal
 import socket
 import subprocess
@@ -58,8 +59,29 @@ def ros_args(parameters: dict[str, object], params_file: str | pathlib.Path | No
     return args
 
 
+EPHEMERAL_PORTS = pathlib.Path("/proc/sys/net/ipv4/ip_local_port_range")
+"""Linux's range of the ports it gives a socket bound to port 0, or one that sends before it is bound."""
+
+
 def free_udp_port() -> int:
-    """A UDP port on 127.0.0.1 that is free now (the system's choice)."""
+    """A UDP port on 127.0.0.1 that is free now, above the range the system hands out on its own
+    (:data:`EPHEMERAL_PORTS`), so that it stays free until the node it is meant for binds it. A port of that range,
+    free a moment ago, was taken by another socket first (a DDS participant starting in the meantime opens a few)
+    and the bridge could not bind it; below the range lie DDS's own ports (7400 + 250 x domain). Where the range is
+    not known, or no port above it is free, the system's choice."""
+    try:
+        first_above = int(EPHEMERAL_PORTS.read_text().split()[1]) + 1
+    except (OSError, IndexError, ValueError):
+        first_above = 65536
+    candidates = list(range(first_above, 65536))
+    random.SystemRandom().shuffle(candidates)   # two runs that start together try different ports first
+    for port in candidates:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            try:
+                probe.bind(("127.0.0.1", port))
+            except OSError:
+                continue
+            return port
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
         probe.bind(("127.0.0.1", 0))
         return probe.getsockname()[1]

@@ -152,8 +152,8 @@ class RecorderNode(Node):
         status = RecorderStatus(matched, self._flushed)
         self._status.publish(Health(OK, f"recording {len(matched)} topics", status.values()))
 
-    def destroy_node(self) -> None:
-        """Close the bag (indexed summary, final metadata.yaml), then destroy the node."""
+    def close_bag(self) -> None:
+        """Close the bag (indexed summary, final metadata.yaml); the last thing the recorder does."""
         if self._bag is not None:
             counts = self._bag.counts
             self._bag.close()
@@ -161,11 +161,10 @@ class RecorderNode(Node):
             # rclpy's context may be shut down already (SIGINT, SIGTERM): a logger that has no /rosout publisher
             rclpy.logging.get_logger(f"{self.get_name()}.bag").info(
                 "closed the bag: " + ", ".join(f"{t} {n}" for t, n in counts.items()))
-        super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(RecorderNode, args, drain=True)
+    run_node(RecorderNode, args, drain=True, release=RecorderNode.close_bag)
 
 
 if __name__ == "__main__":

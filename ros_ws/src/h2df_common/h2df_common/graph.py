@@ -8,9 +8,9 @@ This is the only module of the pure packages that imports rclpy; the cores
 from __future__ import annotations
 
 import gc
+import os
 import signal
 import sys
-import threading
 import time
 from collections.abc import Callable
 
@@ -209,8 +209,21 @@ def check_parameters(node: Node) -> None:
         raise ValueError(f"{node.get_name()} has no parameter {', '.join(unknown)}; its parameters: {declared}")
 
 
+class StopRequest:
+    """A stop signal's handler, and whether one came: a plain attribute set, no lock taken. A second signal can land
+    while the handler of the first still runs (two Ctrl-Cs at once); with a ``threading.Event`` the second handler
+    waited for the lock the first one held, in the same thread, and the node hung until it was killed."""
+
+    def __init__(self) -> None:
+        self.requested = False
+
+    def __call__(self, *_) -> None:
+        self.requested = True
+
+
 def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle_critical: bool = False,
-             drain: bool = False, stop_producing: Callable[[Node], None] | None = None) -> None:
+             drain: bool = False, stop_producing: Callable[[Node], None] | None = None,
+             release: Callable[[Node], None] | None = None) -> None:
     """Create the node, run it until it is stopped, and exit: status 0; 2 if it could not be made; 1 if the graph its
     :class:`StartGate` waited for did not come.
 
@@ -230,8 +243,16 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     until its subscribers acknowledged what it published (at most
     :data:`ACK_TIMEOUT_S`), with ``drain`` takes the messages already on their
     way to it until none came for :data:`DRAIN_QUIET_S` (at most
-    :data:`DRAIN_LIMIT_S`; the recorder), and is destroyed (the recorder closes
-    its bag there); the process exits 0, without a traceback.
+    :data:`DRAIN_LIMIT_S`; the recorder), and ``release`` finishes what the
+    node holds (the recorder closes its bag); the process then exits 0,
+    without a traceback, and without tearing its DDS participant down: Fast
+    DDS 2.14's teardown can deadlock (a remote writer removed on a receive
+    thread, holding the discovery mutex, waits for the event thread, which
+    waits for that mutex in a liveliness check: eProsima/Fast-DDS#6502, open;
+    it hung about one stop in a hundred in tests/test_graph_lifecycle.py).
+    The other nodes see it leave when its lease ends (2 s,
+    ``h2df_common/data/fastdds.xml``), as they see a killed node leave, and
+    none of them has to take its endpoints' removal on a receive thread.
 
     ``cycle_critical`` (the agents and the selector, whose turnaround is a
     goal): everything made while the node was built (modules, models,
@@ -239,9 +260,9 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     (``gc.freeze``) before it spins, so that no collection inside a cycle
     walks it (what that saves: docs/graph.md, Latency).
     """
-    stopping = threading.Event()
+    stopping = StopRequest()
     for stop_signal in STOP_SIGNALS:
-        signal.signal(stop_signal, lambda *_: stopping.set())
+        signal.signal(stop_signal, stopping)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     executor = SingleThreadedExecutor()
     node = None
@@ -253,7 +274,7 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
         if cycle_critical:
             gc.collect()
             gc.freeze()
-        while not stopping.is_set() and rclpy.ok():
+        while not stopping.requested and rclpy.ok():
             executor.spin_once(timeout_sec=WAKE_S)
         if stop_producing is not None:
             stop_producing(node)
@@ -269,12 +290,11 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
         status = 1
     finally:
         executor.shutdown()
-        if node is not None:
-            node.destroy_node()
-        rclpy.try_shutdown()
-    for stop_signal in STOP_SIGNALS:   # the interpreter's exit would restore the default, deadly handlers
-        signal.signal(stop_signal, signal.SIG_IGN)
-    sys.exit(status)
+        if node is not None and release is not None:
+            release(node)
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(status)   # no rclpy or DDS teardown (see above); no signal can land in the interpreter's own exit
 
 
 def finish(node: Node) -> None:

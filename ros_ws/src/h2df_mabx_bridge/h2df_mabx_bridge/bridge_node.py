@@ -150,10 +150,6 @@ class BridgeNode(Node):
         self._stop.set()
         self._thread.join()
 
-    def destroy_node(self) -> None:
-        self.stop_receiving()
-        super().destroy_node()
-
 
 def main(args: list[str] | None = None) -> None:
     # stopped, it forwards no report after its subscribers acknowledged the last one

@@ -48,11 +48,11 @@ class VirtualMabxNode(Node):
             level, message = ERROR, "the server stopped with an error; see the node's log"
         self._diagnostics.publish(Health(level, message, status))
 
-    def destroy_node(self) -> None:
+    def stop_server(self) -> None:
+        """Stop the server's thread, which closes its socket; the last thing the node does."""
         self._stop.set()
         self._thread.join()
-        super().destroy_node()
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(VirtualMabxNode, args)
+    run_node(VirtualMabxNode, args, release=VirtualMabxNode.stop_server)
