@@ -25,7 +25,7 @@ help:
 	@echo "              validation cycles (generated, bench-shaped; about 8 min);"
 	@echo "              keep the run in docs/bench/ and docs/comparison/ and rewrite the README's results"
 	@echo "make plant-model - re-fit the shipped GRU plant on Test_502 (about 10 minutes) and ship it"
-	@echo "make policies - re-train the shipped PPO and TD3 policies on the shipped plant and the published model"
+	@echo "make policies - re-train the shipped PPO, TD3 and PPO-H2 policies on the shipped plant and the published model"
 	@echo "              (about 15 minutes) and ship them"
 	@echo "make sample-efficiency - learning curves, 3 seeds, with the rate-aware and the paper's observation (about 40 min)"
 	@echo "make fallback-map - re-fit the shipped fallback map on Test_502 against the shipped plant (seconds) and ship it"
@@ -96,6 +96,7 @@ SHIPPED_FALLBACK_MAP := ros_ws/src/h2df_agent/h2df_agent/data/fallback_map
 SHIPPED_POLICIES := ros_ws/src/h2df_agent/h2df_agent/data/policies
 # The policies train on the shipped plant and the published MATLAB model (imported from the data), each engine of the
 # batch on one of them in turn; the shipped plant observes. PPO about 5 minutes, TD3 about 8 on an idle 2-core machine.
+# ppo_h2, the cascade's third agent, is PPO with the reward of docs/policies/ppo_h2.yaml (docs/control.md).
 PUBLISHED_MODEL = $$H2DF_DATA_DIR/matlab_reference_model
 policies: setup
 	source env.sh && run=runs/policies-$$(date +%Y%m%d-%H%M%S) && \
@@ -104,10 +105,12 @@ policies: setup
 	for algo in ppo td3; do \
 	    h2df agent train --algo $$algo --seed 0 --training-plant $$run/published_plant --out $$run/$$algo || exit 1; \
 	done && \
-	for algo in ppo td3; do \
-	    rm -rf $(SHIPPED_POLICIES)/$$algo && cp -r $$run/$$algo/policy $(SHIPPED_POLICIES)/$$algo && \
-	    mkdir -p docs/policies/$$algo && \
-	    cp $$run/$$algo/learning_curve.* $$run/$$algo/metrics.json $$run/$$algo/config.json docs/policies/$$algo/; \
+	h2df agent train --algo ppo --seed 0 --training-plant $$run/published_plant --config docs/policies/ppo_h2.yaml \
+	    --out $$run/ppo_h2 && \
+	for agent in ppo td3 ppo_h2; do \
+	    rm -rf $(SHIPPED_POLICIES)/$$agent && cp -r $$run/$$agent/policy $(SHIPPED_POLICIES)/$$agent && \
+	    mkdir -p docs/policies/$$agent && \
+	    cp $$run/$$agent/learning_curve.* $$run/$$agent/metrics.json $$run/$$agent/config.json docs/policies/$$agent/; \
 	done && echo "shipped the policies of $$run"
 
 # Sample efficiency: 3 seeds of short runs with the rate-aware observation and with the paper's, on the shipped plant.

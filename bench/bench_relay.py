@@ -1,8 +1,8 @@
 """The limit of the lockstep graph: a bare rclpy relay with the graph's topology and nothing else.
 
-Five processes as the graph has them, each a node that only relays: a source
+The processes as the graph has them, each a node that only relays: a source
 publishing one engine cycle of 16 floats and waiting for its answer, the
-agents (two; one with ``--agents 1``) answering each cycle with a candidate,
+agents (as many as the graph's cascade has, three; one with ``--agents 1``) answering each cycle with a candidate,
 a selector waiting for the cycle and every candidate and answering the
 source, and a recorder subscribed to all three topics. Reliable QoS, depth
 50, as the graph's cycle topics (``h2df_common.graph.CYCLE_QOS``). Each relay runs its cycles after 50 warm-up
@@ -10,7 +10,7 @@ cycles and reports the cycles per second between its first and last timed
 cycle, and whether the recorder heard every cycle on every topic.
 
 What runs: the single-threaded executor the graph's nodes spin and
-``rclpy.experimental.EventsExecutor``, with two agents and with one;
+``rclpy.experimental.EventsExecutor``, with the graph's agents and with one;
 ``--executor multi`` adds ``MultiThreadedExecutor``, which relays so slowly
 here (28 cycles/s with two agents, 200 cycles) that it is left out
 of the default. The graph's own lockstep figures (bench_graph.py) are read as a
@@ -19,7 +19,7 @@ bench`` prints both).
 
     python bench/bench_relay.py [--quick] [--executor NAME ...] [--agents N ...] [--json OUT.json]
 
-``--quick`` relays 200 cycles with the single-threaded executor and two agents
+``--quick`` relays 200 cycles with the single-threaded executor and the graph's agents
 (the test suite runs it: that the relay completes, not how fast).
 """
 
@@ -36,6 +36,7 @@ import tempfile
 import time
 from dataclasses import asdict, dataclass
 
+from h2df_agent.selector import SelectorConfig
 from h2df_common.dds import loopback_environment
 
 from timing import machine, write_result
@@ -60,6 +61,8 @@ graph's rate."""
 STOP = -1.0
 """The index that ends the relay: each node passes it on and ends."""
 TOPICS = ("cycle", "candidate", "actuation")
+GRAPH_AGENTS = len(SelectorConfig().agents)
+"""The agents of the graph's cascade (the selector's default): the relay the graph is a ratio to has as many."""
 
 
 @dataclass(frozen=True)
@@ -70,11 +73,11 @@ class RelayConfig:
     """Timed cycles of each relay."""
     executors: tuple[str, ...] = ("single", "events")
     """The executors to measure (of :data:`EXECUTORS`)."""
-    agent_counts: tuple[int, ...] = (2, 1)
+    agent_counts: tuple[int, ...] = (GRAPH_AGENTS, 1)
     """How many agents answer each cycle, one relay each."""
 
 
-QUICK = RelayConfig(cycles=200, executors=("single",), agent_counts=(2,))
+QUICK = RelayConfig(cycles=200, executors=("single",), agent_counts=(GRAPH_AGENTS,))
 """``--quick``'s sizes."""
 
 

@@ -2,8 +2,8 @@
 
 It is made from a full ``make bench`` run: ``docs/bench/results.json`` (every figure with its goal, the paper's or
 the published MATLAB model's figure beside it, the machine and the command; ``bench/run_all.py``) and
-``docs/comparison/<plant>/comparison.json`` with its plots (PPO, TD3, the cascade and the GRU NMPC on the same
-load cycle; ``h2df agent compare``). Everything outside the markers stays as written. ``make bench`` runs it last.
+``docs/comparison/<plant>/comparison.json`` with its plots (the shipped policies, the cascade and the GRU NMPC on the
+same load cycle; ``h2df agent compare``). Everything outside the markers stays as written. ``make bench`` runs it last.
 
     python bench/readme_results.py [--results docs/bench/results.json] [--comparison docs/comparison]
                                    [--readme README.md]
@@ -67,7 +67,8 @@ def goal_sentence(comparison: dict) -> str:
 def comparison_section(comparison_dir: pathlib.Path, readme_dir: pathlib.Path) -> list[str]:
     """Per plant and load cycle: the comparison's tables, the cascade's goals, and its two plots (linked relative
     to ``readme_dir``)."""
-    lines = ["**Control: PPO, TD3, the cascade and the GRU NMPC on the same load cycle** (`h2df agent compare "
+    lines = ["**Control: PPO, TD3, PPO-H2, the cascade over them and the GRU NMPC on the same load cycle** "
+             "(`h2df agent compare "
              "--plant PLANT|virtual --reference generated|docs/load_cycles/bench_cycle.csv --out RUN_DIR`; the "
              "shipped policies, the cascade over them with the selector's defaults and the shipped fallback map, "
              "the NMPC at the public formulation; [docs/comparison/](docs/comparison/)). The goals: the cascade at "

@@ -209,7 +209,7 @@ def graph_figures(config: SuiteConfig, runs: pathlib.Path) -> tuple[dict[str, Fi
     selector, loop = real["selector_turnaround_us"], real["loop_latency_us"]
     command = "python bench/bench_graph.py"
     how = (f"measured: the stamps of a real-time graph run ({config.graph.realtime_cycles} cycles of 0.08 s, GRU "
-           "plant, PPO and TD3 agents, selector, recorder)")
+           f"plant, the agents {', '.join(agents)}, selector, recorder)")
     figures = {
         "agent_turnaround": Figure(
             "agent node turnaround p99, real time (engine cycle received to candidate published)", worst, "µs",
@@ -227,15 +227,17 @@ def graph_figures(config: SuiteConfig, runs: pathlib.Path) -> tuple[dict[str, Fi
             loop["p99"], "µs", f"p99 {_us(loop['p99'])} (median {_us(loop['median'])}, max {_us(loop['max'])})", "",
             None, command, how),
     }
-    relays = {executor: by_agents["2"] for executor, by_agents in relay["relay"].items() if "2" in by_agents}
+    graph_agents = str(bench_relay.GRAPH_AGENTS)
+    relays = {executor: by_agents[graph_agents] for executor, by_agents in relay["relay"].items()
+              if graph_agents in by_agents}
     limit = relays[bench_relay.GRAPH_EXECUTOR]["cycles_per_s"]
     figures["lockstep_relay"] = Figure(
-        "the limit: a bare rclpy relay with the graph's topology (source, two agents, selector, recorder): cycles "
-        "per second", limit, "cycles/s", ", ".join(
+        f"the limit: a bare rclpy relay with the graph's topology (source, {graph_agents} agents, selector, recorder): "
+        "cycles per second", limit, "cycles/s", ", ".join(
             f"{executor} executor {figures_['cycles_per_s']:,.0f} cycles/s" for executor, figures_ in relays.items())
         + f"; every cycle recorded: {all(figures_['every_cycle_recorded'] for figures_ in relays.values())}", "",
-        None, "python bench/bench_relay.py", f"measured: {config.relay.cycles:,} cycles per relay, five processes, "
-        "reliable QoS, nothing but the relaying")
+        None, "python bench/bench_relay.py", f"measured: {config.relay.cycles:,} cycles per relay, "
+        f"{int(graph_agents) + 3} processes, reliable QoS, nothing but the relaying")
     limits = {"gru": (limit, "the bare relay", bench_relay.GOAL_GRAPH_OVER_RELAY),
               "mabx": (result["lockstep"]["gru"]["cycles_per_s"], "the GRU-plant graph",
                        bench_relay.GOAL_MABX_OVER_GRAPH)}

@@ -155,7 +155,7 @@ def test_received_time_is_handed_back_with_the_candidate(policy, run):
 
 
 def test_unknown_shipped_agent_is_refused_with_the_shipped_names():
-    with pytest.raises(ValueError, match=r"no shipped policy named 'sac' \(shipped: ppo, td3\)"):
+    with pytest.raises(ValueError, match=r"no shipped policy named 'sac' \(shipped: ppo, ppo_h2, td3\)"):
         shipped_policy("sac")
 
 

@@ -13,7 +13,8 @@ import subprocess
 import sys
 
 import pytest
-from h2df_training.comparison import COLUMNS
+from h2df_agent.selector import SelectorConfig
+from h2df_training.comparison import COLUMNS, CONTROLLERS
 
 pytestmark = pytest.mark.graph
 
@@ -58,7 +59,8 @@ def test_quick_run_produces_every_figure(quick_results):
 
 def test_the_quick_relay_relays_every_cycle_on_every_topic(quick_results):
     results, _ = quick_results
-    relay = results["details"]["graph"]["relay"]["relay"]["single"]["2"]   # the limit the graph is a ratio to
+    graph_agents = str(len(SelectorConfig().agents))    # the relay the graph is a ratio to has the graph's agents
+    relay = results["details"]["graph"]["relay"]["relay"]["single"][graph_agents]
     assert relay["recorded"] == dict.fromkeys(("cycle", "candidate", "actuation"), relay["cycles"])
     assert relay["every_cycle_recorded"] and relay["cycles_per_s"] > 0
 
@@ -80,7 +82,7 @@ def comparison_dir(tmp_path: pathlib.Path) -> pathlib.Path:
         (folder / name).mkdir(parents=True)
         goals = {goal: True for goal in GOALS} | {"doi_h2_change_at_most_0_03_ms": False}
         comparison = {"plant": name, "reference": "generated", "cycles": 5000,
-                      "controllers": {controller: dict(row) for controller in ("ppo", "td3", "cascade", "mpc")},
+                      "controllers": {controller: dict(row) for controller in CONTROLLERS},
                       "cascade_share_per_source": {"ppo": 0.9, "td3": 0.1}, "cascade_goals": goals}
         (folder / name / "comparison.json").write_text(json.dumps(comparison))
     return folder
@@ -100,7 +102,7 @@ def test_readme_results_rewrites_only_between_the_markers(quick_results, readme,
     assert "old figures" not in text and text.count("<!-- results:begin -->") == 1
     for figure in results["figures"].values():
         assert figure["figure"] in text
-    assert text.count("| cascade (PPO, TD3) |") == 2 * len(COMPARISONS)   # two tables per comparison
+    assert text.count("| cascade (PPO, TD3, PPO-H2) |") == 2 * len(COMPARISONS)   # two tables per comparison
     assert text.count("0.03 ms per cycle: **not met**") == len(COMPARISONS)
 
 

@@ -51,8 +51,8 @@ def test_cascade_run_records_the_source_of_every_cycle(cascade_run):
     shares = metrics["cascade"]["share_per_source"]
     assert sum(shares.values()) == pytest.approx(1.0)
     assert shares == {source: chosen.count(source) / CYCLES for source in set(chosen)}
-    assert set(chosen) <= {"ppo", "td3", "fallback"}
-    assert set(metrics["cascade"]["candidate_compute_time_us"]) == {"ppo", "td3"}
+    assert set(chosen) <= {"ppo", "td3", "ppo_h2", "fallback"}
+    assert set(metrics["cascade"]["candidate_compute_time_us"]) == {"ppo", "td3", "ppo_h2"}
     assert (run_dir / "validation.png").stat().st_size > 0
 
 
@@ -123,7 +123,8 @@ def test_compare_writes_one_table_and_the_plots(plant, plant_dir, short_config, 
     table = (run_dir / "comparison.md").read_text()
     assert table in capsys.readouterr().out
     rows = [line.split("|")[1].strip() for line in table.splitlines() if line.startswith("| ")]
-    assert rows == ["controller", "PPO", "TD3", "cascade (PPO, TD3)", "GRU NMPC"] * 2   # tracking, then the rest
+    # the tracking table, then the rest
+    assert rows == ["controller", "PPO", "TD3", "PPO-H2", "cascade (PPO, TD3, PPO-H2)", "GRU NMPC"] * 2
     for png in ("comparison_imep.png", "comparison_limits.png"):
         assert (run_dir / png).stat().st_size > 0
 

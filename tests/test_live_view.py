@@ -13,7 +13,7 @@ import subprocess
 import time
 
 import pytest
-from h2df_bringup.live_view import CYCLE_SCRIPT_TOPIC, LAYOUT_FILE, TURNAROUND_SCRIPT_TOPIC, layout, layout_json
+from h2df_bringup.live_view import AGENTS, CYCLE_SCRIPT_TOPIC, LAYOUT_FILE, TURNAROUND_SCRIPT_TOPIC, layout, layout_json
 from h2df_bringup.rig.plan import shipped_params_file
 from h2df_common import signals
 from h2df_common.bag import message_class, message_definition, typestore
@@ -104,6 +104,6 @@ def test_the_layout_plots_only_fields_that_exist():
         re.search(r"const CONSTANTS = (\{.*\});", script).group(1))}
     fields[TURNAROUND_SCRIPT_TOPIC] = {"agent", "turnaround_us"}
     paths = re.findall(r'"value":"(/[a-z_/0-9]+)(?:\{[^}]*\})?\.([a-z_0-9]+)"', text)
-    assert len(paths) == 1 + 1 + 3 * (len(signals.ACTUATORS) + len(signals.OUTPUTS) - 1) + 1 + 2 + 2
+    assert len(paths) == 1 + 1 + 3 * (len(signals.ACTUATORS) + len(signals.OUTPUTS) - 1) + 1 + 2 + len(AGENTS)
     for topic, field in paths:
         assert field in fields[topic], f"{topic}.{field}"

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import rclpy
 from h2df_agent.reference import read_bag_reference
-from h2df_agent.selector import FALLBACK, OPERATING_STATES
+from h2df_agent.selector import FALLBACK, OPERATING_STATES, SelectorConfig
 from h2df_bringup.processes import ros_args
 from h2df_bringup.rig.plan import (START_ORDER, RigConfig, Role, parse_overrides, plan_graph, read_params_file,
                                    shipped_params_file)
@@ -43,6 +43,10 @@ FAULT_FROM_CYCLE = 100
 """In the fault run, ppo's candidates are NaN from this cycle on."""
 KILL_AT_CYCLE = 200
 """In the fault run, td3 is killed once this engine cycle has passed."""
+AGENTS = SelectorConfig().agents
+"""The default graph's agents."""
+FAULT_AGENTS = ("ppo", "td3")
+"""The fault run's agents: ppo turns NaN, td3 is killed, then the fallback drives."""
 
 BagEngineCycle = message_class(MESSAGE_TYPES[ENGINE_CYCLE_TOPIC])
 BagLoadReference = message_class(MESSAGE_TYPES[REFERENCE_TOPIC])
@@ -92,9 +96,10 @@ def replay(runs, cascade):
 
 @pytest.fixture(scope="module")
 def faults(runs):
-    """ppo's policy emits NaN from FAULT_FROM_CYCLE; td3 is killed at KILL_AT_CYCLE: (run dir, metrics, kill cycle)."""
+    """ppo's policy emits NaN from FAULT_FROM_CYCLE; td3 is killed at KILL_AT_CYCLE: (run dir, metrics, kill cycle).
+    Two agents, so that the fallback drives once both are out."""
     run_dir = runs / "faults"
-    config = RigConfig(plant="gru", cycles=CYCLES, overrides=(
+    config = RigConfig(plant="gru", cycles=CYCLES, agents=FAULT_AGENTS, overrides=(
         "agent_ppo.fault=nan", f"agent_ppo.fault_start_cycle={FAULT_FROM_CYCLE}"))
     with RigRun(plan_graph(config, run_dir)) as run:
         run.wait(until_cycle=KILL_AT_CYCLE, progress=False)
@@ -118,7 +123,8 @@ def test_plan_starts_recorder_first_and_source_last(plant, options, source_nodes
         options["replay_bag"] = str(write_bag(tmp_path / "bag", references={k: 6.0 for k in range(5)}))
     plan = plan_graph(RigConfig(plant=plant, **options), tmp_path / "run")
     names = [[node.name for node in stage] for stage in plan.stages]
-    loop = ["agent_ppo", "agent_td3", "selector"] + ([] if options.get("reference") == "bench" else ["reference"])
+    loop = [f"agent_{agent}" for agent in AGENTS] + ["selector"] + (
+        [] if options.get("reference") == "bench" else ["reference"])
     assert names == [["recorder"], loop, *([name] for name in source_nodes)]
     assert plan.source == source_nodes[0]
 
@@ -136,7 +142,7 @@ def test_shipped_yaml_is_the_validation_reference_and_names_only_graph_nodes(tmp
     assert sections["reference"]["seed"] == validation.reference_seed
     assert sections["reference"]["n_cycles"] == validation.n_cycles
     every_node = {node.name for plant in ("gru", "mabx")
-                  for node in plan_graph(RigConfig(plant=plant, agents=("ppo", "td3", "mpc")), tmp_path).nodes}
+                  for node in plan_graph(RigConfig(plant=plant, agents=(*AGENTS, "mpc")), tmp_path).nodes}
     assert set(sections) <= every_node
     assert plan_graph(RigConfig(), tmp_path).cycles == validation.n_cycles
 
@@ -315,7 +321,7 @@ def test_every_cycle_is_in_the_bag_and_answered(run, request):
         assert answers == cycles, f"{topic}: no answer to engine cycles {unanswered[:10]}, {len(answers)} answers"
     assert metrics["cycles_above_any_hard_limit"] == 0
     config = json.loads((run_dir / CONFIG_FILE).read_text())
-    assert config["nodes"]["selector"]["parameters"]["agents"] == ["ppo", "td3"]
+    assert config["nodes"]["selector"]["parameters"]["agents"] == list(FAULT_AGENTS if run == "faults" else AGENTS)
     assert all(node["exit_status"] == 0 for name, node in config["nodes"].items() if name != "agent_td3")
 
 
@@ -324,13 +330,14 @@ def test_every_cycle_is_in_the_bag_and_answered(run, request):
 def test_every_selector_status_explains_the_choice(run, request):
     run_dir = request.getfixturevalue(run)[0]
     statuses = messages(run_dir, SELECTOR_STATUS_TOPIC)
+    agents = sorted(FAULT_AGENTS if run == "faults" else AGENTS)
     for status in statuses:
         assert status.reason and status.operating_state in OPERATING_STATES
-        assert sorted(status.candidates) == ["ppo", "td3"] and len(status.rejections) == len(status.candidates)
+        assert sorted(status.candidates) == agents and len(status.rejections) == len(status.candidates)
         assert status.chosen in (*status.candidates, FALLBACK, "hold")
         if status.chosen in status.candidates:   # an agent's candidate is applied only if it passed
             assert status.rejections[list(status.candidates).index(status.chosen)] == ""
-    assert {s.chosen for s in statuses} & {"ppo", "td3"}, "no agent ever drove"
+    assert {s.chosen for s in statuses} & set(agents), "no agent ever drove"
 
 
 @pytest.fixture(scope="module")
@@ -346,7 +353,7 @@ def test_cascade_tracks_better_than_the_fallback_alone_on_an_engine_the_map_was_
     on the virtual engine only the agents' feedback removes its error."""
     assert virtual_mabx[1]["imep_rmse_bar"] < virtual_fallback[1]["imep_rmse_bar"]
     assert set(virtual_fallback[1]["sources"]) == {FALLBACK}
-    assert set(virtual_mabx[1]["sources"]) <= {"ppo", "td3", FALLBACK}
+    assert set(virtual_mabx[1]["sources"]) <= {*AGENTS, FALLBACK}
 
 
 @pytest.mark.graph

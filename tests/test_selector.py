@@ -11,7 +11,8 @@ from h2df_agent.fallback_map import load_fallback_map
 from h2df_agent.objective import Objective
 from h2df_agent.observation import GruObserver
 from h2df_agent.selector import (FALLBACK, HOLD, NEAR_LIMIT, STEADY, TRANSIENT, Decision, EngineInput, Selector,
-                                 SelectorConfig, operating_state)
+                                 SelectorConfig, operating_state, refinement_moves)
+from h2df_agent.shield import bound_and_rate_limit
 from h2df_common import signals
 from h2df_common.bag import message_class
 from h2df_plant.gru import load_plant
@@ -23,8 +24,11 @@ from hypothesis.extra.numpy import arrays
 Actuation = message_class("h2df_msgs/msg/Actuation")
 STEP = signals.ACTUATOR_MAX_STEP
 CONFIG = SelectorConfig(agents=("ppo", "td3"), arbitration="operating_state", steady_order=("ppo", "td3"),
-                        transient_order=("td3", "ppo"), near_limit_order=("ppo", "td3"))
-"""Orders by operating state, fixed here, so that the cascade's mechanics are tested apart from the arbitration."""
+                        transient_order=("td3", "ppo"), near_limit_order=("ppo", "td3"), refine=False)
+"""Orders by operating state, fixed here, and no refinement, so that the cascade's mechanics are tested apart from
+the arbitration and the refinement."""
+PREDICTED_COST = SelectorConfig(agents=("ppo", "td3"))
+"""The default arbitration and refinement over two agents."""
 
 
 @pytest.fixture(scope="module")
@@ -102,6 +106,14 @@ def test_orders_not_given_are_the_measured_ones_cut_to_the_agents(agents, orders
     ({"margin": 1.0}, r"margin must be in \[0, 1\)"),
     ({"transient_error_bar": 0.0}, "transient_error_bar must be a positive number"),
     ({"near_limit_fraction": float("nan")}, "near_limit_fraction must be a positive number"),
+    ({"refine_actuators": ("doi_main", "doi_h3")}, "refine_actuators names doi_h3; the actuators are doi_main, "),
+    ({"refine_actuators": "doi_h2"}, "refine_actuators must be a list of distinct actuator names, got 'doi_h2'"),
+    ({"refine_actuators": ("doi_h2", "doi_h2")}, "refine_actuators must be a list of distinct actuator names"),
+    ({"refine_steps": (0.5, 0.0)}, r"refine_steps must be positive numbers \(rate limits\), got \[0.5, 0.0\]"),
+    ({"disturbance_cycles": 0.5}, "disturbance_cycles must be at least 1 cycle"),
+    ({"offset_horizon_cycles": 0.0}, "offset_horizon_cycles must be at least 1 cycle"),
+    ({"offset_error_bar": -0.1}, "offset_error_bar must be a positive number"),
+    ({"offset_actuators": ("doi_h2", "spark")}, "offset_actuators names spark; the actuators are doi_main, "),
 ])
 def test_bad_configurations_are_refused(change, message):
     with pytest.raises(ValueError, match=message):
@@ -257,7 +269,7 @@ actuations = arrays(float, 4, elements=st.one_of(st.floats(-1e4, 1e4), st.just(n
 def test_every_decision_is_finite_inside_the_bounds_and_rate_limits(plant, fallback, engine, ppo, td3, start,
                                                                     request, stale):
     applied = signals.ACTUATOR_LOWER + start * (signals.ACTUATOR_UPPER - signals.ACTUATOR_LOWER)
-    selector = Selector(CONFIG, plant, fallback)
+    selector = Selector(PREDICTED_COST, plant, fallback)   # the default: predicted cost, refined
     decision = selector.decide(EngineInput(0, engine.outputs, applied), request, {"ppo": ppo, "td3": td3})
     for previous, decision in ((applied, decision), (decision.actuation, selector.decide(
             EngineInput(1, engine.outputs, decision.actuation, stale=stale), request, {"ppo": td3, "td3": ppo}))):
@@ -287,7 +299,7 @@ def test_the_cheapest_candidate_that_passes_the_shield_is_applied(plant, fallbac
 
 
 def test_predicted_costs_rank_the_agents_and_explain_the_choice(plant, fallback, engine):
-    selector = Selector(SelectorConfig(), plant, fallback)
+    selector = Selector(PREDICTED_COST, plant, fallback)
     request = float(engine.outputs[0]) + 1.0    # more load: the candidate with more fuel tracks better
     more, less = near(engine, np.ones(4)), near(engine, -np.ones(4))
     decision = selector.decide(engine, request, {"ppo": less, "td3": more})
@@ -313,7 +325,107 @@ def test_a_cheaper_candidate_predicted_to_violate_is_still_rejected(plant, fallb
 
 
 def test_an_agent_without_a_finite_candidate_is_ranked_last(plant, fallback, engine):
-    selector = Selector(SelectorConfig(), plant, fallback)
+    selector = Selector(PREDICTED_COST, plant, fallback)
     decision = selector.decide(engine, steady_request(engine), {"ppo": np.full(4, np.nan), "td3": engine.applied})
     assert decision.candidates == ("td3", "ppo") and decision.chosen == "td3"
     assert np.isfinite(decision.costs[0]) and np.isnan(decision.costs[1])
+
+
+def refinement_costs(plant, engine: EngineInput, chosen: np.ndarray, request: float) -> tuple[np.ndarray, np.ndarray,
+                                                                                              np.ndarray]:
+    """Every actuation the refinement of ``chosen`` tries at a fresh selector's first decision (the candidate first,
+    then its neighbours, shielded), their one-step predictions and their costs, computed here from the definition:
+    the training reward without the staging bonus, the change measured from ``chosen``."""
+    moves = refinement_moves(SelectorConfig())
+    tried = np.vstack([chosen, bound_and_rate_limit(chosen + moves, engine.applied).actuation])
+    observer = GruObserver(plant)
+    observer.resync(engine.applied[None], engine.outputs[:1])
+    predicted = np.concatenate([observer.predict(u[None]) for u in tried])
+    terms = Objective()(np.full(len(tried), request), predicted, tried, chosen[None])
+    return tried, predicted, terms["staging"] - terms.total
+
+
+def test_the_refinement_moves_the_load_injectors_each_alone_and_together_by_each_step_up_and_down():
+    moves = refinement_moves(SelectorConfig(refine_actuators=("doi_main", "doi_h2"), refine_steps=(0.5, 2.0)))
+    in_steps = moves / STEP
+    assert in_steps.shape == (12, 4) and not in_steps[:, [1, 2]].any()          # the timings are not moved
+    assert sorted(map(tuple, in_steps)) == sorted(
+        {(s, 0, 0, 0) for s in (0.5, -0.5, 2, -2)} | {(0, 0, 0, s) for s in (0.5, -0.5, 2, -2)}
+        | {(s, 0, 0, s) for s in (0.5, -0.5, 2, -2)})
+    assert refinement_moves(SelectorConfig(refine=False)).shape == (0, 4)
+
+
+def test_a_request_not_met_is_refined_to_the_cheapest_neighbour_of_the_agents_candidate(plant, fallback, engine):
+    request = float(engine.outputs[0]) + 0.5           # the agent holds, the request wants more load
+    decision = Selector(PREDICTED_COST, plant, fallback).decide(engine, request, {"ppo": engine.applied,
+                                                                                     "td3": engine.applied})
+    tried, predicted, cost = refinement_costs(plant, engine, engine.applied, request)
+    cheapest = int(np.argmin(cost))
+    assert cheapest != 0 and cost[cheapest] < cost[0]  # some neighbour is predicted to track better
+    np.testing.assert_allclose(decision.actuation, tried[cheapest], rtol=1e-12)
+    np.testing.assert_allclose(decision.predicted, predicted[cheapest], rtol=1e-9)
+    assert decision.predicted[0] > predicted[0, 0]     # more load than holding
+    assert decision.source == Actuation.SOURCE_AGENT and "refined by" in decision.reason
+    assert np.all(np.abs(decision.actuation - engine.applied) <= STEP * (1 + 1e-12))
+
+
+def test_a_request_already_met_keeps_the_agents_candidate(plant, fallback, engine):
+    decision = Selector(PREDICTED_COST, plant, fallback).decide(engine, steady_request(engine),
+                                                                  {"ppo": engine.applied, "td3": engine.applied})
+    _, _, cost = refinement_costs(plant, engine, engine.applied, steady_request(engine))
+    assert np.argmin(cost) == 0                       # nothing is predicted to do better than holding
+    np.testing.assert_array_equal(decision.actuation, engine.applied)
+    assert decision.reason == "ppo passed"
+
+
+def test_a_cheaper_neighbour_predicted_to_violate_is_not_applied(plant, fallback, engine):
+    request = float(engine.outputs[0]) + 2.0
+    tried, predicted, cost = refinement_costs(plant, engine, engine.applied, request)
+    ceiling = (predicted[0, 0] + predicted[np.argmin(cost), 0]) / 2      # between holding and the cheapest
+    margin = 1.0 - ceiling / signals.output("imep").hard_limit
+    decision = Selector(SelectorConfig(margin=margin), plant, fallback).decide(
+        engine, request, {"ppo": engine.applied, "td3": engine.applied})
+    passing = predicted[:, 0] <= ceiling
+    assert decision.predicted[0] <= ceiling
+    np.testing.assert_allclose(decision.actuation, tried[passing][np.argmin(cost[passing])], rtol=1e-12)
+
+
+def test_a_forced_agent_is_applied_unrefined(plant, fallback, engine):
+    selector = Selector(PREDICTED_COST, plant, fallback)
+    selector.force = "td3"
+    decision = selector.decide(engine, float(engine.outputs[0]) + 0.5, {"ppo": engine.applied, "td3": engine.applied})
+    np.testing.assert_array_equal(decision.actuation, engine.applied)
+    assert decision.chosen == "td3" and "refined" not in decision.reason
+
+
+def hold_against_a_lower_request(plant, fallback, config: SelectorConfig, cycles: int):
+    """A closed loop on the GRU surrogate, settled at the base calibration, for a request 0.3 bar below it, held:
+    PPO offers to hold the actuation, TD3 half a rate limit less diesel. Each cycle's decision and the tracking
+    error (IMEP minus request) after ``cycles``."""
+    simulation = GruPlantSimulation(plant)
+    record = simulation.advance(None)
+    request = float(record.outputs[0]) - 0.3
+    selector = Selector(config, plant, fallback)
+    decisions = []
+    for _ in range(cycles):
+        engine = EngineInput(cycle=record.cycle, outputs=record.outputs, applied=record.applied)
+        less_diesel = record.applied - 0.5 * STEP * np.array([1.0, 0.0, 0.0, 0.0])
+        decisions.append(selector.decide(engine, request, {"ppo": record.applied, "td3": less_diesel}))
+        record = simulation.advance(decisions[-1].actuation)
+    return decisions, float(record.outputs[0]) - request
+
+
+def test_a_held_offset_is_removed_by_moves_a_one_cycle_cost_would_not_pay_for(plant, fallback):
+    # each move gains a little tracking in its cycle and costs its change once; charged in full against one
+    # cycle's gain, holding is cheaper every cycle and the offset stays
+    config = SelectorConfig(agents=("ppo", "td3"), refine=False)
+    decisions, error_bar = hold_against_a_lower_request(plant, fallback, config, 60)
+    assert abs(error_bar) < 0.05
+    moved = [d for d in decisions if d.chosen == "td3"]
+    assert moved and all("offset -0." in d.reason and "bar held: doi_main, p2m, soi_main changes charged 1/3"
+                         in d.reason for d in moved)
+    assert "offset" not in decisions[0].reason      # the offset has to persist first
+    decisions, error_bar = hold_against_a_lower_request(
+        plant, fallback, dataclasses.replace(config, offset_horizon_cycles=1.0), 60)
+    assert error_bar > 0.29 and {d.chosen for d in decisions} == {"ppo"}
+

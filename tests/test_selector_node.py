@@ -156,7 +156,7 @@ def test_candidates_are_chosen_or_rejected_with_the_reason_and_force_switches_at
     cycles = 250
     order = ["ppo", "td3"]
     parameters = {"agents": order, "arbitration": "operating_state", "steady_order": order, "transient_order": order,
-                  "near_limit_order": order, "deadline_s": 1.0}
+                  "near_limit_order": order, "refine": False, "deadline_s": 1.0}   # the candidates as they came
     probe = run_graph(parameters, {"ppo": ppo, "td3": td3}, cycles, tmp_path, force_fallback_midway)
     assert_contiguous_and_explained(probe, cycles)
     assert not refusals[0].successful and "neither a configured agent" in refusals[0].reason
@@ -186,7 +186,7 @@ def test_candidates_are_chosen_or_rejected_with_the_reason_and_force_switches_at
     ({"force": "mpc"}, "force='mpc' is neither a configured agent"),
     ({"deadline_s": 0.0}, "parameter deadline_s=0.0 must be in [0.001, 10.0]"),
     ({"agents": ["ppo", "fallback"]}, "may not be called fallback"),
-    ({"transient_order": ["tdd3", "ppo"]}, "transient_order names tdd3, which is not among the agents [ppo, td3]"),
+    ({"transient_order": ["tdd3", "ppo"]}, "transient_order names tdd3, which is not among the agents [ppo, td3, ppo_h2]"),
     ({"agents": [], "steady_order": ["ppo"]}, "steady_order names ppo, which is not among the agents []"),
     ({"fallback_map": "/nonexistent/map"}, "no fallback map artifact there"),
     ({"margin": "tight"}, "give margin as a float"),

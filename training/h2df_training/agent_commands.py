@@ -94,7 +94,7 @@ def add_validate(commands: argparse._SubParsersAction) -> None:
         "validate", help="run a policy, the GRU NMPC or the cascade closed loop over a long load cycle on the GRU "
                          "plant or the virtual engine",
         description="Run the NumPy policy (observation builder, GRU observer, shield as in training), the GRU "
-                    "NMPC (h2df_agent.nmpc, through the same shield) or the cascade (the shipped PPO and TD3 "
+                    "NMPC (h2df_agent.nmpc, through the same shield) or the cascade (the shipped PPO, TD3 and PPO-H2 "
                     "through their agent cores and the selector core with its default configuration and the "
                     "shipped fallback map, as the node graph runs them) closed loop over a load cycle: the "
                     "generated 5,000-cycle validation cycle or a CSV (one column imep_ref_bar, one row per cycle). "
@@ -166,11 +166,12 @@ def validate_command(args: argparse.Namespace) -> int:
 def add_compare(commands: argparse._SubParsersAction) -> None:
     """``h2df agent compare --plant PLANT|virtual [--reference generated|REF.csv] [--config FILE] --out RUN_DIR``."""
     parser = commands.add_parser(
-        "compare", help="validate PPO, TD3, the cascade and the GRU NMPC on the same load cycle and plant, and "
+        "compare", help="validate PPO, TD3, PPO-H2, the cascade and the GRU NMPC on the same load cycle and plant, and "
                         "tabulate and plot them side by side",
-        description="Run `h2df agent validate` for the shipped PPO and TD3 policies, the cascade over them and the "
-                    "GRU NMPC (default formulation) on the same plant and load cycle, then write the run directory: "
-                    "one validation run per controller (ppo/, td3/, cascade/, mpc/), comparison.json and "
+        description="Run `h2df agent validate` for the shipped PPO, TD3 and PPO-H2 policies, the cascade over them "
+                    "and the GRU NMPC (default formulation) on the same plant and load cycle, then write the run "
+                    "directory: one validation run per controller (ppo/, td3/, ppo_h2/, cascade/, mpc/), "
+                    "comparison.json and "
                     "comparison.md (IMEP RMSE, cycles above the hard and soft limits, NOx, soot and MPRR means, "
                     "hydrogen share, fuel, compute time per cycle median and p99), comparison_imep.png and "
                     "comparison_limits.png.")

@@ -1,4 +1,5 @@
-"""PPO, TD3, the cascade and the NMPC on the same load cycle and plant: one table and plots side by side.
+"""The shipped policies, the cascade over them and the NMPC on the same load cycle and plant: one table and plots
+side by side.
 
 ``h2df agent compare --plant PLANT|virtual --reference generated --out RUN_DIR``
 validates each controller in ``h2df agent validate``'s closed loop
@@ -6,7 +7,7 @@ validates each controller in ``h2df agent validate``'s closed loop
 seeds for all), the shipped policies and the cascade over them, and the GRU
 NMPC at its default formulation, then writes::
 
-    RUN_DIR/ppo/, td3/, cascade/, mpc/   each controller's validation run (bag/, metrics.json, validation.png, ...)
+    RUN_DIR/ppo/, td3/, ppo_h2/, cascade/, mpc/   each controller's validation run (bag/, metrics.json, ...)
     RUN_DIR/comparison.json              the table (below), the cascade's sources and its goals against the NMPC
     RUN_DIR/comparison.md                the table in Markdown
     RUN_DIR/comparison_imep.png          reference and IMEP of each controller: the whole cycle and a zoom
@@ -34,6 +35,7 @@ from dataclasses import dataclass
 import matplotlib
 import numpy as np
 from h2df_agent.agent_core import shipped_policy
+from h2df_agent.selector import SelectorConfig
 from h2df_common import signals
 from h2df_common.topics import BAG_DIR
 
@@ -44,15 +46,18 @@ from h2df_training.validation import ValidationConfig, validate, validate_cascad
 matplotlib.use("Agg")
 from matplotlib import pyplot as plt  # noqa: E402  (after choosing the non-interactive backend)
 
-CONTROLLERS = ("ppo", "td3", "cascade", "mpc")
-"""What is compared, in table order: the shipped PPO and TD3 policies, the cascade over them, the GRU NMPC."""
-LABELS = {"ppo": "PPO", "td3": "TD3", "cascade": "cascade (PPO, TD3)", "mpc": "GRU NMPC"}
-COLORS = {"ppo": "tab:blue", "td3": "tab:green", "cascade": "tab:purple", "mpc": "tab:red"}
+AGENTS = SelectorConfig().agents
+"""The cascade's members, each compared alone too: the shipped policies of the selector's default agents."""
+CONTROLLERS = (*AGENTS, "cascade", "mpc")
+"""What is compared, in table order: each shipped policy, the cascade over them, the GRU NMPC."""
+_AGENT_LABELS = {agent: agent.upper().replace("_", "-") for agent in AGENTS}   # ppo_h2 -> PPO-H2
+LABELS = {**_AGENT_LABELS, "cascade": f"cascade ({', '.join(_AGENT_LABELS.values())})", "mpc": "GRU NMPC"}
+COLORS = {"ppo": "tab:blue", "td3": "tab:green", "ppo_h2": "tab:cyan", "cascade": "tab:purple", "mpc": "tab:red"}
 COMPUTE_TIME_COVERS = (
-    "PPO, TD3: the policy's evaluation (Policy.act; their GRU observer runs in the loop's plant step, untimed); "
-    "cascade: both agent cores (GRU observer, observation, policy) and the selector's decision (shield, one batched "
-    "GRU prediction), one after the other in one process (in the node graph the agents run in parallel); NMPC: its "
-    "GRU observer step and its solve.")
+    "each policy: its evaluation (Policy.act; its GRU observer runs in the loop's plant step, untimed); cascade: every "
+    "agent core (GRU observer, observation, policy) and the selector's decision (shield, the batched GRU predictions "
+    "of the ranking and of the refinement), one after the other in one process (in the node graph the agents run in "
+    "parallel); NMPC: its GRU observer step and its solve.")
 """What the compute time per cycle of each controller covers."""
 ZOOM_S = 24.0
 """Length of the zoomed window of the IMEP plot [s], placed around the load cycle's largest step."""
@@ -132,7 +137,7 @@ def cascade_goals(rows: dict[str, dict]) -> dict[str, bool]:
     """The control-quality goals on this load cycle and plant: the cascade against the NMPC and its members, the
     steady state against its limit, the actuator travel of every agent."""
     cascade, mpc = rows["cascade"], rows["mpc"]
-    members = [rows[name] for name in ("ppo", "td3")]
+    members = [rows[name] for name in AGENTS]
     varies = cascade["variability_floor_bar"] > 0.0
     steady_limit = (GOAL_FLOOR_FACTOR * cascade["variability_floor_steady_bar"] if varies
                     else GOAL_STEADY_RMSE_BAR)

@@ -183,10 +183,14 @@ class Objective:
         values[0] -= self._tracking_abs_weight * np.abs(scaled[:, 0])
         values[4] = staging_bonus(error, self.config.staging_gain, self.config.staging_error_floor_bar)
         np.dot(np.maximum(outputs - OUTPUT_HARD_LIMITS, 0.0), self._violation_weight, out=values[5])
-        if previous is None:
-            values[6] = 0.0
-        else:
-            change = actuation - previous
-            np.dot(change * change, self._change_weight, out=values[6])
+        values[6] = 0.0 if previous is None else self.change_term(actuation, previous)
         np.add.reduce(values[:-1], axis=0, out=values[-1])
         return RewardTerms(values)
+
+    def change_term(self, actuation: np.ndarray, previous: np.ndarray, scale: np.ndarray | None = None
+                    ) -> np.ndarray:
+        """(n,) the change term (negative) of actuations (n, 4) after ``previous`` (1 or n, 4); ``scale`` (4,), if
+        given, multiplies each actuator's change weight."""
+        change = actuation - previous
+        weight = self._change_weight if scale is None else self._change_weight * scale
+        return (change * change) @ weight

@@ -15,7 +15,7 @@ k+1 with everything that explains it (:class:`Decision`)::
         finite?                                            else "non-finite"  (SHIELD_NON_FINITE)
         the prediction keeps every output <= (1 - margin) x hard limit
                                                            else "predicted ..." (SHIELD_PREDICTED_VIOLATION)
-        -> applied
+        -> applied, refined: the cheapest of it and its neighbours that passes the same check
     none passed: the fallback map's actuation for the request, through the same shield and check
                  (applied even if predicted to violate: it is the safe map, and the violation is flagged)
 
@@ -36,12 +36,48 @@ of a candidate is the negative of the training reward (``h2df_agent.objective``,
 without the staging bonus, a step function that would make ties jumpy)
 for the request of k+1 and the GRU's one-step prediction under it: the
 tracking error, MPRR, emissions, effort and its change from the applied
-actuation. The prediction is corrected for what the model got wrong in the
-cycle just measured (measured minus predicted outputs of k, added to every
-candidate's prediction of k+1, as an offset-free MPC estimates its
-disturbance), so that a plant the model does not match exactly is ranked on
-where it is, not where the model thinks it is; the limit check uses the
-uncorrected prediction, as before. The shield and the fallback are the same for either arbitration:
+actuation. The prediction is corrected for what the model gets wrong (the
+disturbance estimate: measured minus predicted outputs, an exponential mean
+over ``disturbance_cycles``, added to every candidate's prediction of k+1, as
+an offset-free MPC estimates its disturbance), so that a plant the model does
+not match exactly is ranked on where it is, not where the model thinks it is;
+the limit check uses the uncorrected prediction, as before.
+
+The refinement (``refine``). An agent's policy is a function learnt to a
+finite precision: near the request it leaves steady offsets of a few
+hundredths to a tenth of a bar, which its increments cannot resolve, and the
+GRU can. So the chosen agent's candidate (after the shield) is compared with
+its neighbours: the candidate with each of ``refine_actuators`` (the two
+injectors) moved, alone and together, by each of ``refine_steps`` rate
+limits up and down, kept within the bounds and the rate limit from the
+applied actuation. Each is predicted and costed as the agents are, except
+that its change is measured from the agent's candidate: a neighbour pays for
+moving away from what the agent chose as the agent pays for moving away from
+what is applied. The cheapest that passes the limit check is applied, and
+the reason says by how much it moved (``"ppo passed; refined by doi_h2
++0.25 rate limits"``). Since the agents' next increments start from the
+applied actuation, a move is paid once and its effect lasts. A forced agent
+is applied as it came; the fallback is never refined.
+
+A held offset (``offset_error_bar``, ``offset_horizon_cycles``,
+``offset_actuators``). The cost is one cycle's: a move's change is charged
+in full against the tracking it gains in that cycle, although the gain lasts
+while the request holds. Where the gain per cycle is small against the
+change, holding stays cheaper every cycle and an offset is never removed:
+on the generated cycle's 3.1 bar hold the cascade sat 0.48 bar above the
+request for 114 cycles, PPO and PPO-H2 offering less diesel, TD3 (a
+little more) ranked cheapest each cycle. So in steady state, once the
+tracking error's mean over ``disturbance_cycles`` is beyond
+``offset_error_bar``, the change of the diesel injection and its timings is
+charged ``1 / offset_horizon_cycles`` in the ranking and the refinement, and
+the reason says so (``"offset -0.45 bar held: doi_main, p2m, soi_main
+changes charged 1/3"``); hydrogen's change is charged in full, since that
+weight is what keeps its injector from chattering. Only while an offset is
+held: discounting every steady cycle's change let the cascade drift to less
+diesel at part load, and the next step up then waited for the diesel's rate
+limit (docs/control.md).
+
+The shield and the fallback are the same for either arbitration:
 the ranking only decides which passing candidate is applied, never whether an
 unsafe one is. ``Decision.costs`` carries each agent's cost, so that every
 choice can be checked from the bag.
@@ -76,7 +112,8 @@ from dataclasses import dataclass, field
 import numpy as np
 from h2df_common.bag import message_class
 from h2df_plant.gru import GruPlant
-from h2df_common.signals import BASE_CALIBRATION, OUTPUT_HARD_LIMITS, OUTPUT_SOFT_LIMITS, OUTPUTS, clip_to_bounds
+from h2df_common.signals import (ACTUATOR_MAX_STEP, ACTUATOR_NAMES, BASE_CALIBRATION, OUTPUT_HARD_LIMITS,
+                                 OUTPUT_SOFT_LIMITS, OUTPUTS, clip_to_bounds)
 
 from h2df_agent.fallback_map import FallbackMap
 from h2df_agent.objective import Objective, ObjectiveConfig
@@ -112,8 +149,9 @@ def output_ceiling(margin: float) -> np.ndarray:
 class SelectorConfig:
     """Which agents the selector cascades over, in which order per operating state, and how strictly."""
 
-    agents: tuple[str, ...] = ("ppo", "td3")
-    """The agents whose candidates are expected every cycle (the order of those no state order names)."""
+    agents: tuple[str, ...] = ("ppo", "td3", "ppo_h2")
+    """The agents whose candidates are expected every cycle (the order of those no state order names): the shipped
+    PPO, TD3 and the hydrogen-leaning PPO (docs/control.md)."""
     arbitration: str = PREDICTED_COST
     """``predicted_cost``: the agents in order of their candidates' predicted cost, cheapest first;
     ``operating_state``: in the order of the operating state (below)."""
@@ -137,6 +175,29 @@ class SelectorConfig:
     near_limit_fraction: float = 0.9
     """Near a limit when an output (measured in k, or predicted for k+1 with the last actuation held) is
     above this fraction of its soft limit."""
+    refine: bool = True
+    """Refine the chosen agent's candidate: apply the cheapest of it and its neighbours (below) by the same
+    predicted cost, a neighbour paying for its distance from the agent's choice (see the module docstring)."""
+    refine_actuators: tuple[str, ...] = ("doi_main", "doi_h2")
+    """The actuators the neighbours move: each alone, and all of them together in the same direction (the two
+    injectors, which set the load)."""
+    refine_steps: tuple[float, ...] = (0.1, 0.25, 0.5, 1.0, 2.0)
+    """The sizes of the neighbours' moves from the agent's candidate, in units of each actuator's rate limit,
+    each taken up and down (then kept within the bounds and the rate limit from the applied actuation)."""
+    disturbance_cycles: float = 20.0
+    """Time constant [cycles] of the disturbance estimate that corrects every prediction's cost: the exponential
+    mean of measured minus predicted outputs (1: the last cycle's error alone); also of the tracking error that
+    tells a held offset (below)."""
+    offset_error_bar: float = 0.1
+    """A held offset: in steady state, the tracking error's exponential mean (request minus measured IMEP, over
+    ``disturbance_cycles``) beyond this [bar]."""
+    offset_horizon_cycles: float = 3.0
+    """While an offset is held, the change of each of ``offset_actuators`` is charged 1/this in the predicted cost
+    (1: never discounted): the move that removes the offset keeps paying off while the request holds, where a
+    one-cycle cost would charge it in full against one cycle's gain (see the module docstring)."""
+    offset_actuators: tuple[str, ...] = ("doi_main", "p2m", "soi_main")
+    """The actuators whose change is discounted while an offset is held; hydrogen's is not (its change weight is
+    what keeps the hydrogen injector from chattering)."""
 
     def __post_init__(self) -> None:
         for state in OPERATING_STATES:
@@ -160,9 +221,17 @@ class SelectorConfig:
                                  f"[{', '.join(self.agents)}]: name configured agents only, or add it to agents")
         if self.arbitration not in ARBITRATIONS:
             raise ValueError(f"arbitration is {self.arbitration!r}; choose one of {', '.join(ARBITRATIONS)}")
+        for name in ("refine_actuators", "offset_actuators"):
+            object.__setattr__(self, name, _actuator_names(name, getattr(self, name)))
+        object.__setattr__(self, "refine_steps", tuple(float(step) for step in self.refine_steps))
+        if not all(math.isfinite(step) and step > 0.0 for step in self.refine_steps):
+            raise ValueError(f"refine_steps must be positive numbers (rate limits), got {list(self.refine_steps)}")
+        for name in ("disturbance_cycles", "offset_horizon_cycles"):
+            if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 1.0):
+                raise ValueError(f"{name} must be at least 1 cycle, got {getattr(self, name)}")
         if not (math.isfinite(self.margin) and 0.0 <= self.margin < 1.0):
             raise ValueError(f"margin must be in [0, 1), got {self.margin}")
-        for name in ("transient_step_bar", "transient_error_bar", "near_limit_fraction"):
+        for name in ("transient_step_bar", "transient_error_bar", "near_limit_fraction", "offset_error_bar"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{name} must be a positive number, got {value}")
@@ -171,6 +240,15 @@ class SelectorConfig:
         """The agents in cascade order for operating ``state``."""
         named = getattr(self, f"{state}_order")
         return (*named, *(a for a in self.agents if a not in named))
+
+
+def _actuator_names(name: str, value) -> tuple[str, ...]:
+    """``value`` as a tuple of distinct actuator names; ``ValueError`` naming the field ``name`` otherwise."""
+    if isinstance(value, str) or len(set(value)) != len(value):
+        raise ValueError(f"{name} must be a list of distinct actuator names, got {value!r}")
+    if unknown := [a for a in value if a not in ACTUATOR_NAMES]:
+        raise ValueError(f"{name} names {', '.join(map(str, unknown))}; the actuators are {', '.join(ACTUATOR_NAMES)}")
+    return tuple(value)
 
 
 @dataclass(frozen=True)
@@ -253,6 +331,25 @@ def operating_state(config: SelectorConfig, measured: np.ndarray, predicted_hold
     return STEADY
 
 
+def refinement_moves(config: SelectorConfig) -> np.ndarray:
+    """(m, 4) the moves from the chosen agent's candidate that the refinement tries (message units): each of
+    ``config.refine_actuators`` alone, then all of them together, by each of ``config.refine_steps`` rate limits,
+    up and down; none when refinement is off."""
+    if not config.refine:
+        return np.zeros((0, len(ACTUATOR_NAMES)))
+    masks = [np.array([name == a for name in ACTUATOR_NAMES], dtype=float) for a in config.refine_actuators]
+    if len(masks) > 1:
+        masks.append(np.sum(masks, axis=0))
+    return np.array([sign * step * mask * ACTUATOR_MAX_STEP for mask in masks for step in config.refine_steps
+                     for sign in (1.0, -1.0)])
+
+
+def describe_move(move: np.ndarray) -> str:
+    """A refinement's move in rate limits, in words, e.g. ``"doi_main -1, doi_h2 -1 rate limits"``."""
+    steps = move / ACTUATOR_MAX_STEP
+    return ", ".join(f"{name} {step:+.3g}" for name, step in zip(ACTUATOR_NAMES, steps) if step) + " rate limits"
+
+
 _CLIP_AND_RATE = (Actuation.SHIELD_CLIPPED_BOUNDS, Actuation.SHIELD_RATE_LIMITED)
 _NO_PREDICTION = np.full(len(OUTPUTS), np.nan)
 
@@ -277,7 +374,11 @@ class Selector:
         self._synced_cycle: int | None = None         # the engine cycle the observer was last stepped with
         self._last_actuation: np.ndarray | None = None  # what the last decision applied
         self._last_reference: float | None = None     # the request of the last decision
-        self._offset = np.zeros(len(OUTPUTS))          # measured minus predicted outputs of the last cycle
+        self._offset = np.zeros(len(OUTPUTS))          # the disturbance estimate: measured minus predicted, averaged
+        self._neighbours = refinement_moves(config)    # (m, 4) the refinement's moves from the agent's candidate
+        self._tracking_error = 0.0                     # request minus measured IMEP, averaged (a held offset)
+        self._offset_change_scale = np.array([1.0 / config.offset_horizon_cycles if name in config.offset_actuators
+                                              else 1.0 for name in ACTUATOR_NAMES])
 
     @property
     def force(self) -> str:
@@ -334,11 +435,25 @@ class Selector:
         applied, imep = np.asarray(engine.applied, dtype=float)[None], np.array([engine.outputs[0]], dtype=float)
         if self._synced_cycle is not None and engine.cycle == self._synced_cycle + 1:
             self.observer.step(applied, imep)
-            self._offset = np.asarray(engine.outputs, dtype=float) - self.observer.prediction[0]
+            error = np.asarray(engine.outputs, dtype=float) - self.observer.prediction[0]   # of cycle k
+            self._offset += (error - self._offset) / self.config.disturbance_cycles
+            if self._last_reference is not None:   # the request cycle k was decided for
+                self._tracking_error += (self._last_reference - imep[0] - self._tracking_error) / \
+                    self.config.disturbance_cycles
         else:
             self.observer.resync(applied, imep)
             self._offset = np.zeros(len(OUTPUTS))
+            self._tracking_error = 0.0
         self._synced_cycle = engine.cycle
+
+    def _cost(self, actuation: np.ndarray, predicted: np.ndarray, previous: np.ndarray, reference: float,
+              change_scale: np.ndarray | None) -> np.ndarray:
+        """(m,) the predicted cost of each of m actuations (m, 4) with its one-step prediction ``predicted`` (m, 4):
+        the negative of the training reward without the staging bonus, for the outputs corrected by the disturbance
+        estimate and the request ``reference``, the change measured from ``previous`` (1 or m, 4) with each
+        actuator's weight times ``change_scale`` (4,) if given."""
+        terms = self._objective(np.full(len(actuation), reference), predicted + self._offset, actuation)
+        return terms["staging"] - terms.total - self._objective.change_term(actuation, previous, change_scale)
 
     def _predict(self, actuation: np.ndarray) -> np.ndarray:
         """The observer's one-step prediction (m, 4) for each of m actuations (m, 4), in one batched call."""
@@ -392,11 +507,14 @@ class Selector:
         predicted = self._predict(shielded.actuation)
         row = {name: 2 + i for i, name in enumerate(finite)}
 
-        terms = self._objective(np.full(len(wanted), reference), predicted + self._offset, shielded.actuation,
-                                base[None])
-        cost = {name: float(terms["staging"][i] - terms.total[i]) for name, i in row.items()}
-
         state = operating_state(self.config, engine.outputs, predicted[0], reference, reference_now)
+        costs_decide = self.config.arbitration == PREDICTED_COST or len(self._neighbours) > 0
+        held_offset = (costs_decide and not self._force and state == STEADY
+                       and abs(self._tracking_error) > self.config.offset_error_bar
+                       and self.config.offset_horizon_cycles > 1.0 and bool(self.config.offset_actuators))
+        change_scale = self._offset_change_scale if held_offset else None
+        costs = self._cost(shielded.actuation, predicted, base[None], reference, change_scale)
+        cost = {name: float(costs[i]) for name, i in row.items()}
         if self._force:
             order = () if self._force == FALLBACK else (self._force,)
         elif self.config.arbitration == PREDICTED_COST:   # cheapest first; those without a finite candidate last
@@ -434,15 +552,46 @@ class Selector:
                 notes.append("fallback" if order or self._force else "no agents configured: fallback")
         else:
             index, source = row[chosen], Actuation.SOURCE_AGENT
+        actuation, applied_prediction = shielded.actuation[index], predicted[index]
+        if source == Actuation.SOURCE_AGENT and not self._force and len(self._neighbours):
+            refined = self._refine(actuation, base, reference, change_scale)
+            if refined is not None:
+                actuation, applied_prediction = refined
+                notes.append(f"refined by {describe_move(actuation - shielded.actuation[index])}")
+        if held_offset and source == Actuation.SOURCE_AGENT:   # it ranked and refined what is applied
+            notes.append(f"offset {self._tracking_error:+.2f} bar held: {', '.join(self.config.offset_actuators)} "
+                         f"changes charged 1/{self.config.offset_horizon_cycles:g}")
         applied_flags = int(shielded.flags[index])
         flags |= applied_flags
         interventions += sum(bool(applied_flags & bit) for bit in _CLIP_AND_RATE)
         if self._force:
             flags |= Actuation.SHIELD_FORCED
             notes[0] = f"forced: {notes[0]}"
-        return Decision(cycle=engine.cycle + 1, answers_cycle=engine.cycle, actuation=shielded.actuation[index],
+        return Decision(cycle=engine.cycle + 1, answers_cycle=engine.cycle, actuation=actuation,
                         source=source, chosen=chosen, leader=order[0] if order else FALLBACK,
                         reason="; ".join(notes), operating_state=state, candidates=tuple(order),
-                        rejections=tuple(rejections), predicted=predicted[index], shield_flags=flags,
+                        rejections=tuple(rejections), predicted=applied_prediction, shield_flags=flags,
                         interventions=interventions, reference_bar=reference,
                         costs=tuple(cost.get(name, math.nan) for name in order))
+
+    def _refine(self, chosen: np.ndarray, base: np.ndarray, reference: float, change_scale: np.ndarray | None
+                ) -> tuple[np.ndarray, np.ndarray] | None:
+        """The neighbour of the chosen agent's shielded candidate ``chosen`` that is cheaper than it and cheapest,
+        with its prediction; ``None`` when none is cheaper.
+
+        A neighbour is ``chosen`` moved by one of :func:`refinement_moves`, kept within the bounds and the rate
+        limit from ``base``, and must pass the same check of its prediction as an agent's candidate. The cost is
+        the predicted cost that ranks the agents, with the change measured from ``chosen`` instead of from
+        ``base``: a neighbour pays for its distance from the agent's choice as that choice pays for its distance
+        from the applied actuation. Since the agent's next increment starts from what is applied, a move is paid
+        once and its effect lasts.
+        """
+        tried = bound_and_rate_limit(chosen + self._neighbours, base).actuation
+        actuation = np.vstack([chosen, tried])
+        predicted = self._predict(actuation)
+        passes = np.all(predicted <= self._ceiling, axis=1)   # the check of _violation, for every row at once
+        cost = np.where(passes, self._cost(actuation, predicted, chosen[None], reference, change_scale), np.inf)
+        best = int(np.argmin(cost))
+        if best == 0 or not cost[best] < cost[0]:
+            return None
+        return actuation[best], predicted[best]

@@ -2,7 +2,7 @@
 
 ``ros2 run h2df_agent selector_node`` (node name ``selector``) with parameters:
 
-- ``agents``: the agents whose candidates it waits for (``[ppo, td3]``; ``[]``: none, the fallback map drives).
+- ``agents``: the agents whose candidates it waits for (``[ppo, td3, ppo_h2]``; ``[]``: none, the fallback map drives).
 - ``deadline_s``: the longest wait after engine cycle k for the request and the candidates for k+1 (0.04 s,
   half an engine cycle, leaves the other half for the actuation to reach the plant; 0.001 to 10 s).
 - ``force``: ``""`` (the cascade decides), an agent's name or ``fallback``; the one parameter settable at run
@@ -60,6 +60,16 @@ CONFIG_PARAMETERS = {
     "transient_error_bar": ("transient when request(k+1) - IMEP(k) exceeds this, bar", (0.0, None)),
     "near_limit_fraction": ("near a limit when an output (measured, or predicted with the actuation held) "
                             "exceeds this fraction of its soft limit", (0.0, None)),
+    "refine": ("apply the cheapest of the chosen agent's candidate and its neighbours by the predicted cost", None),
+    "refine_actuators": ("actuators the refinement's neighbours move, each alone and all together", None),
+    "refine_steps": ("sizes of the neighbours' moves from the agent's candidate, in rate limits, up and down", None),
+    "disturbance_cycles": ("time constant of the disturbance estimate (measured minus predicted outputs) that "
+                           "corrects the predicted costs, and of the tracking error that tells a held offset, "
+                           "cycles", (1.0, None)),
+    "offset_error_bar": ("a held offset: in steady state, the averaged tracking error beyond this, bar", (0.0, None)),
+    "offset_horizon_cycles": ("while an offset is held, the change of offset_actuators is charged 1/this; 1: never",
+                              (1.0, None)),
+    "offset_actuators": ("actuators whose change is discounted while an offset is held", None),
 }
 """Description and bounds of each parameter that is a field of SelectorConfig (besides agents)."""
 

@@ -64,6 +64,12 @@
     policy: ""
     observer: ""
 
+/**/agent_ppo_h2:
+  ros__parameters:
+    agent: ppo_h2             # the hydrogen-leaning PPO (docs/control.md)
+    policy: ""
+    observer: ""
+
 # The GRU NMPC as a candidate (h2df_agent mpc_node), started for --agents ... mpc.
 /**/agent_mpc:
   ros__parameters:
@@ -74,11 +80,12 @@
 # The cascaded policy selector and safety shield (h2df_agent selector_node).
 /**/selector:
   ros__parameters:
-    agents: [ppo, td3]        # cascade candidates (the runner: --agents)
+    agents: [ppo, td3, ppo_h2]  # cascade candidates (the runner: --agents)
     deadline_s: 0.04          # a candidate later than this after the engine cycle is late, s
     force: ""                 # "" | an agent | fallback (the runner: --force; `ros2 param set` at run time)
     observer: ""              # plant artifact of the one-step prediction; "" = the shipped GRU
     fallback_map: ""          # "" = the shipped fallback map
+    refine: true              # apply the cheapest of the chosen candidate and its neighbours (docs/selector.md)
 
 # The recorder (h2df_bringup recorder_node): every /h2df topic and /diagnostics into <run_dir>/bag/.
 /**/recorder:

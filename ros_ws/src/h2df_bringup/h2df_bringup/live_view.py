@@ -22,6 +22,7 @@ import pathlib
 
 import foxglove
 import foxglove.layouts as fl
+from h2df_agent.selector import SelectorConfig
 from h2df_common import signals
 from h2df_common.bag import message_definition
 from h2df_common.topics import (CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, SELECTOR_STATUS_TOPIC,
@@ -33,7 +34,7 @@ DEFAULT_PORT = 8765
 """Foxglove's usual WebSocket port."""
 LAYOUT_FILE = "foxglove_layout.json"
 """The shipped layout's name in h2df_bringup's ``config/``."""
-AGENTS = ("ppo", "td3")
+AGENTS = SelectorConfig().agents
 """The agents whose turnaround the layout plots (the default graph's)."""
 CYCLE_SCRIPT_TOPIC = "/studio_script/h2df_cycle"
 TURNAROUND_SCRIPT_TOPIC = "/studio_script/h2df_agent_turnaround"
@@ -169,7 +170,7 @@ def layout() -> fl.Layout:
         _line(f"{status}.turnaround_us", "selector turnaround", "#8c564b"),
         _line(f"{status}.loop_latency_us", "loop latency", "#e377c2"),
         *(_line(f'{TURNAROUND_SCRIPT_TOPIC}{{agent=="{agent}"}}.turnaround_us', f"agent {agent} turnaround",
-                color, "dashed") for agent, color in zip(AGENTS, ("#17becf", "#bcbd22")))], "latency [us]")
+                color, "dashed") for agent, color in zip(AGENTS, ("#17becf", "#bcbd22", "#7f7f7f")))], "latency [us]")
     return fl.Layout(
         content=fl.SplitContainer(direction="row", items=[
             fl.SplitItem(proportion=2, content=_column([tracking, *limits])),

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 from ament_index_python.packages import get_package_share_directory
 from h2df_agent.reference import read_bag_reference, read_load_cycle_csv
-from h2df_agent.selector import FALLBACK
+from h2df_agent.selector import FALLBACK, SelectorConfig
 from h2df_mabx_bridge.mabx_server import VirtualMabxConfig
 from h2df_common.config import CLI, HELP, OPTION
 from h2df_plant.plant_core import BagReplay
@@ -91,7 +91,7 @@ class RigConfig:
     cycles: int = field(default=0, metadata={HELP: (
         "engine cycles to run; 0: as many as the reference has (the replayed bag's with plant replay; until "
         "stopped with the bench's reference)")})
-    agents: tuple[str, ...] = field(default=("ppo", "td3"), metadata={HELP: (
+    agents: tuple[str, ...] = field(default=SelectorConfig().agents, metadata={HELP: (
         "the agents, one node each (agent_NAME: agent_node, or mpc_node for mpc), in the selector's cascade order"),
         CLI: {"metavar": "AGENT"}})
     remote_agents: tuple[str, ...] = field(default=(), metadata={HELP: (
