@@ -87,6 +87,22 @@ def test_batched_engines_get_the_terms_each_would_get_alone():
     np.testing.assert_allclose(batch.total, batch.values[:-1].sum(axis=0), rtol=1e-12)
 
 
+def test_the_selectors_cost_is_the_negative_reward_without_the_staging_bonus():
+    rng = np.random.default_rng(1)
+    outputs = np.column_stack([rng.uniform(3, 11, 6), rng.uniform(100, 2000, 6), rng.uniform(0, 2, 6),
+                               rng.uniform(1, 20, 6)])   # some above their hard limits
+    actuation = rng.uniform([0.17, 430, -10, 1.5], [0.5, 1400, 10, 4], (6, 4))
+    previous = actuation[:1] + ACTUATOR_MAX_STEP * 0.5
+    objective = Objective(CONFIG)
+    terms = objective(np.full(6, 7.0), outputs, actuation, np.repeat(previous, 6, axis=0))
+    np.testing.assert_allclose(objective.cost(7.0, outputs, actuation, previous),
+                               terms["staging"] - terms.total, rtol=1e-12)
+    scale = np.array([1.0, 0.5, 2.0, 0.0])   # each actuator's change weight scaled: the change term follows it
+    scaled_change = objective.change_term(actuation, previous, scale)
+    np.testing.assert_allclose(objective.cost(7.0, outputs, actuation, previous, scale),
+                               terms["staging"] - terms.total + terms["change"] - scaled_change, rtol=1e-12)
+
+
 def test_holding_the_actuation_pays_no_change_and_a_swing_between_the_rate_limits_pays_the_most():
     objective = Objective()
     middle = np.array([(ACTUATOR_LOWER + ACTUATOR_UPPER) / 2.0])

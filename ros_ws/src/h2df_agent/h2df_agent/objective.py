@@ -151,6 +151,11 @@ class RewardTerms:
         return dict(zip(self.NAMES, self.values[:, index].tolist()))
 
 
+def _scaled(error: np.ndarray, outputs: np.ndarray, actuation: np.ndarray) -> np.ndarray:
+    """(n, 8) the scaled [ref - IMEP, NOx, soot, MPRR, doi_main, p2m, soi_main, doi_h2] of n engines."""
+    return (np.concatenate([error[:, None], outputs[:, 1:], actuation], axis=1) - _SCALE_MEAN) / _SCALE_STD
+
+
 class Objective:
     """The reward of n engines per cycle under one :class:`ObjectiveConfig` (see the module docstring)."""
 
@@ -164,6 +169,7 @@ class Objective:
         self._quadratic_weights[3, 1] = -alpha * config.q_mprr
         self._quadratic_weights[1:3, 2] = -alpha * config.q_emissions
         self._quadratic_weights[4:, 3] = -beta * np.array(config.r_actuators)
+        self._quadratic_sum = self._quadratic_weights.sum(axis=1)   # the four terms' weights as one
         self._violation_weight = -config.zeta / _OUTPUT_STD
         self._tracking_abs_weight = alpha * config.q_tracking_abs
         self._change_weight = -np.array(config.c_change) / ACTUATOR_MAX_STEP ** 2
@@ -178,7 +184,7 @@ class Objective:
         """
         values = np.empty((len(RewardTerms.NAMES), len(outputs)))
         error = reference - outputs[:, 0]
-        scaled = (np.concatenate([error[:, None], outputs[:, 1:], actuation], axis=1) - _SCALE_MEAN) / _SCALE_STD
+        scaled = _scaled(error, outputs, actuation)
         values[:4] = ((scaled * scaled) @ self._quadratic_weights).T
         values[0] -= self._tracking_abs_weight * np.abs(scaled[:, 0])
         values[4] = staging_bonus(error, self.config.staging_gain, self.config.staging_error_floor_bar)
@@ -186,6 +192,19 @@ class Objective:
         values[6] = 0.0 if previous is None else self.change_term(actuation, previous)
         np.add.reduce(values[:-1], axis=0, out=values[-1])
         return RewardTerms(values)
+
+    def cost(self, reference: float, outputs: np.ndarray, actuation: np.ndarray, previous: np.ndarray,
+             change_scale: np.ndarray | None = None) -> np.ndarray:
+        """(n,) the cost (the negative reward) without the staging bonus of ``actuation`` (n, 4) with outputs
+        ``outputs`` (n, 4) for one load request ``reference`` [bar], the change from ``previous`` (1 or n, 4)
+        weighted as :meth:`change_term` with ``change_scale``: what the selector ranks candidates by. Equals
+        ``terms["staging"] - terms.total`` of :meth:`__call__`, without the terms one at a time."""
+        scaled = _scaled(reference - outputs[:, 0], outputs, actuation)
+        reward = (scaled * scaled) @ self._quadratic_sum
+        reward -= self._tracking_abs_weight * np.abs(scaled[:, 0])
+        reward += np.maximum(outputs - OUTPUT_HARD_LIMITS, 0.0) @ self._violation_weight
+        reward += self.change_term(actuation, previous, change_scale)
+        return -reward
 
     def change_term(self, actuation: np.ndarray, previous: np.ndarray, scale: np.ndarray | None = None
                     ) -> np.ndarray:

@@ -113,7 +113,7 @@ import numpy as np
 from h2df_common.bag import message_class
 from h2df_plant.gru import GruPlant
 from h2df_common.signals import (ACTUATOR_MAX_STEP, ACTUATOR_NAMES, BASE_CALIBRATION, OUTPUT_HARD_LIMITS,
-                                 OUTPUT_SOFT_LIMITS, OUTPUTS, clip_to_bounds)
+                                 OUTPUT_SOFT_LIMITS, OUTPUTS, clip_to_bounds, limit_rate)
 
 from h2df_agent.fallback_map import FallbackMap
 from h2df_agent.objective import Objective, ObjectiveConfig
@@ -452,8 +452,7 @@ class Selector:
         the negative of the training reward without the staging bonus, for the outputs corrected by the disturbance
         estimate and the request ``reference``, the change measured from ``previous`` (1 or m, 4) with each
         actuator's weight times ``change_scale`` (4,) if given."""
-        terms = self._objective(np.full(len(actuation), reference), predicted + self._offset, actuation)
-        return terms["staging"] - terms.total - self._objective.change_term(actuation, previous, change_scale)
+        return self._objective.cost(reference, predicted + self._offset, actuation, previous, change_scale)
 
     def _predict(self, actuation: np.ndarray) -> np.ndarray:
         """The observer's one-step prediction (m, 4) for each of m actuations (m, 4), in one batched call."""
@@ -586,7 +585,7 @@ class Selector:
         from the applied actuation. Since the agent's next increment starts from what is applied, a move is paid
         once and its effect lasts.
         """
-        tried = bound_and_rate_limit(chosen + self._neighbours, base).actuation
+        tried = limit_rate(clip_to_bounds(chosen + self._neighbours), base)   # finite: the shield without flags
         actuation = np.vstack([chosen, tried])
         predicted = self._predict(actuation)
         passes = np.all(predicted <= self._ceiling, axis=1)   # the check of _violation, for every row at once
