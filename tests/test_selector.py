@@ -114,6 +114,8 @@ def test_orders_not_given_are_the_measured_ones_cut_to_the_agents(agents, orders
     ({"offset_horizon_cycles": 0.0}, "offset_horizon_cycles must be at least 1 cycle"),
     ({"offset_error_bar": -0.1}, "offset_error_bar must be a positive number"),
     ({"offset_actuators": ("doi_h2", "spark")}, "offset_actuators names spark; the actuators are doi_main, "),
+    ({"variability_z": -1.0}, "variability_z must be a number of standard deviations, 0 or more, got -1.0"),
+    ({"variability_cycles": 0.5}, "variability_cycles must be at least 1 cycle"),
 ])
 def test_bad_configurations_are_refused(change, message):
     with pytest.raises(ValueError, match=message):
@@ -429,3 +431,43 @@ def test_a_held_offset_is_removed_by_moves_a_one_cycle_cost_would_not_pay_for(pl
         plant, fallback, dataclasses.replace(config, offset_horizon_cycles=1.0), 60)
     assert error_bar > 0.29 and {d.chosen for d in decisions} == {"ppo"}
 
+
+
+def hold_with_scattered_mprr(plant, fallback, configs: dict[str, SelectorConfig], cycles: int, spread: float):
+    """The GRU surrogate at the base calibration, held (PPO offers the applied actuation), its MPRR measured times
+    a log-normal factor of standard deviation ``spread`` each cycle (seeded), as an engine's cycle-to-cycle
+    variability; one selector per config decides on the same cycles. The selectors and their last decisions."""
+    rng = np.random.default_rng(5)
+    simulation = GruPlantSimulation(plant)
+    record = simulation.advance(None)
+    selectors = {name: Selector(config, plant, fallback) for name, config in configs.items()}
+    for _ in range(cycles):
+        measured = record.outputs * np.array([1.0, 1.0, 1.0, np.exp(spread * rng.standard_normal())])
+        engine = EngineInput(cycle=record.cycle, outputs=measured, applied=record.applied)
+        decisions = {name: selector.decide(engine, float(record.outputs[0]), {"ppo": record.applied})
+                     for name, selector in selectors.items()}
+        record = simulation.advance(decisions["applied"].actuation)
+    return selectors, decisions
+
+
+def test_the_measured_variability_tightens_the_limit_check(plant, fallback):
+    config = SelectorConfig(agents=("ppo",), refine=False)
+    selectors, decisions = hold_with_scattered_mprr(plant, fallback, {
+        "applied": config, "no variability": dataclasses.replace(config, variability_z=0.0),
+        "five deviations": dataclasses.replace(config, variability_z=5.0)}, cycles=400, spread=0.3)
+    applied = selectors["applied"]
+    assert applied.variability[3] == pytest.approx(0.3, abs=0.05)      # MPRR's spread, measured
+    assert np.all(applied.variability[:3] < 1e-4)                       # the model is exact on the others
+    ceiling = (1.0 - config.margin) * signals.OUTPUT_HARD_LIMITS
+    np.testing.assert_allclose(applied.limit[:3], ceiling[:3])
+    # the mean of a log-normal scatter lies above its median, the model's prediction: a disturbance of about
+    # 4.6 x (exp(0.3^2 / 2) - 1) = 0.2 bar/deg, which the limit subtracts
+    assert applied.disturbance[3] == pytest.approx(0.2, abs=0.15)
+    assert applied.limit[3] == pytest.approx(15.0 * np.exp(-2.0 * applied.variability[3]) - applied.disturbance[3])
+    np.testing.assert_allclose(selectors["no variability"].limit, ceiling)
+    # the held actuation's MPRR, about 4.6 bar/deg, passes two deviations (8.2) and not five (3.3)
+    assert decisions["applied"].reason == decisions["no variability"].reason == "ppo passed"
+    five = decisions["five deviations"]
+    limit = selectors["five deviations"].limit[3]
+    assert five.chosen == FALLBACK and five.predicted[3] > limit
+    assert five.rejections[0].startswith("predicted mprr") and f"> {limit:.4g} bar_per_deg" in five.rejections[0]

@@ -13,7 +13,8 @@ k+1 with everything that explains it (:class:`Decision`)::
     for each agent in that order:
         a candidate for k+1 that arrived in time?          else "late"        (SHIELD_LATE)
         finite?                                            else "non-finite"  (SHIELD_NON_FINITE)
-        the prediction keeps every output <= (1 - margin) x hard limit
+        the prediction keeps every output <= (1 - margin) x hard limit,
+        and <= hard limit x exp(-variability_z x s) - disturbance
                                                            else "predicted ..." (SHIELD_PREDICTED_VIOLATION)
         -> applied, refined: the cheapest of it and its neighbours that passes the same check
     none passed: the fallback map's actuation for the request, through the same shield and check
@@ -76,6 +77,23 @@ weight is what keeps its injector from chattering. Only while an offset is
 held: discounting every steady cycle's change let the cascade drift to less
 diesel at part load, and the next step up then waited for the diesel's rate
 limit (docs/control.md).
+
+The variability (``variability_z``, ``variability_cycles``). The margin is
+on the one-step prediction, the engine's mean response as the model sees
+it; a real engine's cycles scatter about it, MPRR most (the virtual
+engine's spread, fitted to the data, is log-normal with a standard deviation
+of 0.27), and where the model is off, the mean is off too. Near the ceiling
+the scatter alone passes the hard limit: at a mean MPRR of 13.5 bar/deg one
+cycle in three would. So a candidate passes only if its prediction corrected
+by the disturbance estimate, times ``exp(variability_z x s)``, stays under
+the hard limit too, ``s`` the standard deviation of each output's
+logarithmic error (measured over predicted, exponential means over
+``variability_cycles``): with ``s`` = 0.25 and z = 2, a mean MPRR of 9.1
+bar/deg, where one cycle in about 40 would still pass 15 if held there. On a
+plant the model matches (the GRU plant itself) ``s`` and the disturbance are
+zero, and only the margin checks. The check is written as a limit on the
+uncorrected prediction (:attr:`Selector.limit`), which the reason names
+(``"ppo predicted mprr 9.1 > 8.2 bar_per_deg"``).
 
 The shield and the fallback are the same for either arbitration:
 the ranking only decides which passing candidate is applied, never whether an
@@ -140,6 +158,10 @@ DEFAULT_MARGIN = 0.1
 """Default margin: a predicted output must stay at most 90 % of its hard limit."""
 
 
+LOG_ERROR_FLOOR = 0.1
+"""In the measured variability, an output below this fraction of its hard limit counts as that fraction."""
+
+
 def output_ceiling(margin: float) -> np.ndarray:
     """(4,) the highest output a prediction may reach with ``margin``: ``(1 - margin) x`` each hard limit."""
     return (1.0 - margin) * OUTPUT_HARD_LIMITS
@@ -168,6 +190,14 @@ class SelectorConfig:
     margin: float = DEFAULT_MARGIN
     """A candidate passes only if every output of the GRU's one-step prediction is at most
     ``(1 - margin)`` x its hard limit."""
+    variability_z: float = 2.0
+    """And only if every predicted output, corrected by the disturbance estimate, times ``exp(variability_z x s)``
+    is at most its hard limit, ``s`` the standard deviation of the model's logarithmic error measured on this
+    engine (below): the engine's cycle-to-cycle variability, which no one-step prediction foresees, kept that many
+    of its standard deviations from the hard limit (0: the disturbance estimate alone; see the module docstring)."""
+    variability_cycles: float = 200.0
+    """Time constant [cycles] of that standard deviation: of the exponential means of the logarithmic error
+    (measured over predicted output) and of its square, each corrected for its start."""
     transient_step_bar: float = 0.2
     """Transient when the request changes by more than this from cycle k to k+1 [bar]."""
     transient_error_bar: float = 0.6
@@ -226,11 +256,14 @@ class SelectorConfig:
         object.__setattr__(self, "refine_steps", tuple(float(step) for step in self.refine_steps))
         if not all(math.isfinite(step) and step > 0.0 for step in self.refine_steps):
             raise ValueError(f"refine_steps must be positive numbers (rate limits), got {list(self.refine_steps)}")
-        for name in ("disturbance_cycles", "offset_horizon_cycles"):
+        for name in ("disturbance_cycles", "offset_horizon_cycles", "variability_cycles"):
             if not (math.isfinite(getattr(self, name)) and getattr(self, name) >= 1.0):
                 raise ValueError(f"{name} must be at least 1 cycle, got {getattr(self, name)}")
         if not (math.isfinite(self.margin) and 0.0 <= self.margin < 1.0):
             raise ValueError(f"margin must be in [0, 1), got {self.margin}")
+        if not (math.isfinite(self.variability_z) and self.variability_z >= 0.0):
+            raise ValueError(f"variability_z must be a number of standard deviations, 0 or more, got "
+                             f"{self.variability_z}")
         for name in ("transient_step_bar", "transient_error_bar", "near_limit_fraction", "offset_error_bar"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0.0):
@@ -370,6 +403,9 @@ class Selector:
         self.observer = GruObserver(observer_model, 1)
         self._objective = Objective(objective)
         self._ceiling = output_ceiling(config.margin)
+        self._limit = self._ceiling                    # the ceiling tightened by the measured variability
+        self._log_error_moments = np.zeros((2, len(OUTPUTS)))   # exponential means of the logarithmic error and
+        self._log_error_weight = 0.0                   # its square, and their total weight: 1 - (1 - 1/N)^cycles
         self._force = ""
         self._synced_cycle: int | None = None         # the engine cycle the observer was last stepped with
         self._last_actuation: np.ndarray | None = None  # what the last decision applied
@@ -435,8 +471,9 @@ class Selector:
         applied, imep = np.asarray(engine.applied, dtype=float)[None], np.array([engine.outputs[0]], dtype=float)
         if self._synced_cycle is not None and engine.cycle == self._synced_cycle + 1:
             self.observer.step(applied, imep)
-            error = np.asarray(engine.outputs, dtype=float) - self.observer.prediction[0]   # of cycle k
-            self._offset += (error - self._offset) / self.config.disturbance_cycles
+            measured, predicted = np.asarray(engine.outputs, dtype=float), self.observer.prediction[0]   # of k
+            self._offset += (measured - predicted - self._offset) / self.config.disturbance_cycles
+            self._track_variability(measured, predicted)
             if self._last_reference is not None:   # the request cycle k was decided for
                 self._tracking_error += (self._last_reference - imep[0] - self._tracking_error) / \
                     self.config.disturbance_cycles
@@ -445,6 +482,39 @@ class Selector:
             self._offset = np.zeros(len(OUTPUTS))
             self._tracking_error = 0.0
         self._synced_cycle = engine.cycle
+        self._limit = np.minimum(self._ceiling, OUTPUT_HARD_LIMITS * np.exp(-self.config.variability_z *
+                                                                            self.variability) - self._offset)
+
+    def _track_variability(self, measured: np.ndarray, predicted: np.ndarray) -> None:
+        """Add cycle k's logarithmic error (measured over predicted) to the measured variability. Outputs below a
+        tenth of their hard limit count as that tenth: far from a limit, a ratio of small numbers says nothing
+        about it."""
+        floor = LOG_ERROR_FLOOR * OUTPUT_HARD_LIMITS
+        log_error = np.log(np.maximum(measured, floor) / np.maximum(predicted, floor))
+        rate = 1.0 / self.config.variability_cycles
+        self._log_error_moments += rate * (np.array([log_error, log_error * log_error]) - self._log_error_moments)
+        self._log_error_weight += rate * (1.0 - self._log_error_weight)
+
+    @property
+    def variability(self) -> np.ndarray:
+        """(4,) the standard deviation of the model's logarithmic error measured so far (zero before a cycle was
+        predicted): the engine's cycle-to-cycle scatter about what the model predicts."""
+        if self._log_error_weight == 0.0:
+            return np.zeros(len(OUTPUTS))
+        mean, square = self._log_error_moments / self._log_error_weight
+        return np.sqrt(np.maximum(square - mean * mean, 0.0))
+
+    @property
+    def disturbance(self) -> np.ndarray:
+        """(4,) the disturbance estimate: measured minus predicted outputs, an exponential mean over
+        ``disturbance_cycles`` (zero after a resynchronisation)."""
+        return self._offset
+
+    @property
+    def limit(self) -> np.ndarray:
+        """(4,) the highest output a candidate's (uncorrected) prediction may reach now: the ceiling of the margin,
+        and the hard limit less the disturbance estimate and the measured variability's allowance."""
+        return self._limit
 
     def _cost(self, actuation: np.ndarray, predicted: np.ndarray, previous: np.ndarray, reference: float,
               change_scale: np.ndarray | None) -> np.ndarray:
@@ -461,8 +531,8 @@ class Selector:
                                         np.repeat(self.observer.hidden, m, axis=0))[0]
 
     def _violation(self, predicted: np.ndarray) -> str:
-        """``""`` if every predicted output is within the ceiling, else which are not, in words."""
-        above = [f"{o.name} {y:.4g} > {c:.4g} {o.unit}" for o, y, c in zip(OUTPUTS, predicted, self._ceiling)
+        """``""`` if every predicted output is within :attr:`limit`, else which are not, in words."""
+        above = [f"{o.name} {y:.4g} > {c:.4g} {o.unit}" for o, y, c in zip(OUTPUTS, predicted, self._limit)
                  if not y <= c]
         return "predicted " + ", ".join(above) if above else ""
 
@@ -588,7 +658,7 @@ class Selector:
         tried = limit_rate(clip_to_bounds(chosen + self._neighbours), base)   # finite: the shield without flags
         actuation = np.vstack([chosen, tried])
         predicted = self._predict(actuation)
-        passes = np.all(predicted <= self._ceiling, axis=1)   # the check of _violation, for every row at once
+        passes = np.all(predicted <= self._limit, axis=1)   # the check of _violation, for every row at once
         cost = np.where(passes, self._cost(actuation, predicted, chosen[None], reference, change_scale), np.inf)
         best = int(np.argmin(cost))
         if best == 0 or not cost[best] < cost[0]:
