@@ -271,14 +271,18 @@ def datagrams(runs) -> FaultRun:
     with RigRun(plan_graph(config, runs / "datagrams")) as run:
         run.wait(until_cycle=DATAGRAMS_UNTIL + AFTER_RECOVERY, progress=False)
         run.kill("mabx_bridge")
-        killed = run.watch.last_cycle
         run.restart("mabx_bridge")
         up = run.watch.last_cycle
         back = back_in_the_loop(run)
         run.wait(until_cycle=back + AFTER_RECOVERY, progress=False)
     fault_run = FaultRun(runs / "datagrams", {"datagrams": DATAGRAMS_FROM, "datagrams over": DATAGRAMS_UNTIL,
-                                              "bridge killed": killed, "bridge up": up},
-                         unrecorded=(("bridge killed", "bridge recorded"),))
+                                              "bridge up": up}, unrecorded=(("bridge killed", "bridge recorded"),))
+    # the last cycle the killed bridge forwarded, by the bag's stamps: the runner's watch, which spins only while
+    # it waits, had not yet taken the bridge's last cycles when the kill came, and named an earlier one
+    (kill,) = fault_run.config["nodes"]["mabx_bridge"]["kills"]
+    killed = max(k for k, message in fault_run.engine.items()
+                 if ns_from_stamp(message.header.stamp) <= kill["time_ns"])
+    fault_run.events["bridge killed"] = killed
     fault_run.events["bridge back"] = min(s.answers_cycle for s in fault_run.statuses.values()
                                           if s.answers_cycle > killed)   # the first of its cycles answered
     fault_run.events["bridge recorded"] = min(k for k in fault_run.engine if k > killed)
@@ -409,7 +413,9 @@ FAULTS = [
           shows=((BRIDGE, "reorders"), (VIRTUAL_MABX, "injected_reordered"))),
     Fault("corrupted datagrams", "datagrams", "datagrams", "datagrams over", until="bridge killed",
           lost_reports=True, shows=((BRIDGE, "bad_crc"), (VIRTUAL_MABX, "injected_corrupted"))),
-    Fault("bridge restarted", "datagrams", "bridge killed", "bridge back", lost_reports=True,
+    # a report is lost only if the MABX runs a cycle while no bridge listens: in lockstep it runs one on its base
+    # calibration its deadline (0.5 s) after the last, and a restart quicker than that loses none
+    Fault("bridge restarted", "datagrams", "bridge killed", "bridge back",
           shows=((VIRTUAL_MABX, "from_host_clock_restarts"),)),
     Fault("delays past the deadline (real time)", "timing", "delays", "delays over", until="late",
           lost_reports=True, shows=((BRIDGE, "late"), (VIRTUAL_MABX, "injected_delayed"))),
