@@ -31,6 +31,7 @@ import json
 import pathlib
 import signal
 from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from functools import cached_property
 
@@ -270,18 +271,14 @@ def datagrams(runs) -> FaultRun:
                            ("duplicate", "reorder", "corrupt")))
     with RigRun(plan_graph(config, runs / "datagrams")) as run:
         run.wait(until_cycle=DATAGRAMS_UNTIL + AFTER_RECOVERY, progress=False)
-        run.kill("mabx_bridge")
+        run.kill("mabx_bridge")   # the cycle of the kill is read from the bag below: this watch lags the loop
         run.restart("mabx_bridge")
         up = run.watch.last_cycle
         back = back_in_the_loop(run)
         run.wait(until_cycle=back + AFTER_RECOVERY, progress=False)
     fault_run = FaultRun(runs / "datagrams", {"datagrams": DATAGRAMS_FROM, "datagrams over": DATAGRAMS_UNTIL,
                                               "bridge up": up}, unrecorded=(("bridge killed", "bridge recorded"),))
-    # the last cycle the killed bridge forwarded, by the bag's stamps: the runner's watch, which spins only while
-    # it waits, had not yet taken the bridge's last cycles when the kill came, and named an earlier one
-    (kill,) = fault_run.config["nodes"]["mabx_bridge"]["kills"]
-    killed = max(k for k, message in fault_run.engine.items()
-                 if ns_from_stamp(message.header.stamp) <= kill["time_ns"])
+    killed = max(m.cycle for m in stamped_before_kill(fault_run, "mabx_bridge", fault_run.engine.values()))
     fault_run.events["bridge killed"] = killed
     fault_run.events["bridge back"] = min(s.answers_cycle for s in fault_run.statuses.values()
                                           if s.answers_cycle > killed)   # the first of its cycles answered
@@ -297,8 +294,7 @@ def agents(runs) -> FaultRun:
     events = {"nan": NAN_FROM}
     with RigRun(plan_graph(config, runs / "agents")) as run:
         run.wait(until_cycle=NAN_FROM + AFTER_RECOVERY, progress=False)
-        run.kill("agent_td3")
-        events["td3 killed"] = run.watch.last_cycle
+        run.kill("agent_td3")   # the cycle of the kill is read from the bag below: this watch lags the loop
         run.wait(until_cycle=run.watch.last_cycle + AFTER_RECOVERY, progress=False)
         run.restart("agent_td3")
         events["td3 up"] = run.watch.last_cycle
@@ -315,8 +311,10 @@ def agents(runs) -> FaultRun:
         run.wait(until_cycle=run.watch.last_cycle + AFTER_RECOVERY, progress=False)
         after = run.watch.chosen - before
     fault_run = FaultRun(runs / "agents", events, after)
-    td3 = candidate_cycles(fault_run, "td3")
-    events["td3 gone"] = 1 + max(k for k in td3 if k <= events["td3 killed"] + 1)   # its first cycle without TD3
+    last = max(stamped_before_kill(fault_run, "agent_td3", (c for c in fault_run.messages[CANDIDATE_TOPIC]
+                                                            if c.agent == "td3")), key=lambda c: c.cycle)
+    events["td3 killed"] = last.answers_cycle
+    events["td3 gone"] = last.cycle + 1   # the first cycle without TD3
     events["td3 back"] = back(fault_run, "td3", events["td3 killed"])
     events["ppo back"] = back(fault_run, "ppo", events["ppo replaced"])
     return fault_run
@@ -342,6 +340,14 @@ def timing(runs) -> FaultRun:
     fault_run = FaultRun(runs / "timing", events)
     events["ppo back"] = back(fault_run, "ppo", events["ppo replaced"])
     return fault_run
+
+
+def stamped_before_kill(run: FaultRun, node: str, messages: Iterable) -> list:
+    """Those of ``messages`` stamped before ``node`` was killed (its one kill): what its killed process published.
+    The runner's watch cannot tell: it takes the loop's messages only while it waits, and at a kill it had often
+    not taken the last cycle or two (a fresh clone failed so, the bridge restart's window empty)."""
+    (kill,) = run.config["nodes"][node]["kills"]
+    return [message for message in messages if ns_from_stamp(message.header.stamp) <= kill["time_ns"]]
 
 
 def back_in_the_loop(run: RigRun, agents: tuple[str, ...] = AGENTS) -> int:
