@@ -10,8 +10,8 @@ import pytest
 from h2df_agent.fallback_map import load_fallback_map
 from h2df_agent.objective import Objective
 from h2df_agent.observation import GruObserver
-from h2df_agent.selector import (FALLBACK, HOLD, NEAR_LIMIT, STEADY, TRANSIENT, Decision, EngineInput, Selector,
-                                 SelectorConfig, operating_state, refinement_moves)
+from h2df_agent.selector import (FALLBACK, HOLD, NEAR_LIMIT, SELECTOR_OBJECTIVE, STEADY, TRANSIENT, Decision,
+                                 EngineInput, Selector, SelectorConfig, operating_state, refinement_moves)
 from h2df_agent.shield import bound_and_rate_limit
 from h2df_common import signals
 from h2df_common.bag import message_class
@@ -310,7 +310,7 @@ def test_predicted_costs_rank_the_agents_and_explain_the_choice(plant, fallback,
     observer = GruObserver(plant)
     observer.resync(engine.applied[None], engine.outputs[:1])
     predicted = np.concatenate([observer.predict(more[None]), observer.predict(less[None])])
-    terms = Objective()(np.full(2, request), predicted, np.array([more, less]), engine.applied[None])
+    terms = Objective(SELECTOR_OBJECTIVE)(np.full(2, request), predicted, np.array([more, less]), engine.applied[None])
     np.testing.assert_allclose(decision.costs, terms["staging"] - terms.total, rtol=1e-9)
 
 
@@ -337,13 +337,14 @@ def refinement_costs(plant, engine: EngineInput, chosen: np.ndarray, request: fl
                                                                                               np.ndarray]:
     """Every actuation the refinement of ``chosen`` tries at a fresh selector's first decision (the candidate first,
     then its neighbours, shielded), their one-step predictions and their costs, computed here from the definition:
-    the training reward without the staging bonus, the change measured from ``chosen``."""
+    the selector's cost (the reward with SELECTOR_OBJECTIVE's weights, without the staging bonus), the change
+    measured from ``chosen``."""
     moves = refinement_moves(SelectorConfig())
     tried = np.vstack([chosen, bound_and_rate_limit(chosen + moves, engine.applied).actuation])
     observer = GruObserver(plant)
     observer.resync(engine.applied[None], engine.outputs[:1])
     predicted = np.concatenate([observer.predict(u[None]) for u in tried])
-    terms = Objective()(np.full(len(tried), request), predicted, tried, chosen[None])
+    terms = Objective(SELECTOR_OBJECTIVE)(np.full(len(tried), request), predicted, tried, chosen[None])
     return tried, predicted, terms["staging"] - terms.total
 
 

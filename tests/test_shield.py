@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from h2df_agent.shield import (CLIPPED_BOUNDS, NON_FINITE, RATE_LIMITED, action_to_actuation, actuation_to_action,
-                               bound_and_rate_limit)
+from h2df_agent.shield import (CLIPPED_BOUNDS, INCREMENT_DEAD_ZONE, NON_FINITE, RATE_LIMITED, action_to_actuation,
+                               actuation_to_action, bound_and_rate_limit, increment_to_actuation)
 from h2df_common import signals
 from h2df_common.bag import message_class
 from hypothesis import given, settings
@@ -35,6 +35,21 @@ def test_actuation_to_action_inverts_action_to_actuation(action):
     np.testing.assert_allclose(actuation_to_action(actuation), action, rtol=0, atol=1e-12)
     np.testing.assert_allclose(action_to_actuation(actuation_to_action(actuation)), actuation, rtol=1e-12, atol=0)
     np.testing.assert_array_equal(actuation_to_action(np.array([LOWER, UPPER])), [[-1.0] * 4, [1.0] * 4])
+
+
+def test_an_increment_inside_the_dead_zone_holds_and_a_full_one_is_still_a_full_step():
+    zoned = INCREMENT_DEAD_ZONE > 0
+    assert zoned.any() and (INCREMENT_DEAD_ZONE < 0.5).all()
+    inside = np.where(zoned, 0.999 * INCREMENT_DEAD_ZONE, 0.0)
+    np.testing.assert_array_equal(increment_to_actuation(inside, BASE), BASE)   # the answer to scatter: no move
+    np.testing.assert_array_equal(increment_to_actuation(-inside, BASE), BASE)
+    for full in (1.0, -1.0):
+        np.testing.assert_allclose(increment_to_actuation(np.full(4, full), BASE), BASE + full * STEP, rtol=1e-15)
+    half = increment_to_actuation(np.full(4, 0.5), BASE) - BASE
+    np.testing.assert_allclose(half, (0.5 - INCREMENT_DEAD_ZONE) / (1.0 - INCREMENT_DEAD_ZONE) * STEP, rtol=1e-12)
+    np.testing.assert_allclose(half[~zoned], 0.5 * STEP[~zoned], rtol=1e-12)   # without a dead zone: linear
+    beyond = increment_to_actuation(np.full((3, 4), 0.5), np.tile(BASE, (3, 1))) - BASE
+    assert beyond.shape == (3, 4) and (beyond > 0).all()
 
 
 def test_a_small_change_inside_the_bounds_passes_unchanged():

@@ -63,7 +63,9 @@ READ_VERSIONS = (1, 2)
 ALGORITHMS = ("ppo", "td3")
 ACTIVATIONS = ("tanh", "relu", "identity")
 ACTION_MAPPINGS = {ABSOLUTE: "actuation = lower + (action + 1) / 2 * (upper - lower), action in [-1, 1]",
-                   INCREMENT: "actuation = last applied actuation + action * max_step, action in [-1, 1]"}
+                   INCREMENT: "actuation = last applied actuation + step * max_step, action in [-1, 1], step the "
+                              "action through each actuator's dead zone d (0 where |action| <= d, else "
+                              "sign(action) * (|action| - d) / (1 - d)), d = h2df_agent.shield.INCREMENT_DEAD_ZONE"}
 
 REMEDY = "re-export the policy with `h2df agent train` (it writes RUN_DIR/policy/)"
 

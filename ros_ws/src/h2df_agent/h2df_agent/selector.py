@@ -37,7 +37,10 @@ of a candidate is the negative of the training reward (``h2df_agent.objective``,
 without the staging bonus, a step function that would make ties jumpy)
 for the request of k+1 and the GRU's one-step prediction under it: the
 tracking error, MPRR, emissions, effort and its change from the applied
-actuation. The prediction is corrected for what the model gets wrong (the
+actuation, with the diesel injector's effort weighed as the hydrogen-leaning
+agent is trained (:data:`SELECTOR_OBJECTIVE`): of candidates that track alike,
+the one with less diesel, whose load the fast hydrogen injector can shed when
+the request falls. The prediction is corrected for what the model gets wrong (the
 disturbance estimate: measured minus predicted outputs, an exponential mean
 over ``disturbance_cycles``, added to every candidate's prediction of k+1, as
 an offset-free MPC estimates its disturbance), so that a plant the model does
@@ -387,17 +390,23 @@ _CLIP_AND_RATE = (Actuation.SHIELD_CLIPPED_BOUNDS, Actuation.SHIELD_RATE_LIMITED
 _NO_PREDICTION = np.full(len(OUTPUTS), np.nan)
 
 
+SELECTOR_OBJECTIVE = ObjectiveConfig(r_actuators=(0.1, 0.01, 0.01, 0.0))
+"""The weights of the predicted cost: the training reward's, the diesel injector's effort weight tenfold (that of
+``docs/policies/ppo_h2.yaml``). With the reward's own, a hold at 7.3 bar went to whichever agent the one-step cost
+favoured by a hair, and the agent holding 0.43 ms of diesel met a step down to 3 bar 20 cycles later than the one
+holding 0.29 (docs/control.md, "The hydrogen injector's dead zone")."""
+
+
 class Selector:
     """The cascade over ``config.agents`` with the shield, the GRU's one-step check and the fallback map.
 
     ``observer_model`` is the GRU plant model that predicts; ``fallback_map``
-    the safe map; ``objective`` the weights of the predicted cost (the
-    agents' training reward). One instance follows one engine: call
+    the safe map; ``objective`` the weights of the predicted cost. One instance follows one engine: call
     :meth:`decide` once per engine cycle, in cycle order.
     """
 
     def __init__(self, config: SelectorConfig, observer_model: GruPlant, fallback_map: FallbackMap,
-                 objective: ObjectiveConfig = ObjectiveConfig()) -> None:
+                 objective: ObjectiveConfig = SELECTOR_OBJECTIVE) -> None:
         self.config = config
         self.fallback_map = fallback_map
         self.observer = GruObserver(observer_model, 1)

@@ -11,7 +11,10 @@ A policy acts in ``[-1, 1]^4``, in one of two action modes (:data:`ACTION_MODES`
   per-cycle step to the last applied actuation (``last + action * max_step``):
   +1 is the largest step the rate limit allows, 0 holds. A policy acting so
   can neither ask for more than the actuator does in one cycle nor swing
-  across its range, and holding still is its simplest action.
+  across its range, and holding still is its simplest action. An actuator
+  with a dead zone (:data:`INCREMENT_DEAD_ZONE`) holds for an action inside
+  it and moves by the excess beyond it, rescaled so that +1 is still a full
+  step.
 
 :func:`to_actuation` maps either. :func:`bound_and_rate_limit`
 then makes a candidate actuation safe to apply after the last applied one:
@@ -67,13 +70,26 @@ def action_to_actuation(action: np.ndarray) -> np.ndarray:
     return ACTUATOR_LOWER + (np.asarray(action, dtype=float) + 1.0) * _HALF_RANGE
 
 
-def increment_to_actuation(action: np.ndarray, last_applied: np.ndarray) -> np.ndarray:
-    """A policy's action (..., 4) in [-1, 1] as a step from ``last_applied`` (..., 4): ``last + action * max_step``.
+INCREMENT_DEAD_ZONE = np.array([0.0, 0.0, 0.0, 0.05])
+"""Per actuator (signal order), the share of its rate limit that an increment action must exceed to move it: the
+hydrogen injector ignores the policy's answers to the engine's cycle-to-cycle scatter (docs/control.md, "The
+hydrogen injector's dead zone")."""
 
-    Values outside [-1, 1] step further than the rate limit (the shield limits
-    them). A new float64 array, message units.
+_DEAD_ZONE_SLOPE = 1.0 / (1.0 - INCREMENT_DEAD_ZONE)
+
+
+def increment_to_actuation(action: np.ndarray, last_applied: np.ndarray) -> np.ndarray:
+    """A policy's action (..., 4) in [-1, 1] as a step from ``last_applied`` (..., 4): ``last + step * max_step``.
+
+    ``step`` is the action through each actuator's dead zone ``d``
+    (:data:`INCREMENT_DEAD_ZONE`): 0 where ``|action| <= d``, else
+    ``sign(action) * (|action| - d) / (1 - d)``, so that 0 holds and +-1 is a
+    full step. Values outside [-1, 1] step further than the rate limit (the
+    shield limits them). A new float64 array, message units.
     """
-    return np.asarray(last_applied, dtype=float) + np.asarray(action, dtype=float) * ACTUATOR_MAX_STEP
+    action = np.asarray(action, dtype=float)
+    step = np.sign(action) * np.maximum(np.abs(action) - INCREMENT_DEAD_ZONE, 0.0) * _DEAD_ZONE_SLOPE
+    return np.asarray(last_applied, dtype=float) + step * ACTUATOR_MAX_STEP
 
 
 def to_actuation(mode: str, action: np.ndarray, last_applied: np.ndarray) -> np.ndarray:
@@ -82,18 +98,6 @@ def to_actuation(mode: str, action: np.ndarray, last_applied: np.ndarray) -> np.
         return action_to_actuation(action)
     if mode == INCREMENT:
         return increment_to_actuation(action, last_applied)
-    raise ValueError(f"action mode {mode!r} is not one of {', '.join(ACTION_MODES)}")
-
-
-def to_action(mode: str, actuation: np.ndarray, last_applied: np.ndarray) -> np.ndarray:
-    """The action in ``mode`` that :func:`to_actuation` maps onto ``actuation`` after ``last_applied``.
-
-    For controllers that give actuation (the NMPC, the cascade) in a loop that takes actions.
-    """
-    if mode == ABSOLUTE:
-        return actuation_to_action(actuation)
-    if mode == INCREMENT:
-        return (np.asarray(actuation, dtype=float) - np.asarray(last_applied, dtype=float)) / ACTUATOR_MAX_STEP
     raise ValueError(f"action mode {mode!r} is not one of {', '.join(ACTION_MODES)}")
 
 
