@@ -92,6 +92,7 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
     """Run one node of the relay until the stop index passed through it; the source and the recorder write what
     they measured as JSON to ``out``."""
     import rclpy
+    from h2df_common.graph import ACK_TIMEOUT_S, wait_for_acks
     from h2df_common.graph import CYCLE_QOS as qos   # the graph's cycle topics' QoS
     from std_msgs.msg import Float64MultiArray
 
@@ -193,9 +194,9 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
         out.write_text(json.dumps({key: state[key] for key in ("seconds", "resent", "stalled_at")}))
     elif role == "recorder":
         out.write_text(json.dumps({topic: len(seen[topic]) for topic in TOPICS}))
-    executor.shutdown()
-    node.destroy_node()
-    rclpy.try_shutdown()
+    wait_for_acks(node, ACK_TIMEOUT_S)   # the stop index reached whom it was for; then exit as the graph's nodes do
+    executor.shutdown()                  # (h2df_common.graph.run_node): without DDS teardown, which can deadlock
+    os._exit(0)                          # (eProsima/Fast-DDS#6502; it hung an agent of the quick relay once)
 
 
 def relay(executor: str, agents: int, cycles: int, folder: pathlib.Path) -> dict:

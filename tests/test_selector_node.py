@@ -95,7 +95,8 @@ def run_graph(selector_parameters: dict, agents: dict[str, AgentFunction], cycle
                 assert wait_until(lambda: plant.poll() is not None, 120.0, lambda: (probe.spin(), during(probe))), \
                     (log_dir / "plant_node.log").read_text()
                 assert plant.returncode == 0
-                wait_until(lambda: len(probe.statuses) >= cycles, 5.0, probe.spin)   # the last decision
+                # the last decision: its status and its actuation, two topics whose messages come in either order
+                wait_until(lambda: len(probe.statuses) >= cycles and len(probe.actuations) >= cycles, 5.0, probe.spin)
     finally:
         probe.close()
     return probe
