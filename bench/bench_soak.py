@@ -85,13 +85,14 @@ class SoakConfig:
 
 
 def rss_mb(pid: int) -> float | None:
-    """The resident set of process ``pid`` in MB (``VmRSS``), or None once it has exited."""
+    """The resident set of process ``pid`` in MB (``VmRSS``), or None once it has exited (a zombie, exited and not
+    yet reaped, has a status without ``VmRSS``)."""
     try:
         status = pathlib.Path(f"/proc/{pid}/status").read_text()
     except (FileNotFoundError, ProcessLookupError):
         return None
-    kilobytes = next(int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS:"))
-    return kilobytes / 1024.0
+    kilobytes = next((int(line.split()[1]) for line in status.splitlines() if line.startswith("VmRSS:")), None)
+    return None if kilobytes is None else kilobytes / 1024.0
 
 
 class RssSampler:
