@@ -128,7 +128,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from h2df_common.bag import message_class
@@ -390,7 +390,8 @@ _CLIP_AND_RATE = (Actuation.SHIELD_CLIPPED_BOUNDS, Actuation.SHIELD_RATE_LIMITED
 _NO_PREDICTION = np.full(len(OUTPUTS), np.nan)
 
 
-SELECTOR_OBJECTIVE = ObjectiveConfig(r_actuators=(0.1, 0.01, 0.01, 0.0))
+_REWARD = ObjectiveConfig()
+SELECTOR_OBJECTIVE = replace(_REWARD, r_actuators=(10.0 * _REWARD.r_actuators[0], *_REWARD.r_actuators[1:]))
 """The weights of the predicted cost: the training reward's, the diesel injector's effort weight tenfold (that of
 ``docs/policies/ppo_h2.yaml``). With the reward's own, a hold at 7.3 bar went to whichever agent the one-step cost
 favoured by a hair, and the agent holding 0.43 ms of diesel met a step down to 3 bar 20 cycles later than the one
