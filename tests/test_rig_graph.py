@@ -19,6 +19,8 @@ import pytest
 import rclpy
 from h2df_agent.reference import read_bag_reference
 from h2df_agent.selector import FALLBACK, OPERATING_STATES, SelectorConfig
+from h2df_mabx_bridge.bridge_node import DIAGNOSTIC_NAME as LINK_STATUS
+from h2df_mabx_bridge.virtual_mabx import DIAGNOSTIC_NAME as VIRTUAL_MABX_STATUS
 from h2df_bringup.processes import ros_args
 from h2df_bringup.rig.plan import (START_ORDER, RigConfig, Role, parse_overrides, plan_graph, read_params_file,
                                    shipped_params_file)
@@ -26,9 +28,10 @@ from h2df_bringup.rig.run import CONFIG_FILE, RigRun
 from h2df_msgs.msg import EngineCycle, LoadReference
 from h2df_common import signals
 from h2df_common.bag import BagWriter, message_class, read_messages
+from h2df_common.diagnostics import values_of
 from h2df_common.graph import CYCLE_QOS
-from h2df_common.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC,
-                               SELECTOR_STATUS_TOPIC, resolved)
+from h2df_common.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES,
+                               REFERENCE_TOPIC, SELECTOR_STATUS_TOPIC, resolved)
 from h2df_training import cli
 from h2df_training.report import report_run
 from h2df_training.validation import ValidationConfig
@@ -367,6 +370,17 @@ def test_commands_reach_the_virtual_mabx_over_udp(virtual_mabx):
         np.testing.assert_allclose([getattr(cycles[k], f) for f in signals.ACTUATOR_FIELDS],
                                    [getattr(commands[k], f) for f in signals.ACTUATOR_FIELDS], rtol=1e-6)
     assert metrics["plant_fallback_cycles"] == 0
+
+
+@pytest.mark.graph
+def test_the_bag_ends_with_the_final_counters_of_both_ends_of_the_link(virtual_mabx):
+    """Each end publishes its status once more as it stops, whenever its once-a-second status came last."""
+    run_dir, _ = virtual_mabx
+    last = {array.status[0].name: values_of(array) for array in messages(run_dir, DIAGNOSTICS_TOPIC)}
+    assert int(last[VIRTUAL_MABX_STATUS]["cycles"]) == CYCLES
+    assert int(last[VIRTUAL_MABX_STATUS]["commands_applied"]) == CYCLES - 1   # every cycle after the first
+    assert int(last[LINK_STATUS]["accepted"]) == CYCLES
+    assert int(last[LINK_STATUS]["commands_sent"]) == CYCLES - 1   # it stops before answering its last cycle
 
 
 @pytest.mark.graph

@@ -237,9 +237,10 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     cycles). The first signal ends the spin after the callback that runs; every
     later one, also one that lands during the shutdown (a terminal's Ctrl-C
     reaches a node under ``ros2 launch`` twice), is ignored. A node that
-    publishes from a thread of its own (the bridge's receive loop) stops it
-    first (``stop_producing``), so that nothing is published after the wait
-    that follows. The node then waits
+    works in a thread of its own (the bridge's receive loop, the virtual
+    MABX's server) stops it first and publishes its last status
+    (``stop_producing``), so that nothing is published after the wait that
+    follows and the bag ends with the node's final counters. The node then waits
     until its subscribers acknowledged what it published (at most
     :data:`ACK_TIMEOUT_S`), with ``drain`` takes the messages already on their
     way to it until none came for :data:`DRAIN_QUIET_S` (at most

@@ -1,5 +1,6 @@
 """The virtual MABX as a ROS node: the server of :mod:`h2df_mabx_bridge.virtual_mabx` in a thread of its own, its
-options as parameters and its status on ``/diagnostics`` once a second; after ``cycles`` (when not 0) it exits with
+options as parameters and its status on ``/diagnostics`` once a second, and once more as it stops (the bag ends
+with its final counters); after ``cycles`` (when not 0) it exits with
 status 0, which ends a rig run or a launch, unless ``idle_when_finished`` (then it answers with heartbeats until
 stopped, as an idle MABX does)::
 
@@ -49,10 +50,13 @@ class VirtualMabxNode(Node):
         self._diagnostics.publish(Health(level, message, status))
 
     def stop_server(self) -> None:
-        """Stop the server's thread, which closes its socket; the last thing the node does."""
+        """Stop the server's thread, which closes its socket, then publish its status once more: the last one holds
+        the final counters, whenever the last of the once-a-second ones came."""
         self._stop.set()
         self._thread.join()
+        if self.context.ok():   # not after the last cycle: _finish published it and shut the node down
+            self._publish_status()
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(VirtualMabxNode, args, release=VirtualMabxNode.stop_server)
+    run_node(VirtualMabxNode, args, stop_producing=VirtualMabxNode.stop_server)
