@@ -39,6 +39,7 @@ from dataclasses import asdict, dataclass
 
 import matplotlib
 import numpy as np
+from h2df_agent.selector_node import DIAGNOSTIC_NAME as SELECTOR
 from h2df_bringup.rig.plan import RigConfig, plan_graph
 from h2df_bringup.rig.run import RigRun
 from h2df_mabx_bridge.bridge_node import DIAGNOSTIC_NAME as BRIDGE
@@ -60,8 +61,6 @@ from matplotlib import pyplot as plt  # noqa: E402  (after choosing the non-inte
 GOALS = {"rss_growth_mb": 10.0, "held_cycles": 0, "loop_latency_p99_change": 0.2}
 """RSS growth per node over the run, held cycles, and the loop latency's p99 in the last window against the first
 (a fraction: 0.2 is within 20 %)."""
-SELECTOR = "h2df_agent: selector"
-"""The selector's name on /diagnostics."""
 EngineCycle = message_class(MESSAGE_TYPES[ENGINE_CYCLE_TOPIC])
 
 

@@ -38,6 +38,7 @@ from functools import cached_property
 import numpy as np
 import pytest
 from h2df_agent.selector import FALLBACK
+from h2df_agent.selector_node import DIAGNOSTIC_NAME as SELECTOR
 from h2df_bringup.rig.plan import RigConfig, plan_graph
 from h2df_bringup.rig.run import CONFIG_FILE, RigRun
 from h2df_mabx_bridge.bridge_node import DIAGNOSTIC_NAME as BRIDGE
@@ -52,8 +53,6 @@ pytestmark = pytest.mark.graph
 
 EngineCycle = message_class(MESSAGE_TYPES[ENGINE_CYCLE_TOPIC])
 DiagnosticStatus = message_class("diagnostic_msgs/msg/DiagnosticStatus")
-SELECTOR = "h2df_agent: selector"
-"""The selector's name on /diagnostics."""
 LEVELS = {"WARN": DiagnosticStatus.WARN, "ERROR": DiagnosticStatus.ERROR}
 """The /diagnostics levels a fault may show with (the rosbags constants, ints like the levels it reads)."""
 AGENTS = ("ppo", "td3")

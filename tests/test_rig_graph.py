@@ -19,6 +19,7 @@ import pytest
 import rclpy
 from h2df_agent.reference import read_bag_reference
 from h2df_agent.selector import FALLBACK, OPERATING_STATES, SelectorConfig
+from h2df_agent.selector_node import DIAGNOSTIC_NAME as SELECTOR_STATUS
 from h2df_mabx_bridge.bridge_node import DIAGNOSTIC_NAME as LINK_STATUS
 from h2df_mabx_bridge.virtual_mabx import DIAGNOSTIC_NAME as VIRTUAL_MABX_STATUS
 from h2df_bringup.processes import ros_args
@@ -373,10 +374,12 @@ def test_commands_reach_the_virtual_mabx_over_udp(virtual_mabx):
 
 
 @pytest.mark.graph
-def test_the_bag_ends_with_the_final_counters_of_both_ends_of_the_link(virtual_mabx):
-    """Each end publishes its status once more as it stops, whenever its once-a-second status came last."""
+def test_the_bag_ends_with_every_nodes_final_counters(virtual_mabx):
+    """Each node publishes its status once more as it stops, whenever its once-a-second status came last."""
     run_dir, _ = virtual_mabx
     last = {array.status[0].name: values_of(array) for array in messages(run_dir, DIAGNOSTICS_TOPIC)}
+    decisions = messages(run_dir, SELECTOR_STATUS_TOPIC)
+    assert int(last[SELECTOR_STATUS]["last_cycle"]) == max(status.cycle for status in decisions)
     assert int(last[VIRTUAL_MABX_STATUS]["cycles"]) == CYCLES
     assert int(last[VIRTUAL_MABX_STATUS]["commands_applied"]) == CYCLES - 1   # every cycle after the first
     assert int(last[LINK_STATUS]["accepted"]) == CYCLES

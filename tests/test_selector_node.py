@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
+from h2df_agent.selector_node import DIAGNOSTIC_NAME as SELECTOR_STATUS
 from h2df_msgs.msg import Actuation, EngineCycle, PolicyAction, SelectorStatus
 from h2df_common import signals
 from h2df_common.graph import (ACTUATION_TOPIC, CANDIDATE_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC,
@@ -134,7 +135,7 @@ def test_without_agents_the_fallback_drives_every_cycle(tmp_path):
     assert all(a.source == Actuation.SOURCE_FALLBACK and a.agent == "" for a in probe.actuations[-len(driven):])
     assert all(np.isfinite([s.predicted_imep_bar, s.predicted_nox_ppm]).all() and s.turnaround_us > 0
                for s in driven)
-    reports = [d.status[0] for d in probe.diagnostics if d.status and d.status[0].name == "h2df_agent: selector"]
+    reports = [d.status[0] for d in probe.diagnostics if d.status and d.status[0].name == SELECTOR_STATUS]
     assert reports and any(v.key == "cycles_fallback" and int(v.value) > 0 for r in reports for v in r.values)
 
 

@@ -87,7 +87,7 @@ class AgentNode(Node):
         self._diagnostics = DiagnosticsPublisher(self, f"h2df_agent: agent_{self._agent}", self._artifact)
         self.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, self._on_engine_cycle, CYCLE_QOS)
         self.create_subscription(LoadReference, REFERENCE_TOPIC, self._on_reference, CYCLE_QOS)
-        self.create_timer(1.0, self._publish_diagnostics)
+        self.create_timer(1.0, self.publish_status)
         described = ", ".join(f"{key} {value}" for key, value in controller.diagnostics().items())
         self.get_logger().info(
             f"agent {self._agent}: {self._artifact} ({described})"
@@ -156,9 +156,9 @@ class AgentNode(Node):
         self._non_finite_reported = self._core.counters.non_finite_inputs
         text = f"dropped {what}: not finite; no candidate from it, resynchronising at the next good cycle"
         self.get_logger().warning(text, throttle_duration_sec=1.0)
-        self._publish_diagnostics(WARN, text)
+        self.publish_status(WARN, text)
 
-    def _publish_diagnostics(self, level: int | None = None, text: str | None = None) -> None:
+    def publish_status(self, level: int | None = None, text: str | None = None) -> None:
         """The counters and the controller's values; by default OK (WARN while a fault is injected)."""
         if level is None:
             level = WARN if self._fault else OK
@@ -174,7 +174,7 @@ class AgentNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(AgentNode, args, cycle_critical=True)
+    run_node(AgentNode, args, cycle_critical=True, last_status=AgentNode.publish_status)
 
 
 if __name__ == "__main__":

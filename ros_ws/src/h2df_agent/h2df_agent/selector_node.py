@@ -46,6 +46,8 @@ from h2df_agent.policy import plant_sha256
 from h2df_agent.selector import OPERATING_STATES, EngineInput, Selector, SelectorConfig
 from h2df_agent.selector_core import Decided, SelectorCore, inputs_record
 
+DIAGNOSTIC_NAME = "h2df_agent: selector"
+"""The name of its status on /diagnostics."""
 DEFAULT_DEADLINE_S = 0.04
 """Half an engine cycle (0.08 s)."""
 CONFIG_PARAMETERS = {
@@ -110,7 +112,7 @@ class SelectorNode(Node):
 
         self._actuation = self.create_publisher(Actuation, ACTUATION_TOPIC, CYCLE_QOS)
         self._status = self.create_publisher(SelectorStatus, SELECTOR_STATUS_TOPIC, CYCLE_QOS)
-        self._diagnostics = DiagnosticsPublisher(self, "h2df_agent: selector", "selector")
+        self._diagnostics = DiagnosticsPublisher(self, DIAGNOSTIC_NAME, "selector")
         self.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, self._on_engine_cycle, CYCLE_QOS)
         self.create_subscription(LoadReference, REFERENCE_TOPIC, self._on_reference, CYCLE_QOS)
         self.create_subscription(PolicyAction, CANDIDATE_TOPIC, self._on_candidate, CYCLE_QOS)
@@ -118,7 +120,7 @@ class SelectorNode(Node):
         self._deadline = self.create_timer(deadline_s, self._on_deadline, clock=Clock(clock_type=ClockType.STEADY_TIME),
                                            autostart=False)
         self._armed_ns: int | None = None
-        self.create_timer(1.0, self._publish_diagnostics)
+        self.create_timer(1.0, self.publish_status)
         self.add_on_set_parameters_callback(self._on_set_parameters)
 
         verified_with = fallback_map.spec["plant"]
@@ -196,14 +198,15 @@ class SelectorNode(Node):
         status.header.stamp = stamp
         self._status.publish(status)
         if decided.switched_to_fallback:
-            self._publish_diagnostics()
+            self.publish_status()
 
-    def _publish_diagnostics(self) -> None:
+    def publish_status(self) -> None:
+        """The selector's counts and latest decision on /diagnostics now (once a second, and once more as it stops)."""
         self._diagnostics.publish(self._core.health())
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(SelectorNode, args, cycle_critical=True)
+    run_node(SelectorNode, args, cycle_critical=True, last_status=SelectorNode.publish_status)
 
 
 if __name__ == "__main__":

@@ -223,6 +223,7 @@ class StopRequest:
 
 def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle_critical: bool = False,
              drain: bool = False, stop_producing: Callable[[Node], None] | None = None,
+             last_status: Callable[[Node], None] | None = None,
              release: Callable[[Node], None] | None = None) -> None:
     """Create the node, run it until it is stopped, and exit: status 0; 2 if it could not be made; 1 if the graph its
     :class:`StartGate` waited for did not come.
@@ -237,10 +238,11 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     cycles). The first signal ends the spin after the callback that runs; every
     later one, also one that lands during the shutdown (a terminal's Ctrl-C
     reaches a node under ``ros2 launch`` twice), is ignored. A node that
-    works in a thread of its own (the bridge's receive loop, the virtual
-    MABX's server) stops it first and publishes its last status
-    (``stop_producing``), so that nothing is published after the wait that
-    follows and the bag ends with the node's final counters. The node then waits
+    publishes from a thread of its own (the bridge's receive loop) stops it
+    first (``stop_producing``), so that nothing is published after the wait
+    that follows. A node that publishes its status once a second publishes
+    it once more (``last_status``), so that the bag ends with its final
+    counters whenever the last of the periodic ones came. The node then waits
     until its subscribers acknowledged what it published (at most
     :data:`ACK_TIMEOUT_S`), with ``drain`` takes the messages already on their
     way to it until none came for :data:`DRAIN_QUIET_S` (at most
@@ -279,7 +281,9 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
             executor.spin_once(timeout_sec=WAKE_S)
         if stop_producing is not None:
             stop_producing(node)
-        if rclpy.ok():
+        if rclpy.ok():   # not after a source ran its cycles: it published its last status as it finished
+            if last_status is not None:
+                last_status(node)
             _settle(node, executor if drain else None)
     except ExternalShutdownException:
         pass

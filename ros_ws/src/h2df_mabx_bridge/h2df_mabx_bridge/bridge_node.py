@@ -136,7 +136,7 @@ class BridgeNode(Node):
         """The last cycle is out: every subscriber acknowledged it, the receive loop ends, the node shuts down."""
         self.get_logger().info(f"forwarded cycle {self._last_cycle}, the last of {self._n_cycles}; done")
         self._stop.set()
-        self._publish_final_health()
+        self.publish_status()
         finish(self)
 
     def _publish_health(self, health: Health, changed: bool) -> None:
@@ -146,21 +146,19 @@ class BridgeNode(Node):
             self.get_logger().info(f"MABX talking again: {health.message}")
         self._diagnostics.publish(health)
 
+    def publish_status(self) -> None:
+        """The link's health on /diagnostics now (the receive loop publishes it once a second)."""
+        self._diagnostics.publish(self._core.health(self._core.now()))
+
     def stop_receiving(self) -> None:
-        """End the receive loop, then publish the link's health once more: no cycle is published after this returns,
-        and the last status holds the final counters."""
+        """End the receive loop: no cycle is published after this returns."""
         self._stop.set()
         self._thread.join()
-        if self.context.ok():   # not after the last cycle: _finish published it and shut the node down
-            self._publish_final_health()
-
-    def _publish_final_health(self) -> None:
-        self._diagnostics.publish(self._core.health(self._core.now()))
 
 
 def main(args: list[str] | None = None) -> None:
     # stopped, it forwards no report after its subscribers acknowledged the last one
-    run_node(BridgeNode, args, stop_producing=BridgeNode.stop_receiving)
+    run_node(BridgeNode, args, stop_producing=BridgeNode.stop_receiving, last_status=BridgeNode.publish_status)
 
 
 if __name__ == "__main__":

@@ -31,16 +31,17 @@ class VirtualMabxNode(Node):
         self._server, self._stop, self._thread = start_server(config, until_finished=config.cycles > 0 and not idle,
                                                               on_finished=self._finish)
         self._diagnostics = DiagnosticsPublisher(self, DIAGNOSTIC_NAME, "virtual_mabx %s:%d" % self._server.address)
-        self.create_timer(1.0, self._publish_status)
+        self.create_timer(1.0, self.publish_status)
         self.get_logger().info(describe(self._server))
 
     def _finish(self) -> None:
         """The last cycle ran (from the server's thread): the status once more, then the node ends."""
-        self._publish_status()
+        self.publish_status()
         self.get_logger().info(f"ran {self._server.config.cycles} cycles; done")
         finish(self)
 
-    def _publish_status(self) -> None:
+    def publish_status(self) -> None:
+        """The server's status on /diagnostics now."""
         status = self._server.status()
         level = OK if status["host_link"] == "ok" else WARN
         message = (f"{status['cycles']} cycles, {status['fallback_cycles']} on the base calibration, "
@@ -50,13 +51,10 @@ class VirtualMabxNode(Node):
         self._diagnostics.publish(Health(level, message, status))
 
     def stop_server(self) -> None:
-        """Stop the server's thread, which closes its socket, then publish its status once more: the last one holds
-        the final counters, whenever the last of the once-a-second ones came."""
+        """Stop the server's thread, which closes its socket; the last thing the node does."""
         self._stop.set()
         self._thread.join()
-        if self.context.ok():   # not after the last cycle: _finish published it and shut the node down
-            self._publish_status()
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(VirtualMabxNode, args, stop_producing=VirtualMabxNode.stop_server)
+    run_node(VirtualMabxNode, args, last_status=VirtualMabxNode.publish_status, release=VirtualMabxNode.stop_server)

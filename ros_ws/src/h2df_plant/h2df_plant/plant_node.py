@@ -101,7 +101,7 @@ class PlantNode(Node):
         self._ignored_actuations = 0
         self._tick_timer = None
         self._gate = StartGate(self, self._publisher, self._start)
-        self.create_timer(1.0, self._publish_diagnostics)
+        self.create_timer(1.0, self.publish_status)
         self.get_logger().info(f"mode {mode}, clock {self._clock_mode}; cycle 0 once the graph is ready")
 
     def _start(self) -> None:
@@ -155,12 +155,13 @@ class PlantNode(Node):
             self._finish()
 
     def _finish(self) -> None:
-        self._publish_diagnostics()
+        self.publish_status()
         if self._tick_timer is not None:
             self._tick_timer.cancel()
         finish(self)
 
-    def _publish_diagnostics(self) -> None:
+    def publish_status(self) -> None:
+        """The plant's counters on /diagnostics now (once a second, and once more as it stops)."""
         waiting = None if self._gate.open else self._gate.waiting_for()
         self._diagnostics.publish(Health(
             OK if waiting is None else WARN, "running" if waiting is None else f"waiting for {waiting}",
@@ -169,7 +170,7 @@ class PlantNode(Node):
 
 
 def main(args: list[str] | None = None) -> None:
-    run_node(PlantNode, args)
+    run_node(PlantNode, args, last_status=PlantNode.publish_status)
 
 
 if __name__ == "__main__":
