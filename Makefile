@@ -26,7 +26,7 @@ help:
 	@echo "              keep the run in docs/bench/ and docs/comparison/ and rewrite the README's results"
 	@echo "make plant-model - re-fit the shipped GRU plant on Test_502 (about 10 minutes) and ship it"
 	@echo "make policies - re-train the shipped PPO, TD3 and PPO-H2 policies on the shipped plant and the published model"
-	@echo "              (about 15 minutes) and ship them"
+	@echo "              (about 20 minutes) and ship them"
 	@echo "make sample-efficiency - learning curves, 3 seeds, with the rate-aware and the paper's observation (about 40 min)"
 	@echo "make fallback-map - re-fit the shipped fallback map on Test_502 against the shipped plant (seconds) and ship it"
 	@echo "make clean  - remove .venv and the workspace build"
@@ -95,7 +95,7 @@ plant-model: setup
 SHIPPED_FALLBACK_MAP := ros_ws/src/h2df_agent/h2df_agent/data/fallback_map
 SHIPPED_POLICIES := ros_ws/src/h2df_agent/h2df_agent/data/policies
 # The policies train on the shipped plant and the published MATLAB model (imported from the data), each engine of the
-# batch on one of them in turn; the shipped plant observes. PPO about 5 minutes, TD3 about 8 on an idle 2-core machine.
+# batch on one of them in turn; the shipped plant observes. Each takes about 6 minutes on an idle 2-core machine.
 # ppo_h2, the cascade's third agent, is PPO with the reward of docs/policies/ppo_h2.yaml (docs/control.md).
 PUBLISHED_MODEL = $$H2DF_DATA_DIR/matlab_reference_model
 policies: setup
