@@ -464,9 +464,10 @@ def test_the_measured_variability_tightens_the_limit_check(plant, fallback):
     # the mean of a log-normal scatter lies above its median, the model's prediction: a disturbance of about
     # 4.6 x (exp(0.3^2 / 2) - 1) = 0.2 bar/deg, which the limit subtracts
     assert applied.disturbance[3] == pytest.approx(0.2, abs=0.15)
-    assert applied.limit[3] == pytest.approx(15.0 * np.exp(-2.0 * applied.variability[3]) - applied.disturbance[3])
+    assert applied.limit[3] == pytest.approx(15.0 * np.exp(-config.variability_z * applied.variability[3])
+                                             - applied.disturbance[3])
     np.testing.assert_allclose(selectors["no variability"].limit, ceiling)
-    # the held actuation's MPRR, about 4.6 bar/deg, passes two deviations (8.2) and not five (3.3)
+    # the held actuation's MPRR, about 4.6 bar/deg, passes the default three deviations (6.1) and not five (3.3)
     assert decisions["applied"].reason == decisions["no variability"].reason == "ppo passed"
     five = decisions["five deviations"]
     limit = selectors["five deviations"].limit[3]

@@ -91,8 +91,9 @@ cycle in three would. So a candidate passes only if its prediction corrected
 by the disturbance estimate, times ``exp(variability_z x s)``, stays under
 the hard limit too, ``s`` the standard deviation of each output's
 logarithmic error (measured over predicted, exponential means over
-``variability_cycles``): with ``s`` = 0.25 and z = 2, a mean MPRR of 9.1
-bar/deg, where one cycle in about 40 would still pass 15 if held there. On a
+``variability_cycles``): with ``s`` = 0.25 and z = 3, a mean MPRR of 7.1
+bar/deg, where one cycle in about 740 would still pass 15 if held there (at
+z = 2, 9.1 and one in 40: two soaks passed the limit so). On a
 plant the model matches (the GRU plant itself) ``s`` and the disturbance are
 zero, and only the margin checks. The check is written as a limit on the
 uncorrected prediction (:attr:`Selector.limit`), which the reason names
@@ -193,7 +194,7 @@ class SelectorConfig:
     margin: float = DEFAULT_MARGIN
     """A candidate passes only if every output of the GRU's one-step prediction is at most
     ``(1 - margin)`` x its hard limit."""
-    variability_z: float = 2.0
+    variability_z: float = 3.0
     """And only if every predicted output, corrected by the disturbance estimate, times ``exp(variability_z x s)``
     is at most its hard limit, ``s`` the standard deviation of the model's logarithmic error measured on this
     engine (below): the engine's cycle-to-cycle variability, which no one-step prediction foresees, kept that many
