@@ -96,14 +96,16 @@ SHIPPED_FALLBACK_MAP := ros_ws/src/h2df_agent/h2df_agent/data/fallback_map
 SHIPPED_POLICIES := ros_ws/src/h2df_agent/h2df_agent/data/policies
 # The policies train on the shipped plant and the published MATLAB model (imported from the data), each engine of the
 # batch on one of them in turn; the shipped plant observes. Each takes about 6 minutes on an idle 2-core machine.
-# ppo_h2, the cascade's third agent, is PPO with the reward of docs/policies/ppo_h2.yaml (docs/control.md).
+# PPO and TD3 train with the reward of docs/policies/ppo_td3.yaml (the hydrogen change weight 0.4); ppo_h2, the
+# cascade's third agent, is PPO with the reward of docs/policies/ppo_h2.yaml (docs/control.md).
 PUBLISHED_MODEL = $$H2DF_DATA_DIR/matlab_reference_model
 policies: setup
 	source env.sh && run=runs/policies-$$(date +%Y%m%d-%H%M%S) && \
 	h2df plant import-matlab $(PUBLISHED_MODEL)/Par_2024_0008_0008_0271.mat \
 	    $(PUBLISHED_MODEL)/2024_480_to_507_GRU_normalized_post.mat --out $$run/published_plant && \
 	for algo in ppo td3; do \
-	    h2df agent train --algo $$algo --seed 0 --training-plant $$run/published_plant --out $$run/$$algo || exit 1; \
+	    h2df agent train --algo $$algo --seed 0 --training-plant $$run/published_plant \
+	        --config docs/policies/ppo_td3.yaml --out $$run/$$algo || exit 1; \
 	done && \
 	h2df agent train --algo ppo --seed 0 --training-plant $$run/published_plant --config docs/policies/ppo_h2.yaml \
 	    --out $$run/ppo_h2 && \
