@@ -312,8 +312,9 @@ def agents(runs) -> FaultRun:
     fault_run = FaultRun(runs / "agents", events, after)
     last = max(stamped_before_kill(fault_run, "agent_td3", (c for c in fault_run.messages[CANDIDATE_TOPIC]
                                                             if c.agent == "td3")), key=lambda c: c.cycle)
-    events["td3 killed"] = last.answers_cycle
-    events["td3 gone"] = last.cycle + 1   # the first cycle without TD3
+    last_cycle = last_offered(fault_run, "td3", last.cycle)
+    events["td3 killed"] = last.answers_cycle + last_cycle - last.cycle
+    events["td3 gone"] = last_cycle + 1   # the first cycle without TD3
     events["td3 back"] = back(fault_run, "td3", events["td3 killed"])
     events["ppo back"] = back(fault_run, "ppo", events["ppo replaced"])
     return fault_run
@@ -370,6 +371,19 @@ def recorded_until(run: RigRun, cycle: int) -> None:
 def candidate_cycles(run: FaultRun, agent: str) -> list[int]:
     """The cycles ``agent`` offered a candidate for, as the bag has them."""
     return [c.cycle for c in run.messages[CANDIDATE_TOPIC] if c.agent == agent]
+
+
+def last_offered(run: FaultRun, agent: str, cycle: int) -> int:
+    """The last of the consecutive cycles from ``cycle`` that the selector had ``agent``'s candidate for (its
+    ``SelectorStatus.offered``): a dying agent's last candidate can reach the selector and not the recorder (a fresh
+    clone failed so: TD3 chosen for a cycle whose candidate the bag lacks)."""
+    def offered(k: int) -> bool:
+        status = run.statuses.get(k)
+        return status is not None and agent in status.candidates and \
+            bool(status.offered[list(status.candidates).index(agent)])
+    while offered(cycle + 1):
+        cycle += 1
+    return cycle
 
 
 def back(run: FaultRun, agent: str, killed_at: int) -> int:
