@@ -473,3 +473,41 @@ def test_the_measured_variability_tightens_the_limit_check(plant, fallback):
     limit = selectors["five deviations"].limit[3]
     assert five.chosen == FALLBACK and five.predicted[3] > limit
     assert five.rejections[0].startswith("predicted mprr") and f"> {limit:.4g} bar_per_deg" in five.rejections[0]
+
+
+def test_a_decision_prepared_input_by_input_is_the_decision_made_at_once(plant, fallback):
+    # the node weighs each input as it arrives (Selector.prepare) and decides when the last is in; validation
+    # decides from scratch. On a closed loop with a moving request, scattered MPRR (the variability and the
+    # disturbance at work), candidates in any order, a non-finite one, one replaced after it was weighed and a
+    # force set in between, both give the same decision every cycle, field by field.
+    rng = np.random.default_rng(11)
+    simulation = GruPlantSimulation(plant)
+    record = simulation.advance(None)
+    prepared, at_once = Selector(PREDICTED_COST, plant, fallback), Selector(PREDICTED_COST, plant, fallback)
+    sources = set()
+    for k in range(150):
+        measured = record.outputs * np.array([1.0, 1.0, 1.0, np.exp(0.2 * rng.standard_normal())])
+        request = 6.5 + 2.0 * np.sin(k / 15.0)
+        candidates = {name: record.applied + rng.uniform(-1.5, 1.5, 4) * STEP for name in ("ppo", "td3")}
+        if k % 17 == 0:
+            candidates["td3"] = np.full(4, np.nan)
+        engine = EngineInput(cycle=record.cycle, outputs=measured, applied=record.applied)
+        prepared.prepare(engine, None, {})
+        first, last = ("ppo", "td3") if k % 2 else ("td3", "ppo")
+        if k % 13 == 0:   # a candidate weighed, then replaced by a newer one of the same agent
+            prepared.prepare(engine, request, {first: candidates[first] + STEP})
+        prepared.prepare(engine, request, {first: candidates[first]})
+        force = "td3" if k % 29 == 5 else ""
+        prepared.force = at_once.force = force
+        expected = at_once.decide(EngineInput(record.cycle, measured, record.applied), request, candidates)
+        decision = prepared.decide(engine, request, candidates)
+        for name in ("actuation", "predicted", "costs"):
+            np.testing.assert_array_equal(getattr(decision, name), getattr(expected, name), err_msg=f"cycle {k}")
+        for item in dataclasses.fields(Decision):
+            if item.name not in ("actuation", "predicted", "costs"):
+                assert getattr(decision, item.name) == getattr(expected, item.name), f"cycle {k}: {item.name}"
+        sources.add((decision.chosen, "refined" in decision.reason, decision.operating_state))
+        record = simulation.advance(decision.actuation)
+    chosen = {chosen for chosen, _, _ in sources}
+    assert {"ppo", "td3"} <= chosen and any(refined for _, refined, _ in sources)
+    assert {state for _, _, state in sources} >= {STEADY, TRANSIENT}

@@ -107,10 +107,17 @@ choice can be checked from the bag.
 The prediction. A :class:`~h2df_agent.observation.GruObserver` runs beside
 the engine: each valid cycle it is stepped with the applied actuation and the
 measured IMEP, and it resynchronises (``GruObserver.resync``) after a gap in
-the cycle counter or an invalid cycle. Every actuation the cycle needs (the
-last one held, the fallback's, each finite candidate's after the shield) is
-predicted from the observer's state in one batched call of its model, which is
-what ``GruObserver.predict`` does for one.
+the cycle counter or an invalid cycle. The actuations the cycle needs are
+predicted from the observer's state in batched calls of its model (what
+``GruObserver.predict`` does for one): the last one held with the fallback's,
+and each finite candidate after the shield with its refinement's neighbours.
+
+Ahead of the decision (:meth:`Selector.prepare`). The work is per input: the
+observer's step needs engine cycle k, the held and fallback actuations its
+request, each candidate only itself. So the node prepares each input as it
+arrives, while the agents still compute, and the decision, once the last
+input is in, weighs that one candidate and picks; it is the same decision as
+one made from scratch (``decide`` alone, as in the closed-loop validation).
 
 The operating state (:func:`operating_state`), in this priority, reported in
 every decision and, with the ``operating_state`` arbitration, choosing the order:
@@ -391,6 +398,53 @@ _CLIP_AND_RATE = (Actuation.SHIELD_CLIPPED_BOUNDS, Actuation.SHIELD_RATE_LIMITED
 _NO_PREDICTION = np.full(len(OUTPUTS), np.nan)
 
 
+@dataclass(frozen=True)
+class _Evaluation:
+    """One agent's candidate weighed in one cycle: what :meth:`Selector.decide` needs of it."""
+
+    offered: np.ndarray
+    """(4,) the candidate as it arrived."""
+    actuation: np.ndarray | None
+    """(4,) after the shield; ``None``: not finite."""
+    flags: int
+    """The shield's ``SHIELD_*`` bits for it."""
+    predicted: np.ndarray
+    """(4,) the one-step prediction of k+1 under ``actuation``."""
+    cost: float
+    """Its predicted cost, its change counted from the applied actuation (``inf``: not finite)."""
+    violation: str
+    """``""`` if the prediction passes the limit check, else why not."""
+    refined: tuple[np.ndarray, np.ndarray] | None
+    """The cheaper neighbour that the refinement applies if it is chosen, with its prediction; ``None``: none."""
+
+
+@dataclass
+class _Cycle:
+    """What every candidate of one valid engine cycle is weighed against, with the candidates weighed so far."""
+
+    engine: EngineInput
+    reference: float
+    """The request for k+1 [bar]."""
+    force: str
+    """The force the cycle was weighed with."""
+    base: np.ndarray
+    """(4,) the actuation applied in k."""
+    fallback: np.ndarray
+    """(4,) the fallback map's actuation for the request, after the shield."""
+    fallback_flags: int
+    """The shield's ``SHIELD_*`` bits for it."""
+    predicted_fallback: np.ndarray
+    """(4,) the one-step prediction of k+1 under ``fallback``."""
+    state: str
+    """The operating state (from the measured outputs and the prediction with ``base`` held)."""
+    held_offset: bool
+    """A held offset discounts the change of the offset actuators (``change_scale``)."""
+    change_scale: np.ndarray | None
+    """(4,) the factors of each actuator's change weight while an offset is held; ``None``: none."""
+    evaluations: dict[str, _Evaluation] = field(default_factory=dict)
+    """Agent -> its candidate weighed."""
+
+
 _REWARD = ObjectiveConfig()
 SELECTOR_OBJECTIVE = replace(_REWARD, r_actuators=(10.0 * _REWARD.r_actuators[0], *_REWARD.r_actuators[1:]))
 """The weights of the predicted cost: the training reward's, the diesel injector's effort weight tenfold (that of
@@ -426,6 +480,7 @@ class Selector:
         self._tracking_error = 0.0                     # request minus measured IMEP, averaged (a held offset)
         self._offset_change_scale = np.array([1.0 / config.offset_horizon_cycles if name in config.offset_actuators
                                               else 1.0 for name in ACTUATOR_NAMES])
+        self._prepared: _Cycle | None = None           # the pending cycle weighed ahead of its decision (prepare)
 
     @property
     def force(self) -> str:
@@ -463,19 +518,37 @@ class Selector:
         else:
             base = clip_to_bounds(np.asarray(engine.applied, dtype=float))
             self.observe(engine)
-        if reference is None or not math.isfinite(reference):
-            reference = self._last_reference   # a missing request repeats the last one
+        reference = self._request(reference)
         if reference is None:
             decision = self._hold(engine, base, problem)
         elif problem:
             decision = self._fallback_on_bad_input(engine, base, reference, problem)
         else:
-            reference_now = self._last_reference if self._last_reference is not None else reference
-            decision = self._cascade(engine, base, reference, reference_now, candidates)
+            decision = self._cascade(engine, base, reference, candidates)
         if reference is not None:
             self._last_reference = reference
         self._last_actuation = decision.actuation
+        self._prepared = None
         return decision
+
+    def prepare(self, engine: EngineInput, reference: float | None, candidates: Mapping[str, np.ndarray]) -> None:
+        """Do ahead of :meth:`decide` what it will need of these inputs while the rest is still to come: step the
+        observer with ``engine`` and, once there is a request, weigh the held and the fallback actuations and each
+        candidate in ``candidates`` (as :meth:`decide` takes them). The decision on the same ``engine`` (the same
+        object), request and force is the one :meth:`decide` makes without it, with less left to do; a candidate
+        that changed is weighed again."""
+        self.observe(engine)
+        reference = self._request(reference)
+        if engine.problem() or reference is None:
+            return
+        cycle = self._cycle(engine, clip_to_bounds(np.asarray(engine.applied, dtype=float)), reference)
+        for name in self.config.agents:
+            if name in candidates:
+                self._evaluate(cycle, name, np.asarray(candidates[name], dtype=float))
+
+    def _request(self, reference: float | None) -> float | None:
+        """The request for k+1: ``reference``, or the last one when it is missing (``None``, NaN)."""
+        return reference if reference is not None and math.isfinite(reference) else self._last_reference
 
     def _track(self, engine: EngineInput) -> None:
         """Step the observer with cycle k, or resynchronise it from k after a gap or an invalid cycle."""
@@ -537,9 +610,9 @@ class Selector:
 
     def _predict(self, actuation: np.ndarray) -> np.ndarray:
         """The observer's one-step prediction (m, 4) for each of m actuations (m, 4), in one batched call."""
-        m = len(actuation)
-        return self.observer.plant.step(actuation, np.repeat(self.observer.imep_prev, m),
-                                        np.repeat(self.observer.hidden, m, axis=0))[0]
+        observer = self.observer
+        return observer.plant.step(actuation, observer.imep_prev,
+                                   np.broadcast_to(observer.hidden, (len(actuation), observer.plant.hidden_size)))[0]
 
     def _violation(self, predicted: np.ndarray) -> str:
         """``""`` if every predicted output is within :attr:`limit`, else which are not, in words."""
@@ -574,45 +647,83 @@ class Selector:
                         candidates=(), rejections=(), predicted=_NO_PREDICTION, shield_flags=flags,
                         interventions=sum(bool(flags & bit) for bit in _CLIP_AND_RATE), reference_bar=reference)
 
-    def _cascade(self, engine: EngineInput, base: np.ndarray, reference: float, reference_now: float,
-                 candidates: Mapping[str, np.ndarray]) -> Decision:
-        """A valid engine cycle with a request: the agents in order, then the fallback."""
-        # Everything this cycle may apply, shielded and predicted together: the held actuation, the
-        # fallback's, then each configured agent's finite candidate.
-        offered = {name: np.asarray(candidates[name], dtype=float) for name in self.config.agents
-                   if name in candidates}
-        finite = [name for name, u in offered.items() if np.isfinite(u).all()]
-        wanted = np.array([base, self.fallback_map.actuation(reference), *(offered[name] for name in finite)])
+    def _cycle(self, engine: EngineInput, base: np.ndarray, reference: float) -> _Cycle:
+        """What every candidate of this valid engine cycle is weighed against (kept until the decision; made once)."""
+        cycle = self._prepared
+        if cycle is not None and cycle.engine is engine and cycle.reference == reference and \
+                cycle.force == self._force:
+            return cycle
+        wanted = np.array([base, self.fallback_map.actuation(reference)])
         shielded = bound_and_rate_limit(wanted, base)   # the held one passes unchanged
         predicted = self._predict(shielded.actuation)
-        row = {name: 2 + i for i, name in enumerate(finite)}
-
+        reference_now = self._last_reference if self._last_reference is not None else reference
         state = operating_state(self.config, engine.outputs, predicted[0], reference, reference_now)
         costs_decide = self.config.arbitration == PREDICTED_COST or len(self._neighbours) > 0
         held_offset = (costs_decide and not self._force and state == STEADY
                        and abs(self._tracking_error) > self.config.offset_error_bar
                        and self.config.offset_horizon_cycles > 1.0 and bool(self.config.offset_actuators))
-        change_scale = self._offset_change_scale if held_offset else None
-        costs = self._cost(shielded.actuation, predicted, base[None], reference, change_scale)
-        cost = {name: float(costs[i]) for name, i in row.items()}
+        self._prepared = _Cycle(engine=engine, reference=reference, force=self._force, base=base,
+                                fallback=shielded.actuation[1], fallback_flags=int(shielded.flags[1]),
+                                predicted_fallback=predicted[1], state=state,
+                                held_offset=held_offset,
+                                change_scale=self._offset_change_scale if held_offset else None)
+        return self._prepared
+
+    def _evaluate(self, cycle: _Cycle, name: str, offered: np.ndarray) -> _Evaluation:
+        """Agent ``name``'s candidate ``offered`` (4,) in ``cycle``: shielded, predicted, costed, checked and its
+        refinement (made once per candidate)."""
+        known = cycle.evaluations.get(name)
+        if known is not None and np.array_equal(known.offered, offered):
+            return known
+        if not np.isfinite(offered).all():
+            evaluation = _Evaluation(offered, None, 0, _NO_PREDICTION, math.inf, "", None)
+        else:
+            shielded = bound_and_rate_limit(offered, cycle.base)
+            actuation = shielded.actuation
+            # The candidate and its neighbours (each within the bounds and the rate limit from the applied
+            # actuation) in one prediction, costed with the change from the candidate, which its neighbours are
+            # weighed against; the cost that ranks the agents adds the candidate's change from the applied one.
+            tried = np.vstack([actuation, limit_rate(clip_to_bounds(actuation + self._neighbours), cycle.base)])
+            predicted = self._predict(tried)
+            costs = self._cost(tried, predicted, actuation[None], cycle.reference, cycle.change_scale)
+            cost = costs[0] - self._objective.change_term(actuation[None], cycle.base[None], cycle.change_scale)[0]
+            refined = None
+            if len(self._neighbours):
+                passes = np.all(predicted <= self._limit, axis=1)   # the check of _violation, every row at once
+                refinement = np.where(passes, costs, np.inf)
+                best = int(np.argmin(refinement))
+                if best != 0 and refinement[best] < refinement[0]:
+                    refined = (tried[best], predicted[best])
+            evaluation = _Evaluation(offered, actuation, int(shielded.flags), predicted[0], float(cost),
+                                     self._violation(predicted[0]), refined)
+        cycle.evaluations[name] = evaluation
+        return evaluation
+
+    def _cascade(self, engine: EngineInput, base: np.ndarray, reference: float,
+                 candidates: Mapping[str, np.ndarray]) -> Decision:
+        """A valid engine cycle with a request: the agents in order, then the fallback."""
+        cycle = self._cycle(engine, base, reference)
+        evaluated = {name: self._evaluate(cycle, name, np.asarray(candidates[name], dtype=float))
+                     for name in self.config.agents if name in candidates}
+        cost = {name: e.cost for name, e in evaluated.items() if e.actuation is not None}
         if self._force:
             order = () if self._force == FALLBACK else (self._force,)
         elif self.config.arbitration == PREDICTED_COST:   # cheapest first; those without a finite candidate last
             order = tuple(sorted(self.config.agents, key=lambda name: cost.get(name, math.inf)))
         else:
-            order = self.config.order(state)
+            order = self.config.order(cycle.state)
 
         flags, rejections, notes, chosen = 0, [], [], None
         for name in order:
             if chosen is not None:
                 rejections.append("")
                 continue
-            if name not in offered:
+            if name not in evaluated:
                 why, bit = "late", Actuation.SHIELD_LATE
-            elif name not in row:
+            elif name not in cost:
                 why, bit = "non-finite", Actuation.SHIELD_NON_FINITE
             else:
-                why, bit = self._violation(predicted[row[name]]), Actuation.SHIELD_PREDICTED_VIOLATION
+                why, bit = evaluated[name].violation, Actuation.SHIELD_PREDICTED_VIOLATION
             if why:
                 flags |= bit
                 notes.append(f"{name} {why}")
@@ -623,25 +734,25 @@ class Selector:
 
         interventions = sum(1 for why in rejections if why)
         if chosen is None:
-            index, source, chosen = 1, Actuation.SOURCE_FALLBACK, FALLBACK
-            violation = self._violation(predicted[1])
+            source, chosen = Actuation.SOURCE_FALLBACK, FALLBACK
+            actuation, applied_prediction, applied_flags = cycle.fallback, cycle.predicted_fallback, \
+                cycle.fallback_flags
+            violation = self._violation(applied_prediction)
             if violation:
                 flags |= Actuation.SHIELD_PREDICTED_VIOLATION
                 notes.append(f"fallback {violation}, applied anyway (the safe map)")
             else:
                 notes.append("fallback" if order or self._force else "no agents configured: fallback")
         else:
-            index, source = row[chosen], Actuation.SOURCE_AGENT
-        actuation, applied_prediction = shielded.actuation[index], predicted[index]
-        if source == Actuation.SOURCE_AGENT and not self._force and len(self._neighbours):
-            refined = self._refine(actuation, base, reference, change_scale)
-            if refined is not None:
-                actuation, applied_prediction = refined
-                notes.append(f"refined by {describe_move(actuation - shielded.actuation[index])}")
-        if held_offset and source == Actuation.SOURCE_AGENT:   # it ranked and refined what is applied
+            source, evaluation = Actuation.SOURCE_AGENT, evaluated[chosen]
+            actuation, applied_prediction, applied_flags = evaluation.actuation, evaluation.predicted, \
+                evaluation.flags
+            if evaluation.refined is not None and not self._force:
+                actuation, applied_prediction = evaluation.refined
+                notes.append(f"refined by {describe_move(actuation - evaluation.actuation)}")
+        if cycle.held_offset and source == Actuation.SOURCE_AGENT:   # it ranked and refined what is applied
             notes.append(f"offset {self._tracking_error:+.2f} bar held: {', '.join(self.config.offset_actuators)} "
                          f"changes charged 1/{self.config.offset_horizon_cycles:g}")
-        applied_flags = int(shielded.flags[index])
         flags |= applied_flags
         interventions += sum(bool(applied_flags & bit) for bit in _CLIP_AND_RATE)
         if self._force:
@@ -649,29 +760,7 @@ class Selector:
             notes[0] = f"forced: {notes[0]}"
         return Decision(cycle=engine.cycle + 1, answers_cycle=engine.cycle, actuation=actuation,
                         source=source, chosen=chosen, leader=order[0] if order else FALLBACK,
-                        reason="; ".join(notes), operating_state=state, candidates=tuple(order),
+                        reason="; ".join(notes), operating_state=cycle.state, candidates=tuple(order),
                         rejections=tuple(rejections), predicted=applied_prediction, shield_flags=flags,
                         interventions=interventions, reference_bar=reference,
                         costs=tuple(cost.get(name, math.nan) for name in order))
-
-    def _refine(self, chosen: np.ndarray, base: np.ndarray, reference: float, change_scale: np.ndarray | None
-                ) -> tuple[np.ndarray, np.ndarray] | None:
-        """The neighbour of the chosen agent's shielded candidate ``chosen`` that is cheaper than it and cheapest,
-        with its prediction; ``None`` when none is cheaper.
-
-        A neighbour is ``chosen`` moved by one of :func:`refinement_moves`, kept within the bounds and the rate
-        limit from ``base``, and must pass the same check of its prediction as an agent's candidate. The cost is
-        the predicted cost that ranks the agents, with the change measured from ``chosen`` instead of from
-        ``base``: a neighbour pays for its distance from the agent's choice as that choice pays for its distance
-        from the applied actuation. Since the agent's next increment starts from what is applied, a move is paid
-        once and its effect lasts.
-        """
-        tried = limit_rate(clip_to_bounds(chosen + self._neighbours), base)   # finite: the shield without flags
-        actuation = np.vstack([chosen, tried])
-        predicted = self._predict(actuation)
-        passes = np.all(predicted <= self._limit, axis=1)   # the check of _violation, for every row at once
-        cost = np.where(passes, self._cost(actuation, predicted, chosen[None], reference, change_scale), np.inf)
-        best = int(np.argmin(cost))
-        if best == 0 or not cost[best] < cost[0]:
-            return None
-        return actuation[best], predicted[best]

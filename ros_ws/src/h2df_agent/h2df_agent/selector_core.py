@@ -4,7 +4,8 @@ its deadline.
 Engine cycle k (:meth:`SelectorCore.on_engine_cycle`) waits for the load request for k+1
 (:meth:`~SelectorCore.on_reference`) and the candidate for k+1 of every awaited agent
 (:meth:`~SelectorCore.on_candidate`), which may come in any order, also before k. Once all are in,
-:class:`~h2df_agent.selector.Selector` decides at once; otherwise the cycle is decided at its deadline
+:class:`~h2df_agent.selector.Selector` decides at once (each input before the last was weighed as it came,
+``Selector.prepare``, so the decision has the last one left); otherwise the cycle is decided at its deadline
 (:meth:`~SelectorCore.on_deadline`) with what arrived. The deadline (:attr:`~SelectorCore.deadline_ns`) is set
 when engine cycle k arrives, ``deadline_s`` later, and no input moves it: an agent that is gone or silent costs
 its cycle no wait past the deadline. The awaited agents are the configured ones, only the forced one, or none
@@ -130,10 +131,7 @@ class SelectorCore:
             self.counts["dropped_decisions"] += 1
         self._last_engine_cycle = engine.cycle
         self._pending = _Pending(engine, now_ns, now_ns + round(self.deadline_s * 1e9))
-        decided = self._decide_if_complete(now_ns)
-        if decided is None:
-            self.selector.observe(engine)   # while the agents compute, not inside the decision
-        return decided
+        return self._decide_if_complete(now_ns)
 
     def on_reference(self, cycle: int, imep_ref_bar: float, now_ns: int) -> Decided | None:
         """Take the load request for ``cycle``; the pending decision if it completes it. Any request, a late one too,
@@ -185,13 +183,17 @@ class SelectorCore:
                                     **dict(sorted(self.counts.items()))})
 
     def _decide_if_complete(self, now_ns: int) -> Decided | None:
-        """Decide the pending cycle if its request and every awaited candidate are in; ``now_ns``: the last input."""
+        """Decide the pending cycle if its request and every awaited candidate are in (``now_ns``: the last input);
+        else weigh what is in (:meth:`Selector.prepare`), while the rest is still to come, so that the decision
+        has only the last input left to weigh."""
         if self._pending is None:
             return None
         cycle = self._pending.engine.cycle + 1
         arrived = self._candidates.get(cycle, {})
         if (cycle in self._references or self._reference_silent) and all(a in arrived for a in self.awaited()):
             return self._decide(now_ns)
+        self.selector.prepare(self._pending.engine, self._references.get(cycle),
+                              {agent: offer.actuation for agent, offer in arrived.items()})
         return None
 
     def _decide(self, last_input_ns: int) -> Decided:
