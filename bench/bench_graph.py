@@ -6,13 +6,17 @@ by ``h2df report`` (h2df_training.report) from the stamps in its bag:
 
 (a) Lockstep: cycles per second of the whole closed loop, with the GRU plant
     node and with the bridge and the virtual MABX over UDP (the cycles over the
-    time from the first engine cycle to the last), and that every cycle is in the bag.
+    time from the first engine cycle to the last), that every cycle is in the bag,
+    and where the CPU goes: each node's CPU time (user and system, /proc) per
+    cycle, from a tenth of the run to nine tenths (every node runs then: the
+    source exits at the end). Both cores are busy in lockstep,
+    so the rate is about the inverse of the CPU a cycle takes, summed over nodes.
 (b) Real time (``--clock realtime``, GRU plant, one cycle every 0.08 s): agent
     turnaround (engine cycle received to candidate published), the selector's
     turnaround (its last awaited input received to actuation published) and the
     loop latency (engine cycle received by the selector to actuation published),
     median, p99, p99.9 and max. Goal: agent and selector turnaround each at most
-    1 ms at p99 (the paper: 1 ms on a Raspberry Pi 400).
+    0.5 ms at p99 (issue 16; the paper: 1 ms on a Raspberry Pi 400).
 
     python bench/bench_graph.py [--quick] [--realtime-only] [--json OUT.json]
 
@@ -35,9 +39,9 @@ from h2df_bringup.rig.plan import RigConfig, plan_graph
 from h2df_bringup.rig.run import RigRun
 from h2df_training.report import report_run
 
-from timing import machine, write_result
+from timing import cpu_seconds, machine, write_result
 
-GOALS = {"agent_turnaround_p99_us": 1000.0, "selector_turnaround_p99_us": 1000.0}
+GOALS = {"agent_turnaround_p99_us": 500.0, "selector_turnaround_p99_us": 500.0}
 
 
 @dataclass(frozen=True)
@@ -54,27 +58,44 @@ QUICK = BenchConfig(lockstep_cycles=300, realtime_cycles=100)
 """``--quick``'s sizes."""
 
 
-def graph_run(config: RigConfig, run_dir: pathlib.Path) -> tuple[RigRun, dict]:
-    """Run the graph of ``config`` into ``run_dir`` and report it: the finished run and its metrics."""
+def graph_run(config: RigConfig, run_dir: pathlib.Path) -> tuple[RigRun, dict, dict[str, float]]:
+    """Run the graph of ``config`` into ``run_dir`` and report it: the finished run, its metrics, and each node's
+    CPU time per engine cycle [ms] from a tenth of the run (past the start-up) to nine tenths (before the source
+    exits)."""
     with RigRun(plan_graph(config, run_dir)) as run:
+        run.wait(until_cycle=config.cycles // 10)
+        start = _cpu_by_node(run), run.watch.last_cycle
+        run.wait(until_cycle=config.cycles * 9 // 10)
+        end = _cpu_by_node(run), run.watch.last_cycle
         run.wait()
-    return run, report_run(run_dir)
+    cycles = end[1] - start[1]
+    cpu_ms = {name: round(1e3 * (end[0][name] - start[0][name]) / cycles, 3) for name in start[0]
+              if name in end[0]}
+    return run, report_run(run_dir), cpu_ms
+
+
+def _cpu_by_node(run: RigRun) -> dict[str, float]:
+    """Node -> the CPU seconds its process used so far (the nodes still running)."""
+    used = {name: cpu_seconds(run.process(name).pid) for name in run.nodes}
+    return {name: seconds for name, seconds in used.items() if seconds is not None}
 
 
 def lockstep(plant: str, cycles: int, runs: pathlib.Path) -> dict:
-    """Cycles per second of a lockstep run on ``plant`` (gru or mabx)."""
+    """Cycles per second of a lockstep run on ``plant`` (gru or mabx), and each node's CPU per cycle."""
     load = os.getloadavg()[0]
-    run, metrics = graph_run(RigConfig(plant=plant, clock="lockstep", cycles=cycles), runs / f"lockstep_{plant}")
+    run, metrics, cpu_ms = graph_run(RigConfig(plant=plant, clock="lockstep", cycles=cycles),
+                                     runs / f"lockstep_{plant}")
     return {"load_average_1min": load, "cycles": metrics["engine_cycles"], "missing_cycles": metrics["missing_cycles"],
             "every_cycle_recorded": metrics["engine_cycles"] == cycles and metrics["first_cycle"] == 0,
             "seconds": round(run.seconds, 3), "cycles_per_s": round((metrics["engine_cycles"] - 1) / run.seconds, 1),
+            "cpu_ms_per_cycle": cpu_ms, "cpu_ms_per_cycle_total": round(sum(cpu_ms.values()), 3),
             "imep_rmse_bar": metrics["imep_rmse_bar"], "run_dir": str(runs / f"lockstep_{plant}")}
 
 
 def realtime(cycles: int, runs: pathlib.Path) -> dict:
     """Agent and selector turnaround and the loop latency of a real-time run on the GRU plant."""
     load = os.getloadavg()[0]
-    _, metrics = graph_run(RigConfig(plant="gru", clock="realtime", cycles=cycles), runs / "realtime_gru")
+    _, metrics, _ = graph_run(RigConfig(plant="gru", clock="realtime", cycles=cycles), runs / "realtime_gru")
     latency = metrics["latency"]
     return {"load_average_1min": load, "cycles": metrics["engine_cycles"], "missing_cycles": metrics["missing_cycles"],
             "plant_fallback_cycles": metrics["plant_fallback_cycles"],

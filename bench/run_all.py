@@ -99,7 +99,8 @@ class SuiteConfig:
 
 
 FIGURES = ("policy_vs_nmpc", "agent_step_vs_nmpc_step", "policy_runtime", "agent_turnaround", "selector_turnaround",
-           "loop_latency", "lockstep_relay", "lockstep_gru", "lockstep_mabx", "lockstep_bridge", "env_single",
+           "loop_latency", "lockstep_relay", "lockstep_gru", "lockstep_mabx", "lockstep_cpu", "lockstep_bridge",
+           "env_single",
            "env_batched", "gru_core_single", "gru_core_batched", "plant_fit_time", "plant_fit_accuracy", "sysid",
            "codec_fuzz")
 """Every figure's key in ``results.json``, in table order."""
@@ -252,6 +253,13 @@ def graph_figures(config: SuiteConfig, runs: pathlib.Path) -> tuple[dict[str, Fi
             run["every_cycle_recorded"] and run["missing_cycles"] == 0 and ratio >= goal, command,
             f"measured: {config.graph.lockstep_cycles:,} lockstep cycles of the whole graph (agents, selector, "
             "reference, recorder)")
+    gru = result["lockstep"]["gru"]
+    figures["lockstep_cpu"] = Figure(
+        "lockstep graph, GRU plant node: CPU time per cycle, node by node (user and system)",
+        gru["cpu_ms_per_cycle_total"], "ms", ", ".join(f"{name} {ms:.2f}" for name, ms in sorted(
+            gru["cpu_ms_per_cycle"].items(), key=lambda item: -item[1])) + f"; all {gru['cpu_ms_per_cycle_total']:.1f}"
+        " ms", "", None, command, "measured: each node's /proc/PID/stat from a tenth to nine tenths of the lockstep "
+        "run above; both cores busy, so the rate is about 2 / the sum")
     return figures, result
 
 

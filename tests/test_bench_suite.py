@@ -24,8 +24,8 @@ readme_results = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(readme_results)
 COMPARISONS, GOALS = readme_results.COMPARISONS, readme_results.GOALS
 FIGURES = ("policy_vs_nmpc", "agent_step_vs_nmpc_step", "policy_runtime", "agent_turnaround", "selector_turnaround",
-           "loop_latency", "lockstep_relay", "lockstep_gru", "lockstep_mabx", "lockstep_bridge", "env_single",
-           "env_batched", "gru_core_single", "gru_core_batched", "plant_fit_time", "plant_fit_accuracy", "sysid",
+           "loop_latency", "lockstep_relay", "lockstep_gru", "lockstep_mabx", "lockstep_cpu", "lockstep_bridge",
+           "env_single", "env_batched", "gru_core_single", "gru_core_batched", "plant_fit_time", "plant_fit_accuracy", "sysid",
            "codec_fuzz")
 """The figures the suite promises (the README's Results)."""
 
@@ -63,6 +63,17 @@ def test_the_quick_relay_relays_every_cycle_on_every_topic(quick_results):
     relay = results["details"]["graph"]["relay"]["relay"]["single"][graph_agents]
     assert relay["recorded"] == dict.fromkeys(("cycle", "candidate", "actuation"), relay["cycles"])
     assert relay["every_cycle_recorded"] and relay["cycles_per_s"] > 0
+
+
+def test_the_lockstep_runs_say_where_the_cpu_goes_node_by_node(quick_results):
+    results, _ = quick_results
+    lockstep = results["details"]["graph"]["lockstep"]
+    agents = {f"agent_{name}" for name in SelectorConfig().agents}
+    engines = {"gru": {"plant"}, "mabx": {"mabx_bridge", "virtual_mabx"}}
+    for plant, run in lockstep.items():
+        cpu = run["cpu_ms_per_cycle"]
+        assert set(cpu) == {"recorder", "selector", "reference"} | agents | engines[plant], plant
+        assert all(ms >= 0.0 for ms in cpu.values()) and run["cpu_ms_per_cycle_total"] > 0.0, plant
 
 
 @pytest.fixture
