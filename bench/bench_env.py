@@ -1,7 +1,9 @@
 """Throughput of the H2DF-v0 env on one core: one env (steps/s) and the batched VecEnv (env-steps/s).
 
-Goals: at least 20,000 steps/s for one env and 100,000 env-steps/s
-batched (16 or more plants). Each figure is the best of a few repeats of
+Goals: at least 20,000 steps/s for one env, and at least 0.7 of the bare
+GRU core's single-step rate measured in the same run (its limit: the env's
+step is the plant core's step and the observation, reward and bookkeeping
+around it); 100,000 env-steps/s batched (16 or more plants). Each figure is the best of a few repeats of
 whole episodes (resets included), with constant actions, with and without
 state augmentation. The process is pinned to one CPU with one BLAS/OpenMP
 thread; torch is not involved. Prints the figures and, with ``--json OUT``,
@@ -33,7 +35,7 @@ from h2df_plant.gru import DEFAULT_PLANT_DIR, GruPlant, load_plant  # noqa: E402
 from h2df_training.env import ENV_ID, H2dfEnv, H2dfVecEnv  # noqa: E402
 from timing import best_seconds, machine, write_result  # noqa: E402
 
-GOALS = {"single_steps_per_s": 20_000, "batched_env_steps_per_s": 100_000}
+GOALS = {"single_steps_per_s": 20_000, "single_over_gru_core": 0.7, "batched_env_steps_per_s": 100_000}
 
 
 @dataclass
@@ -113,9 +115,11 @@ def measure(plant: GruPlant, config: BenchConfig) -> dict:
         results[key] = figures
     default = results["augmented"]
     batched = [default[f"batched_{n}_env_steps_per_s"] for n in config.batch_sizes if n >= 16]
+    results["single_over_gru_core"] = default["single_steps_per_s"] / results["gru_core_steps_per_s"]
     results["goals"] = GOALS
     results["goals_met"] = {
         "single_steps_per_s": bool(default["single_steps_per_s"] >= GOALS["single_steps_per_s"]),
+        "single_over_gru_core": bool(results["single_over_gru_core"] >= GOALS["single_over_gru_core"]),
         "batched_env_steps_per_s": bool(batched and max(batched) >= GOALS["batched_env_steps_per_s"]),
     }
     return results
@@ -135,7 +139,8 @@ def main() -> None:
     config = BenchConfig()
     result = {"plant": what, "config": asdict(config), **measure(plant, config),
               "machine": machine(), "cpus_used": 1}
-    print(f"{what}: bare GRU core {result['gru_core_steps_per_s']:,.0f} steps/s")
+    print(f"{what}: bare GRU core {result['gru_core_steps_per_s']:,.0f} steps/s; one env (augmented) at "
+          f"{result['single_over_gru_core']:.2f} of it")
     for key in ("augmented", "not_augmented"):
         figures = ", ".join(f"{name} {value:,.0f}" for name, value in result[key].items())
         print(f"{key}: {figures}")

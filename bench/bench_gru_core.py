@@ -1,7 +1,10 @@
 """Throughput of the NumPy GRU plant core: single steps per second and batched steps of 64 plants.
 
 Goals: at least 50,000 single steps/s, and 64 batched plants at
-least 10x the single-step throughput per plant. Prints the figures and, with
+least 10x the single-step throughput per plant. The limit beside the single
+steps: the same arithmetic (FC1-FC3, the GRU cell, FC4-FC6, weights of the same
+sizes) written as one plain NumPy expression per step, timed the same way; the
+ratio is the core's rate over the limit's. Prints the figures and, with
 ``--json OUT``, writes them.
 
     python bench/bench_gru_core.py [--plant PLANT_DIR] [--json OUT.json]
@@ -54,8 +57,33 @@ def default_plant() -> tuple[GruPlant, str]:
     return GruPlant(weights, spec), "random weights"
 
 
+def expression_step(architecture: dict):
+    """The limit: one plant's step ``(x (5,), h) -> (y (4,), h_next)`` as plain NumPy expressions, random weights
+    of ``architecture``'s sizes (scaled inputs and outputs: the core folds its scaling into its weights)."""
+    rng = np.random.default_rng(1)
+    w = {k: rng.normal(scale=0.3, size=shape) for k, shape in weight_shapes(architecture).items()}
+    two = 2 * architecture["hidden_size"]
+
+    def relu(x):
+        return np.maximum(x, 0.0)
+
+    def step(x, h):
+        encoded = relu(w["fc3.weight"] @ relu(w["fc2.weight"] @ relu(w["fc1.weight"] @ x + w["fc1.bias"])
+                                              + w["fc2.bias"]) + w["fc3.bias"])
+        gi = w["gru.weight_ih_l0"] @ encoded + w["gru.bias_ih_l0"]
+        gh = w["gru.weight_hh_l0"] @ h + w["gru.bias_hh_l0"]
+        rz = 1.0 / (1.0 + np.exp(-(gi[:two] + gh[:two])))
+        n = np.tanh(gi[two:] + rz[:two // 2] * gh[two:])
+        h = n + rz[two // 2:] * (h - n)
+        return w["fc6.weight"] @ relu(w["fc5.weight"] @ relu(w["fc4.weight"] @ h + w["fc4.bias"])
+                                      + w["fc5.bias"]) + w["fc6.bias"], h
+
+    return step
+
+
 def measure(plant: GruPlant, config: BenchConfig) -> dict:
-    """Steps/s of one plant fed back its own state, and of ``batch_size`` plants stepped together."""
+    """Steps/s of one plant fed back its own state, of ``batch_size`` plants stepped together, and of the limit
+    (:func:`expression_step`) for one plant."""
     rng = np.random.default_rng(0)
     u = rng.uniform(ACTUATOR_LOWER, ACTUATOR_UPPER, size=(config.batch_size, 4))
     imep_prev = rng.uniform(3.0, 10.0, size=config.batch_size)
@@ -70,11 +98,21 @@ def measure(plant: GruPlant, config: BenchConfig) -> dict:
         for _ in range(config.batch_steps):
             _, h = plant.step(u, imep_prev, h)
 
+    expression = expression_step(plant.architecture)
+
+    def limit():
+        h, x = plant.initial_state(), np.append(u[0], imep_prev[0])
+        for _ in range(config.single_steps):
+            _, h = expression(x, h)
+
     single_rate = config.single_steps / best_seconds(single, config.repeats)
     batch_rate = config.batch_steps / best_seconds(batched, config.repeats)
+    limit_rate = config.single_steps / best_seconds(limit, config.repeats)
     per_plant = batch_rate * config.batch_size
     return {
         "single_steps_per_s": single_rate,
+        "limit_single_steps_per_s": limit_rate,
+        "single_over_limit": single_rate / limit_rate,
         "batched_steps_per_s": batch_rate,
         "batched_plant_steps_per_s": per_plant,
         "batched_over_single": per_plant / single_rate,
@@ -94,7 +132,9 @@ def main() -> None:
               "machine": machine()}
     print(f"{what}: {result['single_steps_per_s']:,.0f} single steps/s; {config.batch_size} plants batched: "
           f"{result['batched_steps_per_s']:,.0f} steps/s = {result['batched_plant_steps_per_s']:,.0f} plant-steps/s "
-          f"({result['batched_over_single']:.1f}x single); goals met: {result['goals_met']}")
+          f"({result['batched_over_single']:.1f}x single); goals met: {result['goals_met']}; the limit, one "
+          f"expression: {result['limit_single_steps_per_s']:,.0f} steps/s, the core at "
+          f"{result['single_over_limit']:.2f} of it")
     write_result(result, args.json)
 
 

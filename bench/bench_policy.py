@@ -1,7 +1,11 @@
 """Time per action of the NumPy policy runtime (``h2df_agent.policy.Policy.act``), one observation and batched.
 
-Goal: at most 20 microseconds per action for one observation.
-Prints the figures and, with ``--json OUT``, writes them.
+Goal: at most 20 microseconds per action for one observation. The limit
+beside it: the same layers as one fused NumPy expression (``np.tanh(x @ W1 +
+b1) @ W2 ...``, the policy's own weights and activations, no checks, no
+clipping), timed the same way; the ratio is the limit's time over the policy's
+(1: the policy costs no more than its arithmetic). Prints the figures and, with
+``--json OUT``, writes them.
 
     python bench/bench_policy.py [--policy POLICY_DIR] [--json OUT.json]
 
@@ -54,8 +58,18 @@ def random_policy(hidden_sizes: tuple[int, ...]) -> Policy:
     return Policy(weights, spec)
 
 
+def fused_chain(policy: Policy):
+    """The limit: ``policy``'s layers as one NumPy expression for one observation, without its checks and clip."""
+    (w1, b1, _), (w2, b2, _), (w3, b3, _) = policy._layers
+    first, second = (np.tanh if a == "tanh" else (lambda x: np.maximum(x, 0.0))
+                     for a in policy.spec["network"]["activations"][:2])
+    last = np.tanh if policy.spec["network"]["activations"][2] == "tanh" else (lambda x: x)
+    return lambda x: last(second(first(x @ w1 + b1) @ w2 + b2) @ w3 + b3)
+
+
 def measure(policy: Policy, config: BenchConfig) -> dict:
-    """Microseconds per action for one observation per call and for ``batch_size`` per call."""
+    """Microseconds per action for one observation per call and for ``batch_size`` per call, and the limit's (the
+    fused chain of :func:`fused_chain`, for a policy of two hidden layers) for one observation."""
     rng = np.random.default_rng(0)
     observations = rng.normal(size=(config.batch_size, policy.observation_size))
     one = observations[0]
@@ -70,8 +84,19 @@ def measure(policy: Policy, config: BenchConfig) -> dict:
 
     single_us = 1e6 * best_seconds(single, config.repeats) / config.single_actions
     batched_us = 1e6 * best_seconds(batched, config.repeats) / (config.batch_calls * config.batch_size)
-    return {"single_us_per_action": single_us, "batched_us_per_action": batched_us,
-            "goal_us_per_action": GOAL_US, "goal_met": bool(single_us <= GOAL_US)}
+    result = {"single_us_per_action": single_us, "batched_us_per_action": batched_us,
+              "goal_us_per_action": GOAL_US, "goal_met": bool(single_us <= GOAL_US)}
+    if len(policy._layers) == 3:
+        chain = fused_chain(policy)
+        np.testing.assert_allclose(np.clip(chain(one), -1.0, 1.0), policy.act(one), rtol=1e-12, atol=1e-12)
+
+        def limit():
+            for _ in range(config.single_actions):
+                chain(one)
+
+        limit_us = 1e6 * best_seconds(limit, config.repeats) / config.single_actions
+        result |= {"limit_us_per_action": limit_us, "limit_over_policy": limit_us / single_us}
+    return result
 
 
 def main() -> None:
@@ -88,6 +113,9 @@ def main() -> None:
     print(f"{what}: {result['single_us_per_action']:.1f} us per action (one observation), "
           f"{result['batched_us_per_action']:.2f} us per action in batches of {config.batch_size}; "
           f"goal {GOAL_US:.0f} us met: {result['goal_met']}")
+    if "limit_us_per_action" in result:
+        print(f"the limit, the fused chain: {result['limit_us_per_action']:.1f} us = "
+              f"{result['limit_over_policy']:.2f} of the policy's time")
     write_result(result, args.json)
 
 

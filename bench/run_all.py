@@ -178,7 +178,9 @@ def gru_core_figures(config: SuiteConfig) -> tuple[dict[str, Figure], dict]:
     return {
         "gru_core_single": Figure(
             "NumPy GRU plant core, single steps", result["single_steps_per_s"], "steps/s",
-            f"{result['single_steps_per_s']:,.0f} steps/s", f">= {goals['single_steps_per_s']:,} steps/s",
+            f"{result['single_steps_per_s']:,.0f} steps/s = {result['single_over_limit']:.2f} x the limit, the same "
+            f"arithmetic as one NumPy expression ({result['limit_single_steps_per_s']:,.0f})",
+            f">= {goals['single_steps_per_s']:,} steps/s",
             result["single_steps_per_s"] >= goals["single_steps_per_s"], command, how),
         "gru_core_batched": Figure(
             f"NumPy GRU plant core, {n} plants batched, over single steps", result["batched_over_single"], "x",
@@ -194,7 +196,9 @@ def policy_figures(config: SuiteConfig) -> tuple[dict[str, Figure], dict]:
     return {"policy_runtime": Figure(
         "NumPy policy runtime, shipped PPO, one observation per call", result["single_us_per_action"], "µs",
         f"{result['single_us_per_action']:.1f} µs per action ({result['batched_us_per_action']:.2f} µs batched by "
-        f"{config.policy.batch_size})", f"<= {bench_policy.GOAL_US:.0f} µs", result["goal_met"],
+        f"{config.policy.batch_size}); the limit, its layers as one fused expression: "
+        f"{result['limit_us_per_action']:.1f} µs = {result['limit_over_policy']:.2f} of the policy's time",
+        f"<= {bench_policy.GOAL_US:.0f} µs", result["goal_met"],
         "python bench/bench_policy.py --policy ros_ws/src/h2df_agent/h2df_agent/data/policies/ppo",
         f"measured: best of {config.policy.repeats} repeats")}, result
 
@@ -291,9 +295,11 @@ def env_figures(config: SuiteConfig) -> tuple[dict[str, Figure], dict]:
     return {
         "env_single": Figure(
             "env throughput, one H2DF-v0 env", augmented["single_steps_per_s"], "steps/s",
-            f"{augmented['single_steps_per_s']:,.0f} steps/s (without augmentation "
-            f"{result['not_augmented']['single_steps_per_s']:,.0f})", f">= {goals['single_steps_per_s']:,} steps/s",
-            result["goals_met"]["single_steps_per_s"], command, how),
+            f"{augmented['single_steps_per_s']:,.0f} steps/s = {result['single_over_gru_core']:.2f} of the limit, the "
+            f"bare GRU core's steps ({result['gru_core_steps_per_s']:,.0f}); without augmentation "
+            f"{result['not_augmented']['single_steps_per_s']:,.0f}",
+            f">= {goals['single_steps_per_s']:,} steps/s and >= {goals['single_over_gru_core']} of the limit",
+            result["goals_met"]["single_steps_per_s"] and result["goals_met"]["single_over_gru_core"], command, how),
         "env_batched": Figure(
             "env throughput, batched VecEnv", batched[best], "env-steps/s",
             ", ".join(f"{n} plants {rate:,.0f}" for n, rate in batched.items()) + " env-steps/s",
