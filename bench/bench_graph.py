@@ -16,7 +16,7 @@ by ``h2df report`` (h2df_training.report) from the stamps in its bag:
     turnaround (its last awaited input received to actuation published) and the
     loop latency (engine cycle received by the selector to actuation published),
     median, p99, p99.9 and max. Goal: agent and selector turnaround each at most
-    0.5 ms at p99 (issue 16; the paper: 1 ms on a Raspberry Pi 400).
+    0.5 ms at p99 (the paper: 1 ms on a Raspberry Pi 400).
 
     python bench/bench_graph.py [--quick] [--realtime-only] [--json OUT.json]
 

@@ -25,8 +25,8 @@ _spec.loader.exec_module(readme_results)
 COMPARISONS, GOALS = readme_results.COMPARISONS, readme_results.GOALS
 FIGURES = ("policy_vs_nmpc", "agent_step_vs_nmpc_step", "policy_runtime", "agent_turnaround", "selector_turnaround",
            "loop_latency", "lockstep_relay", "lockstep_gru", "lockstep_mabx", "lockstep_cpu", "lockstep_bridge",
-           "env_single", "env_batched", "gru_core_single", "gru_core_batched", "plant_fit_time", "plant_fit_accuracy", "sysid",
-           "codec_fuzz")
+           "env_single", "env_batched", "gru_core_single", "gru_core_batched", "plant_fit_time", "plant_fit_accuracy",
+           "sysid", "codec_fuzz")
 """The figures the suite promises (the README's Results)."""
 
 

@@ -493,7 +493,7 @@ def test_a_decision_prepared_input_by_input_is_the_decision_made_at_once(plant, 
             candidates["td3"] = np.full(4, np.nan)
         engine = EngineInput(cycle=record.cycle, outputs=measured, applied=record.applied)
         prepared.prepare(engine, None, {})
-        first, last = ("ppo", "td3") if k % 2 else ("td3", "ppo")
+        first = "ppo" if k % 2 else "td3"
         if k % 13 == 0:   # a candidate weighed, then replaced by a newer one of the same agent
             prepared.prepare(engine, request, {first: candidates[first] + STEP})
         prepared.prepare(engine, request, {first: candidates[first]})
