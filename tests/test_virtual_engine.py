@@ -132,6 +132,17 @@ def test_a_batch_steps_like_separate_engines():
         batch.step(actuation[0])
 
 
+
+def test_a_single_engine_steps_as_a_batch_of_one_as_it_does_alone():
+    alone, as_batch = VirtualEngine(PARAMS, seed=3), VirtualEngine(PARAMS, seed=3)
+    for k in range(30):
+        u = BASE_CALIBRATION + 0.3 * np.sin(k) * SPAN
+        state, batch = alone.step(u), as_batch.step_batch(u[None, :])
+        assert batch.outputs.shape == (1, 4) and batch.saturated.shape == batch.ca50_deg.shape == (1,)
+        np.testing.assert_array_equal(batch.outputs[0], state.outputs)
+        np.testing.assert_array_equal(batch.applied[0], state.applied)
+        assert (bool(batch.saturated[0]), float(batch.ca50_deg[0])) == (state.saturated, state.ca50_deg)
+
 def _lag_one_autocorrelation(x: np.ndarray) -> np.ndarray:
     x = x - x.mean(axis=0)
     return np.sum(x[1:] * x[:-1], axis=0) / np.sum(x ** 2, axis=0)

@@ -92,7 +92,6 @@ import pathlib
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import lfilter
 
 from h2df_common.signals import BASE_CALIBRATION, ENGINE_SPEED_RPM, clip_to_bounds
 
@@ -540,6 +539,9 @@ def _keep(time_constant_cycles: float) -> float:
 
 def _first_order(x: np.ndarray, keep: float) -> np.ndarray:
     """``y(k) = keep y(k-1) + (1 - keep) x(k)``, starting settled at ``x(0)``."""
+    # Imported here: scipy.signal takes 1.4 s to import, which the virtual MABX (it never filters a whole
+    # trajectory) would otherwise pay at every start.
+    from scipy.signal import lfilter
     return lfilter([1.0 - keep], [1.0, -keep], x, zi=[keep * x[0]])[0]
 
 
@@ -591,6 +593,9 @@ class VirtualEngine:
             raise ValueError(f"batch_size must be at least 1, got {batch_size}")
         self.params = params if params is not None else default_params()
         self.batch_size = batch_size
+        self._engines: tuple[int, ...] = (batch_size,) if batch_size > 1 else ()
+        """The state's leading shape: none for a single engine, whose arithmetic on scalars costs half of the
+        same on arrays of one."""
         self._rng = np.random.default_rng(seed)
         self._variability = np.asarray(self.params.variability_rel) * self.params.variability_scale
         self._autocorrelation = np.asarray(self.params.variability_autocorrelation)
@@ -609,43 +614,49 @@ class VirtualEngine:
             self._rng = np.random.default_rng(seed)
         start = np.asarray(BASE_CALIBRATION if actuation is None else actuation, dtype=float)
         start = _finite_actuation(np.broadcast_to(start, (self.batch_size, 4)) if start.shape == (4,) else start,
-                                  (self.batch_size, 4))
+                                  (self.batch_size, 4)).reshape(self._engines + (4,))
         settled = steady_state(self.params, start)
         self._thermal = sum(fuel_energy(self.params, settled.applied))
-        nox, soot = settled.outputs[:, 1], settled.outputs[:, 2]
-        self._nox_line = np.repeat(nox[:, None], self.params.nox_delay_cycles + 1, axis=1)
-        self._soot_line = np.repeat(soot[:, None], self.params.soot_delay_cycles + 1, axis=1)
+        nox, soot = settled.outputs[..., 1], settled.outputs[..., 2]
+        self._nox_line = np.repeat(nox[..., None], self.params.nox_delay_cycles + 1, axis=-1)
+        self._soot_line = np.repeat(soot[..., None], self.params.soot_delay_cycles + 1, axis=-1)
         self._nox_sensor, self._soot_sensor = nox.copy(), soot.copy()
-        self._noise = self._rng.standard_normal((self.batch_size, 4)) * self._variability
+        self._noise = self._rng.standard_normal(self._engines + (4,)) * self._variability
 
     def step(self, actuation: np.ndarray) -> EngineState:
         """Run one cycle of a single engine (``batch_size == 1``) with ``actuation`` (4,) in message units."""
         if self.batch_size != 1:
             raise ValueError(f"this engine runs a batch of {self.batch_size}; use step_batch")
-        state = self._advance(_finite_actuation(actuation, (4,))[None, :])
-        return EngineState(outputs=state.outputs[0], applied=state.applied[0], saturated=bool(state.saturated[0]),
-                           h2_energy_share_pct=float(state.h2_energy_share_pct[0]),
-                           ca50_deg=float(state.ca50_deg[0]), abnormal_combustion=bool(state.abnormal_combustion[0]))
+        state = self._advance(_finite_actuation(actuation, (4,)))
+        return EngineState(outputs=state.outputs, applied=state.applied, saturated=bool(state.saturated),
+                           h2_energy_share_pct=float(state.h2_energy_share_pct), ca50_deg=float(state.ca50_deg),
+                           abnormal_combustion=bool(state.abnormal_combustion))
 
     def step_batch(self, actuation: np.ndarray) -> EngineState:
         """Run one cycle of every engine with ``actuation`` (batch_size, 4); the state's arrays are per engine."""
-        return self._advance(_finite_actuation(actuation, (self.batch_size, 4)))
+        actuation = _finite_actuation(actuation, (self.batch_size, 4))
+        if self._engines:
+            return self._advance(actuation)
+        state = self._advance(actuation[0])
+        return EngineState(**{field.name: np.expand_dims(getattr(state, field.name), 0)
+                              for field in dataclasses.fields(EngineState)})
 
     def _advance(self, actuation: np.ndarray) -> EngineState:
-        """One cycle of every engine with a checked ``actuation`` (batch_size, 4)."""
+        """One cycle of every engine with a checked ``actuation`` (``_engines`` + (4,))."""
         applied = clip_to_bounds(actuation)
         c = combustion(self.params, applied, self._thermal)
         self._thermal = self._thermal + (1.0 - self._keep_thermal) * (c.fuel_energy_j - self._thermal)
 
-        self._nox_line = np.concatenate([self._nox_line[:, 1:], c.nox_engine_ppm[:, None]], axis=1)
-        self._soot_line = np.concatenate([self._soot_line[:, 1:], c.soot_engine_mg_m3[:, None]], axis=1)
-        self._nox_sensor = self._nox_sensor + (1.0 - self._keep_nox) * (self._nox_line[:, 0] - self._nox_sensor)
-        self._soot_sensor = self._soot_sensor + (1.0 - self._keep_soot) * (self._soot_line[:, 0] - self._soot_sensor)
+        self._nox_line = np.concatenate([self._nox_line[..., 1:], c.nox_engine_ppm[..., None]], axis=-1)
+        self._soot_line = np.concatenate([self._soot_line[..., 1:], c.soot_engine_mg_m3[..., None]], axis=-1)
+        self._nox_sensor = self._nox_sensor + (1.0 - self._keep_nox) * (self._nox_line[..., 0] - self._nox_sensor)
+        self._soot_sensor = self._soot_sensor + (1.0 - self._keep_soot) * (self._soot_line[..., 0]
+                                                                           - self._soot_sensor)
 
         self._noise = (self._autocorrelation * self._noise
-                       + self._innovation * self._rng.standard_normal((self.batch_size, 4)))
-        mean = np.column_stack([c.imep_bar, self._nox_sensor, self._soot_sensor, c.mprr_bar_per_deg])
+                       + self._innovation * self._rng.standard_normal(self._engines + (4,)))
+        mean = np.stack([c.imep_bar, self._nox_sensor, self._soot_sensor, c.mprr_bar_per_deg], axis=-1)
         outputs = mean * np.exp(self._noise - 0.5 * self._variability ** 2)
-        return EngineState(outputs=outputs, applied=applied, saturated=np.any(applied != actuation, axis=1),
+        return EngineState(outputs=outputs, applied=applied, saturated=np.any(applied != actuation, axis=-1),
                            h2_energy_share_pct=c.h2_energy_share_pct, ca50_deg=c.ca50_deg,
                            abnormal_combustion=c.knock_margin > 0.0)
