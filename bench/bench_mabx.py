@@ -39,7 +39,8 @@ from diagnostic_msgs.msg import DiagnosticArray
 from h2df_bringup.processes import free_udp_port, ros_run, stop
 from h2df_msgs.msg import Actuation, EngineCycle
 from h2df_common import signals
-from h2df_common.graph import ACTUATION_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC
+from h2df_common.graph import (ACTUATION_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, create_publisher,
+                               create_subscription)
 from tqdm import tqdm
 
 from h2df_mabx_bridge import bridge_node
@@ -129,7 +130,7 @@ def lockstep_through_bridge(config: BenchConfig, log_dir: pathlib.Path) -> dict:
     port = free_udp_port()
     rclpy.init()
     node = rclpy.create_node("bench_mabx_host")
-    actuations = node.create_publisher(Actuation, ACTUATION_TOPIC, CYCLE_QOS)
+    actuations = create_publisher(node, Actuation, ACTUATION_TOPIC, CYCLE_QOS)
     received: list[tuple[int, float, int]] = []
     bridge_status: dict[str, str] = {}
     base = dict(zip(signals.ACTUATOR_FIELDS, signals.BASE_CALIBRATION.tolist()))
@@ -142,8 +143,8 @@ def lockstep_through_bridge(config: BenchConfig, log_dir: pathlib.Path) -> dict:
         if array.status[0].name == bridge_node.DIAGNOSTIC_NAME:
             bridge_status.update(values_of(array))
 
-    cycles = node.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, on_cycle, CYCLE_QOS)
-    node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, on_diagnostics, 10)
+    cycles = create_subscription(node, EngineCycle, ENGINE_CYCLE_TOPIC, on_cycle, CYCLE_QOS)
+    create_subscription(node, DiagnosticArray, DIAGNOSTICS_TOPIC, on_diagnostics, 10)
     executor = rclpy.executors.SingleThreadedExecutor()
     executor.add_node(node)
     try:

@@ -31,7 +31,7 @@ import rclpy
 from h2df_bringup.processes import ros_run
 from h2df_msgs.msg import EngineCycle
 from h2df_common.bag import BagWriter, bag_message_counts, read_messages, recover_bag
-from h2df_common.graph import CYCLE_QOS, ENGINE_CYCLE_TOPIC
+from h2df_common.graph import CYCLE_QOS, ENGINE_CYCLE_TOPIC, create_publisher, create_subscription
 from h2df_plant.gru import DEFAULT_PLANT_DIR
 from h2df_common.stamps import ns_from_stamp
 from h2df_common.topics import MESSAGE_TYPES
@@ -58,7 +58,7 @@ def recorded_count(bag: pathlib.Path) -> int:
 def recorded_at_rate(node, rate_per_s: float, messages: int, run_dir: pathlib.Path) -> dict:
     """Publish ``messages`` EngineCycles at ``rate_per_s`` to a recorder process; what its bag kept."""
     run_dir.mkdir()
-    publisher = node.create_publisher(EngineCycle, ENGINE_CYCLE_TOPIC, CYCLE_QOS)
+    publisher = create_publisher(node, EngineCycle, ENGINE_CYCLE_TOPIC, CYCLE_QOS)
     message = EngineCycle(cycle=0, imep_bar=6.0)
     with ros_run("h2df_bringup", "recorder_node", {"run_dir": str(run_dir), "topics": [ENGINE_CYCLE_TOPIC]}, run_dir):
         assert spin_until(node, lambda: publisher.get_subscription_count() >= 1, 30.0), "the recorder did not start"
@@ -106,7 +106,7 @@ def kill_once(node, rng: np.random.Generator, work_dir: pathlib.Path, index: int
     run_dir = work_dir / f"kill{index}"
     run_dir.mkdir()
     received: list[EngineCycle] = []
-    subscription = node.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, received.append, CYCLE_QOS)
+    subscription = create_subscription(node, EngineCycle, ENGINE_CYCLE_TOPIC, received.append, CYCLE_QOS)
     plant = {"plant": str(DEFAULT_PLANT_DIR), "clock": "lockstep", "deadline_s": 0.02, "n_cycles": 100_000,
              "min_subscribers": 2}
     with ros_run("h2df_plant", "plant_node", plant, run_dir):

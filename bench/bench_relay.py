@@ -5,8 +5,9 @@ publishing one engine cycle of 16 floats and waiting for its answer, the
 agents (as many as the graph's cascade has, three; one with ``--agents 1``) answering each cycle with a candidate,
 a selector waiting for the cycle and every candidate and answering the
 source, and a recorder subscribed to all three topics. Reliable QoS, depth
-50, as the graph's cycle topics (``h2df_common.graph.CYCLE_QOS``). Each relay runs its cycles after 50 warm-up
-cycles and reports the cycles per second between its first and last timed
+50, as the graph's cycle topics (``h2df_common.graph.CYCLE_QOS``), each endpoint made as the graph's are
+(``h2df_common.graph.create_publisher``: without rclpy's default event handlers). Each relay runs its cycles after
+50 warm-up cycles and reports the cycles per second between its first and last timed
 cycle, and whether the recorder heard every cycle on every topic.
 
 What runs: the single-threaded executor the graph's nodes spin and
@@ -92,7 +93,7 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
     """Run one node of the relay until the stop index passed through it; the source and the recorder write what
     they measured as JSON to ``out``."""
     import rclpy
-    from h2df_common.graph import ACK_TIMEOUT_S, wait_for_acks
+    from h2df_common.graph import ACK_TIMEOUT_S, create_publisher, create_subscription, wait_for_acks
     from h2df_common.graph import CYCLE_QOS as qos   # the graph's cycle topics' QoS
     from std_msgs.msg import Float64MultiArray
 
@@ -104,7 +105,7 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
         return Float64MultiArray(data=values)
 
     if role == "source":
-        publisher = node.create_publisher(Float64MultiArray, "cycle", qos)
+        publisher = create_publisher(node, Float64MultiArray, "cycle", qos)
         state = {"next": 0, "sent_s": 0.0, "start_s": None, "resent": 0, "started": False, "stalled_at": None}
         total = WARMUP_CYCLES + cycles
 
@@ -142,19 +143,19 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
                 state["seconds"] = state["sent_s"] - state["start_s"]
                 send(STOP)
 
-        node.create_subscription(Float64MultiArray, "actuation", on_actuation, qos)
+        create_subscription(node, Float64MultiArray, "actuation", on_actuation, qos)
         node.create_timer(0.05, on_timer)
     elif role == "agent":
-        publisher = node.create_publisher(Float64MultiArray, "candidate", qos)
+        publisher = create_publisher(node, Float64MultiArray, "candidate", qos)
 
         def on_cycle(msg: Float64MultiArray) -> None:
             publisher.publish(message([msg.data[0], float(index), 0.1, 0.2, 0.3, 0.4]))
             if msg.data[0] == STOP:
                 done.set_result(True)
 
-        node.create_subscription(Float64MultiArray, "cycle", on_cycle, qos)
+        create_subscription(node, Float64MultiArray, "cycle", on_cycle, qos)
     elif role == "selector":
-        publisher = node.create_publisher(Float64MultiArray, "actuation", qos)
+        publisher = create_publisher(node, Float64MultiArray, "actuation", qos)
         heard: dict[float, set[float]] = {}   # cycle -> who was heard of it: the source (-1) and each agent
 
         def on_input(msg: Float64MultiArray, sender: float | None = None) -> None:
@@ -167,8 +168,8 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
                 if cycle == STOP:
                     done.set_result(True)
 
-        node.create_subscription(Float64MultiArray, "cycle", lambda msg: on_input(msg, -1.0), qos)
-        node.create_subscription(Float64MultiArray, "candidate", on_input, qos)
+        create_subscription(node, Float64MultiArray, "cycle", lambda msg: on_input(msg, -1.0), qos)
+        create_subscription(node, Float64MultiArray, "candidate", on_input, qos)
     else:   # recorder
         seen = {topic: set() for topic in TOPICS}
         stops: set[str] = set()
@@ -184,7 +185,7 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
             return on_message
 
         for topic in TOPICS:
-            node.create_subscription(Float64MultiArray, topic, recorder_callback(topic), qos)
+            create_subscription(node, Float64MultiArray, topic, recorder_callback(topic), qos)
 
     executor = make_executor(executor_name)
     executor.add_node(node)

@@ -22,8 +22,9 @@ from h2df_bringup.processes import find_executable, free_udp_port, ros_run, runn
 from h2df_msgs.msg import Actuation, EngineCycle
 from h2df_common import signals
 from h2df_common.bag import BagWriter
-from h2df_common.graph import CYCLE_QOS
+from h2df_common.graph import CYCLE_QOS, create_publisher, create_subscription
 from h2df_common.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES
+from rclpy.executors import SingleThreadedExecutor
 from rclpy.serialization import deserialize_message, serialize_message
 from tqdm import tqdm
 
@@ -38,10 +39,14 @@ class SysidDriver:
 
     def __init__(self, config: SysidConfig, writer: BagWriter) -> None:
         self.node = rclpy.create_node("h2df_sysid")
+        self.executor = SingleThreadedExecutor()
+        """Spins the node (its own: ``rclpy.spin_once`` would add it to the global executor and remove it again
+        on every call)."""
+        self.executor.add_node(self.node)
         self._config, self._writer = config, writer
         self._excitation = Excitation(config.excitation, seed=config.seed)
-        self._publisher = self.node.create_publisher(Actuation, ACTUATION_TOPIC, CYCLE_QOS)
-        self.node.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, self._on_cycle, CYCLE_QOS, raw=True)
+        self._publisher = create_publisher(self.node, Actuation, ACTUATION_TOPIC, CYCLE_QOS)
+        create_subscription(self.node, EngineCycle, ENGINE_CYCLE_TOPIC, self._on_cycle, CYCLE_QOS, raw=True)
         self.recorded = 0
         self.gaps = 0
         self._last_cycle: int | None = None
@@ -105,6 +110,7 @@ def run_sysid(config: SysidConfig, out: pathlib.Path, log_dir: pathlib.Path | No
             with (running(virtual_mabx, log_dir / "virtual_mabx.log") if virtual else contextlib.nullcontext()), \
                     ros_run("h2df_mabx_bridge", "bridge_node", bridge, log_dir):
                 _drive(driver, config)
+            driver.executor.shutdown()
             driver.node.destroy_node()
             summary = {"cycles": driver.recorded, "gaps": driver.gaps, "range_stops": driver.range_stops,
                        "seconds": round(time.monotonic() - started, 2), "rig": rig}
@@ -119,7 +125,7 @@ def _drive(driver: SysidDriver, config: SysidConfig) -> None:
     last_progress, last_count = time.monotonic(), 0
     with tqdm(total=config.cycles, unit="cycle", desc="sysid", disable=None) as bar:
         while driver.recorded < config.cycles:
-            rclpy.spin_once(driver.node, timeout_sec=0.1)
+            driver.executor.spin_once(timeout_sec=0.1)
             if driver.recorded != last_count:
                 bar.update(driver.recorded - last_count)
                 last_progress, last_count = time.monotonic(), driver.recorded

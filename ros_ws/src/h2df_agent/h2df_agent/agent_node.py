@@ -41,7 +41,7 @@ from h2df_msgs.msg import EngineCycle, LoadReference, PolicyAction
 from h2df_common import signals
 from h2df_common.diagnostics import OK, WARN, Health
 from h2df_common.graph import (CANDIDATE_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, DiagnosticsPublisher,
-                              declare_parameter, run_node)
+                              create_publisher, create_subscription, declare_parameter, run_node)
 from h2df_common.stamps import stamp_from_ns
 from rclpy.node import Node
 
@@ -83,10 +83,10 @@ class AgentNode(Node):
         self._core = AgentCore(controller)
         self._non_finite_reported = 0
 
-        self._publisher = self.create_publisher(PolicyAction, CANDIDATE_TOPIC, CYCLE_QOS)
+        self._publisher = create_publisher(self, PolicyAction, CANDIDATE_TOPIC, CYCLE_QOS)
         self._diagnostics = DiagnosticsPublisher(self, f"h2df_agent: agent_{self._agent}", self._artifact)
-        self.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, self._on_engine_cycle, CYCLE_QOS)
-        self.create_subscription(LoadReference, REFERENCE_TOPIC, self._on_reference, CYCLE_QOS)
+        create_subscription(self, EngineCycle, ENGINE_CYCLE_TOPIC, self._on_engine_cycle, CYCLE_QOS)
+        create_subscription(self, LoadReference, REFERENCE_TOPIC, self._on_reference, CYCLE_QOS)
         self.create_timer(1.0, self.publish_status)
         described = ", ".join(f"{key} {value}" for key, value in controller.diagnostics().items())
         self.get_logger().info(

@@ -35,7 +35,8 @@ import numpy as np
 from h2df_msgs.msg import Actuation, EngineCycle, LoadReference, PolicyAction, SelectorStatus
 from h2df_common import signals
 from h2df_common.graph import (ACTUATION_TOPIC, CANDIDATE_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC,
-                              SELECTOR_STATUS_TOPIC, DiagnosticsPublisher, declare_parameter, run_node)
+                              SELECTOR_STATUS_TOPIC, DiagnosticsPublisher, create_publisher, create_subscription,
+                              declare_parameter, run_node)
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
@@ -110,12 +111,12 @@ class SelectorNode(Node):
         self._core = SelectorCore(Selector(config, load_plant(observer_dir), fallback_map), deadline_s)
         self._core.selector.force = force
 
-        self._actuation = self.create_publisher(Actuation, ACTUATION_TOPIC, CYCLE_QOS)
-        self._status = self.create_publisher(SelectorStatus, SELECTOR_STATUS_TOPIC, CYCLE_QOS)
+        self._actuation = create_publisher(self, Actuation, ACTUATION_TOPIC, CYCLE_QOS)
+        self._status = create_publisher(self, SelectorStatus, SELECTOR_STATUS_TOPIC, CYCLE_QOS)
         self._diagnostics = DiagnosticsPublisher(self, DIAGNOSTIC_NAME, "selector")
-        self.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, self._on_engine_cycle, CYCLE_QOS)
-        self.create_subscription(LoadReference, REFERENCE_TOPIC, self._on_reference, CYCLE_QOS)
-        self.create_subscription(PolicyAction, CANDIDATE_TOPIC, self._on_candidate, CYCLE_QOS)
+        create_subscription(self, EngineCycle, ENGINE_CYCLE_TOPIC, self._on_engine_cycle, CYCLE_QOS)
+        create_subscription(self, LoadReference, REFERENCE_TOPIC, self._on_reference, CYCLE_QOS)
+        create_subscription(self, PolicyAction, CANDIDATE_TOPIC, self._on_candidate, CYCLE_QOS)
         # The deadline, on the monotonic clock the core's times come from; armed for the pending cycle only.
         self._deadline = self.create_timer(deadline_s, self._on_deadline, clock=Clock(clock_type=ClockType.STEADY_TIME),
                                            autostart=False)

@@ -16,7 +16,7 @@ parameter is reported in one line and the node exits with status 2.
 
 from __future__ import annotations
 
-from h2df_common.graph import declare_parameter, run_node
+from h2df_common.graph import create_subscription, declare_parameter, run_node
 from h2df_common.topics import MESSAGE_TYPES, topic_types
 from rclpy.node import Node
 
@@ -35,8 +35,8 @@ class LiveNode(Node):
         names = {self.resolve_topic_name(topic): msgtype for topic, msgtype in topic_types(topics).items()}
         self._server = LiveServer(names, host, port)
         for name, msgtype in names.items():
-            self.create_subscription(ros_message_type(msgtype), name,
-                                     lambda cdr, name=name: self._forward(name, cdr), RECORDER_QOS, raw=True)
+            create_subscription(self, ros_message_type(msgtype), name, lambda cdr, name=name: self._forward(name, cdr),
+                                RECORDER_QOS, raw=True)
         self.get_logger().info(f"serving {len(names)} topics to Foxglove on ws://{host}:{self._server.port}")
 
     def _forward(self, topic: str, cdr: bytes) -> None:

@@ -42,10 +42,10 @@ import pathlib
 import rclpy.logging
 from h2df_common.bag import BagWriter
 from h2df_common.diagnostics import OK, Health
-from h2df_common.graph import CYCLE_QOS, DiagnosticsPublisher, check_parameters, declare_parameter, run_node
+from h2df_common.graph import (CYCLE_QOS, DiagnosticsPublisher, check_parameters, create_subscription,
+                               declare_parameter, run_node)
 from h2df_common.recorder_status import DIAGNOSTIC_NAME, RecorderStatus
 from h2df_common.topics import BAG_DIR, MESSAGE_TYPES, topic_types
-from rclpy.event_handler import SubscriptionEventCallbacks
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 
@@ -120,10 +120,9 @@ class RecorderNode(Node):
         """Topic -> every distinct QoS profile its publishers offered so far."""
         self._last_ns = 0
         self._status = DiagnosticsPublisher(self, DIAGNOSTIC_NAME, str(bag_dir))
-        self._by_topic = {name: self.create_subscription(
-            ros_message_type(msgtype), name, lambda cdr, name=name: self._record(name, cdr),
-            RECORDER_QOS, raw=True, event_callbacks=SubscriptionEventCallbacks(
-                matched=lambda _, name=name: self._on_matched(name))) for name, msgtype in names.items()}
+        self._by_topic = {name: create_subscription(
+            self, ros_message_type(msgtype), name, lambda cdr, name=name: self._record(name, cdr), RECORDER_QOS,
+            raw=True, matched=lambda _, name=name: self._on_matched(name)) for name, msgtype in names.items()}
         self.create_timer(flush_period_s, self._flush)
         self.get_logger().info(f"recording {len(names)} topics into {bag_dir}, flushed every {flush_period_s} s")
         self._publish_status()

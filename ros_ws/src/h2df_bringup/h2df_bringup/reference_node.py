@@ -27,7 +27,8 @@ from __future__ import annotations
 import numpy as np
 from h2df_agent.reference import generate_load_reference, read_bag_reference, read_load_cycle_csv
 from h2df_msgs.msg import EngineCycle, LoadReference
-from h2df_common.graph import CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, declare_parameter, run_node
+from h2df_common.graph import (CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, create_publisher, create_subscription,
+                               declare_parameter, run_node)
 from rclpy.node import Node
 
 SOURCES = {"generated": LoadReference.ORIGIN_GENERATED, "csv": LoadReference.ORIGIN_CSV,
@@ -62,13 +63,13 @@ class ReferenceNode(Node):
         else:
             self._reference = generate_load_reference(n_cycles, np.random.default_rng(seed))
         self._origin = SOURCES[source]
-        self._publisher = self.create_publisher(LoadReference, REFERENCE_TOPIC, CYCLE_QOS)
+        self._publisher = create_publisher(self, LoadReference, REFERENCE_TOPIC, CYCLE_QOS)
         self._next_cycle: int | None = 0 if period_s > 0.0 else None
         """The next cycle whose request is not out yet (None: before the first engine cycle)."""
         if period_s > 0.0:
             self.create_timer(period_s, self._on_timer)
         else:
-            self.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, self._on_engine_cycle, CYCLE_QOS)
+            create_subscription(self, EngineCycle, ENGINE_CYCLE_TOPIC, self._on_engine_cycle, CYCLE_QOS)
         self.get_logger().info(
             f"{source} reference of {len(self._reference)} cycles, "
             f"{self._reference.min():.2f}..{self._reference.max():.2f} bar")

@@ -19,6 +19,7 @@ from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.duration import Duration
+from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor, TimeoutException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -35,6 +36,27 @@ from h2df_common.topics import (  # noqa: F401  (re-exported for the nodes)
 CYCLE_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, history=HistoryPolicy.KEEP_LAST)
 """Reliable, with a queue long enough that a lockstep run at full speed loses nothing."""
 
+
+
+def create_publisher(node: Node, msg_type, topic: str, qos: QoSProfile | int):
+    """``node.create_publisher`` without rclpy's default QoS-event handlers (why: :func:`create_subscription`)."""
+    return node.create_publisher(msg_type, topic, qos,
+                                 event_callbacks=PublisherEventCallbacks(use_default_callbacks=False))
+
+
+def create_subscription(node: Node, msg_type, topic: str, callback: Callable, qos: QoSProfile | int, *,
+                        raw: bool = False, matched: Callable | None = None):
+    """``node.create_subscription`` without rclpy's default QoS-event handlers; ``matched`` is called, as rclpy's
+    ``SubscriptionEventCallbacks.matched``, when a publisher is matched or unmatched.
+
+    rclpy gives every publisher and subscription two event handlers by default, which log a warning when an
+    endpoint of incompatible QoS or type appears on the topic. Each is a waitable that the executor adds to its
+    wait set and checks at every wake-up, in Python: on this 2-core machine they were 100 of the 335 µs an
+    agent's executor took to wait once (``docs/graph.md``, Speed against the limit). The graph's endpoints go
+    without them; the endpoint at the other end of an incompatible pair still warns (``ros2 topic echo`` does).
+    """
+    events = SubscriptionEventCallbacks(matched=matched, use_default_callbacks=False)
+    return node.create_subscription(msg_type, topic, callback, qos, raw=raw, event_callbacks=events)
 
 TYPE_HINTS = {bool: "true or false: {name}:=true", int: "a whole number: {name}:=3",
               float: "a float, with a decimal point: {name}:=1.0",
@@ -112,7 +134,7 @@ class DiagnosticsPublisher:
         self._node = node
         self.name = name
         self.hardware_id = hardware_id
-        self._publisher = node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
+        self._publisher = create_publisher(node, DiagnosticArray, DIAGNOSTICS_TOPIC, 10)
 
     def publish(self, health: Health) -> None:
         """One ``DiagnosticArray`` with one status, stamped now; floats of ``health.values`` with 6 digits."""
@@ -154,8 +176,8 @@ class StartGate:
         self.open = False
         """Whether the first cycle was let through."""
         self._recorder: RecorderStatus | None = None
-        self._diagnostics = node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics,
-                                                     DIAGNOSTICS_QOS_DEPTH) if self._wait_for_recorder else None
+        self._diagnostics = create_subscription(node, DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics,
+                                                DIAGNOSTICS_QOS_DEPTH) if self._wait_for_recorder else None
         self._deadline_s = time.monotonic() + self._timeout_s
         self._ready_since_s: float | None = None
         self._timer = node.create_timer(START_CHECK_S, self._check)

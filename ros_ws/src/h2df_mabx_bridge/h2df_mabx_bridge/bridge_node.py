@@ -35,7 +35,8 @@ from h2df_msgs.msg import Actuation, EngineCycle, LoadReference
 from h2df_common import signals
 from h2df_common.diagnostics import ERROR, Health
 from h2df_common.graph import (ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, DiagnosticsPublisher,
-                              StartGate, declare_parameter, finish, run_node)
+                              StartGate, create_publisher, create_subscription, declare_parameter, finish,
+                              run_node)
 from rclpy.node import Node
 
 from h2df_mabx_bridge.bridge_core import BridgeConfig, BridgeCore
@@ -90,11 +91,11 @@ class BridgeNode(Node):
         self._last_cycle: int | None = None
         """The cycle whose report ends the run (with ``n_cycles``), once the first one is known."""
         self._core = BridgeCore(config)
-        self._cycles = self.create_publisher(EngineCycle, ENGINE_CYCLE_TOPIC, CYCLE_QOS)
-        self._references = self.create_publisher(LoadReference, REFERENCE_TOPIC, CYCLE_QOS)
+        self._cycles = create_publisher(self, EngineCycle, ENGINE_CYCLE_TOPIC, CYCLE_QOS)
+        self._references = create_publisher(self, LoadReference, REFERENCE_TOPIC, CYCLE_QOS)
         self._diagnostics = DiagnosticsPublisher(self, DIAGNOSTIC_NAME,
                                                  f"mabx {config.mabx_address}:{config.mabx_port}")
-        self.create_subscription(Actuation, ACTUATION_TOPIC, self._on_actuation, CYCLE_QOS)
+        create_subscription(self, Actuation, ACTUATION_TOPIC, self._on_actuation, CYCLE_QOS)
         self._stop = threading.Event()
         self._started = threading.Event()
         self._gate = StartGate(self, self._cycles, self._started.set)

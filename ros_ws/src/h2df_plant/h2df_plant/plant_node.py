@@ -35,7 +35,7 @@ from rclpy.node import Node
 from h2df_common import signals
 from h2df_common.diagnostics import OK, WARN, Health
 from h2df_common.graph import (ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, DiagnosticsPublisher, StartGate,
-                              declare_parameter, finish, run_node)
+                              create_publisher, create_subscription, declare_parameter, finish, run_node)
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 from h2df_plant.plant_core import BagReplay, CycleRecord, GruPlantSimulation
 
@@ -91,9 +91,9 @@ class PlantNode(Node):
             self._source = BagReplay(bag_path)
         self._source_id = MODES[mode]
 
-        self._publisher = self.create_publisher(EngineCycle, ENGINE_CYCLE_TOPIC, CYCLE_QOS)
+        self._publisher = create_publisher(self, EngineCycle, ENGINE_CYCLE_TOPIC, CYCLE_QOS)
         self._diagnostics = DiagnosticsPublisher(self, "h2df_plant: plant", self._frame_id)
-        self.create_subscription(Actuation, ACTUATION_TOPIC, self._on_actuation, CYCLE_QOS)
+        create_subscription(self, Actuation, ACTUATION_TOPIC, self._on_actuation, CYCLE_QOS)
         self._pending: Actuation | None = None
         self._last_cycle: int | None = None
         self._published = 0

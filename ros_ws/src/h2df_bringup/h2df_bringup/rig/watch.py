@@ -20,7 +20,7 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from h2df_msgs.msg import EngineCycle, SelectorStatus
 from h2df_common.diagnostics import values_of
-from h2df_common.graph import CYCLE_QOS, DIAGNOSTICS_QOS_DEPTH
+from h2df_common.graph import CYCLE_QOS, DIAGNOSTICS_QOS_DEPTH, create_subscription
 from h2df_common.recorder_status import DIAGNOSTIC_NAME as RECORDER_DIAGNOSTIC
 from h2df_common.recorder_status import RecorderStatus
 from h2df_common.topics import DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, SELECTOR_STATUS_TOPIC
@@ -63,15 +63,15 @@ class GraphWatch:
         """The recorder's newest status (None before the first)."""
         self.listening = False
         """Whether it subscribes to the engine cycles and decisions yet (:meth:`listen`)."""
-        self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, DIAGNOSTICS_QOS_DEPTH)
+        create_subscription(self.node, DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, DIAGNOSTICS_QOS_DEPTH)
         self._thread = threading.Thread(target=self.executor.spin, name="h2df_rig_watch", daemon=True)
         self._thread.start()
 
     def listen(self) -> None:
         """Subscribe to the engine cycles and the selector's decisions (once; later calls do nothing)."""
         if not self.listening:
-            self.node.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, self._on_cycle, CYCLE_QOS)
-            self.node.create_subscription(SelectorStatus, SELECTOR_STATUS_TOPIC, self._on_status, CYCLE_QOS)
+            create_subscription(self.node, EngineCycle, ENGINE_CYCLE_TOPIC, self._on_cycle, CYCLE_QOS)
+            create_subscription(self.node, SelectorStatus, SELECTOR_STATUS_TOPIC, self._on_status, CYCLE_QOS)
             self.listening = True
 
     def _on_cycle(self, cycle: EngineCycle) -> None:
