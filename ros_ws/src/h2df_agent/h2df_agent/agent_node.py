@@ -84,6 +84,8 @@ class AgentNode(Node):
         self._non_finite_reported = 0
 
         self._publisher = create_publisher(self, PolicyAction, CANDIDATE_TOPIC, CYCLE_QOS)
+        self._message = PolicyAction(agent=self._agent)
+        """Each candidate's message, filled anew (a publish copies it out; making a new one cost more than filling)."""
         self._diagnostics = DiagnosticsPublisher(self, f"h2df_agent: agent_{self._agent}", self._artifact)
         create_subscription(self, EngineCycle, ENGINE_CYCLE_TOPIC, self._on_engine_cycle, CYCLE_QOS)
         create_subscription(self, LoadReference, REFERENCE_TOPIC, self._on_reference, CYCLE_QOS)
@@ -141,9 +143,10 @@ class AgentNode(Node):
         timer = self.create_timer(self._fault_delay_s, fire)
 
     def _send(self, candidate: Candidate, actuation: np.ndarray) -> None:
-        message = PolicyAction(cycle=candidate.cycle, answers_cycle=candidate.answers_cycle, agent=self._agent,
-                               compute_time_us=candidate.compute_time_us,
-                               received_stamp=stamp_from_ns(candidate.received_ns, Time))
+        message = self._message
+        message.cycle, message.answers_cycle = candidate.cycle, candidate.answers_cycle
+        message.compute_time_us = candidate.compute_time_us
+        message.received_stamp = stamp_from_ns(candidate.received_ns, Time)
         for name, value in zip(signals.ACTUATOR_FIELDS, actuation):
             setattr(message, name, float(value))
         message.header.stamp = self.get_clock().now().to_msg()
