@@ -73,8 +73,9 @@ class SysidDriver:
         command.header.stamp = self.node.get_clock().now().to_msg()
         for name, value in zip(signals.ACTUATOR_FIELDS, u):
             setattr(command, name, float(value))
-        self._publisher.publish(command)
-        self._writer.write_raw(ACTUATION_TOPIC, time.time_ns(), serialize_message(command))
+        raw_command = serialize_message(command)
+        self._publisher.publish(raw_command)
+        self._writer.write_raw(ACTUATION_TOPIC, time.time_ns(), raw_command)   # the bytes published
 
 
 def run_sysid(config: SysidConfig, out: pathlib.Path, log_dir: pathlib.Path | None = None) -> dict:
