@@ -68,8 +68,8 @@ FIT_GOAL_S = 600.0
 """The goal: the full default fit in at most 10 minutes (the published MATLAB training took 73)."""
 SYSID_CYCLES = 85_000
 """The paper's system-identification run."""
-SYSID_GOAL_S = 90.0
-"""The goal: 1,000 cycles/s over UDP, so 85,000 cycles in under 90 s."""
+SYSID_GOAL_S = 60.0
+"""The goal: the 85,000 cycles in at most a minute (1,417 cycles/s over UDP and DDS)."""
 FUZZ_GOAL_INPUTS = 1_000_000
 """The goal: a million datagrams through the codec and the receive path."""
 
@@ -344,8 +344,9 @@ def sysid_figures(config: SuiteConfig, runs: pathlib.Path) -> tuple[dict[str, Fi
     return {"sysid": Figure(
         f"time to record {SYSID_CYCLES:,} sysid cycles (virtual MABX, lockstep over UDP, into MCAP)", extrapolated,
         "s", f"{extrapolated:.0f} s ({rate:,.0f} cycles/s over {summary['cycles']:,} cycles in "
-             f"{summary['seconds']:.1f} s)", f"< {SYSID_GOAL_S:.0f} s (1,000 cycles/s)",
-        extrapolated < SYSID_GOAL_S, f"h2df rig sysid --cycles {config.sysid_cycles} --out BAG",
+             f"{summary['seconds']:.1f} s)",
+        f"<= {SYSID_GOAL_S:.0f} s ({SYSID_CYCLES / SYSID_GOAL_S:,.0f} cycles/s)",
+        extrapolated <= SYSID_GOAL_S, f"h2df rig sysid --cycles {config.sysid_cycles} --out BAG",
         f"extrapolated: {SYSID_CYCLES:,} / the rate of a {config.sysid_cycles:,}-cycle run, whose time includes "
         "starting the bridge and the virtual MABX",
         f"the paper: {SYSID_CYCLES:,} cycles on the engine, in real time {SYSID_CYCLES * CYCLE_TIME_S:,.0f} s",
