@@ -37,7 +37,6 @@ CYCLE_QOS = QoSProfile(depth=50, reliability=ReliabilityPolicy.RELIABLE, history
 """Reliable, with a queue long enough that a lockstep run at full speed loses nothing."""
 
 
-
 def create_publisher(node: Node, msg_type, topic: str, qos: QoSProfile | int):
     """``node.create_publisher`` without rclpy's default QoS-event handlers (why: :func:`create_subscription`)."""
     return node.create_publisher(msg_type, topic, qos,
@@ -57,6 +56,7 @@ def create_subscription(node: Node, msg_type, topic: str, callback: Callable, qo
     """
     events = SubscriptionEventCallbacks(matched=matched, use_default_callbacks=False)
     return node.create_subscription(msg_type, topic, callback, qos, raw=raw, event_callbacks=events)
+
 
 TYPE_HINTS = {bool: "true or false: {name}:=true", int: "a whole number: {name}:=3",
               float: "a float, with a decimal point: {name}:=1.0",
