@@ -22,7 +22,8 @@ import tempfile
 
 from h2df_bringup.rig.plan import RigConfig, plan_graph
 from h2df_bringup.rig.run import RigRun
-from h2df_common.bag import message_class, read_messages
+from h2df_common.bag import read_messages
+from h2df_common.msgtypes import message_class
 from h2df_common.stamps import ns_from_stamp
 from h2df_common.topics import ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, SELECTOR_STATUS_TOPIC
 

@@ -44,7 +44,8 @@ from h2df_bringup.rig.plan import RigConfig, plan_graph
 from h2df_bringup.rig.run import RigRun
 from h2df_mabx_bridge.bridge_node import DIAGNOSTIC_NAME as BRIDGE
 from h2df_mabx_bridge.virtual_mabx import DIAGNOSTIC_NAME as VIRTUAL_MABX
-from h2df_common.bag import message_class, read_messages
+from h2df_common.bag import read_messages
+from h2df_common.msgtypes import message_class
 from h2df_common.dds import loopback_environment
 from h2df_common.diagnostics import values_of
 from h2df_common.signals import CYCLE_TIME_S

@@ -47,7 +47,8 @@ from h2df_mabx_bridge.codec import (CRC, HEADER, MAGIC, MESSAGE_TYPES, VERSION, 
 from h2df_mabx_bridge.link import LinkConfig, ReceiveLink
 from h2df_common import signals
 from h2df_common.artifact import SPEC_FILE, WEIGHTS_FILE
-from h2df_common.bag import BagWriter, message_class
+from h2df_common.bag import BagWriter
+from h2df_common.msgtypes import message_class
 from h2df_common.graph import ENGINE_CYCLE_TOPIC
 from h2df_plant.gru import DEFAULT_PLANT_DIR
 from h2df_common.topics import MESSAGE_TYPES as TOPIC_TYPES

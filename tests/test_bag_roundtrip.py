@@ -11,7 +11,8 @@ import struct
 
 import numpy as np
 import pytest
-from h2df_common.bag import BagWriter, bag_custom_data, message_class, read_messages, typestore
+from h2df_common.bag import BagWriter, bag_custom_data, read_messages
+from h2df_common.msgtypes import message_class, typestore
 from h2df_common.yaml12 import read_yaml, read_yaml_file
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory

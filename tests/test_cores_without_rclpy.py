@@ -91,7 +91,8 @@ status = virtual_mabx.run_plain(["--port", "0", "--clock", "lockstep", "--deadli
                                  "--status-period-s", "0.05"])
 assert status == 0, status
 
-from h2df_common.bag import BagWriter, message_class, read_messages
+from h2df_common.bag import BagWriter, read_messages
+from h2df_common.msgtypes import message_class
 from h2df_common.stamps import stamp_from_ns
 from h2df_common.topics import MESSAGE_TYPES, REFERENCE_TOPIC
 LoadReference, Header = message_class(MESSAGE_TYPES[REFERENCE_TOPIC]), message_class("std_msgs/msg/Header")

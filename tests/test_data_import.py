@@ -7,7 +7,8 @@ import hashlib
 import h5py
 import numpy as np
 import pytest
-from h2df_common.bag import bag_custom_data, message_class, read_messages
+from h2df_common.bag import bag_custom_data, read_messages
+from h2df_common.msgtypes import message_class
 from h2df_common.signals import ACTUATOR_FIELDS, CYCLE_TIME_S, OUTPUT_FIELDS
 
 from h2df_training import cli

@@ -6,7 +6,8 @@ import math
 
 import numpy as np
 import pytest
-from h2df_common.bag import BagWriter, message_class
+from h2df_common.bag import BagWriter
+from h2df_common.msgtypes import message_class
 
 from h2df_training.data_files import TEST_502
 from h2df_training.data_import import import_test_file

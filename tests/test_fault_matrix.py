@@ -44,7 +44,8 @@ from h2df_bringup.rig.run import CONFIG_FILE, RigRun
 from h2df_mabx_bridge.bridge_node import DIAGNOSTIC_NAME as BRIDGE
 from h2df_mabx_bridge.virtual_mabx import DIAGNOSTIC_NAME as VIRTUAL_MABX
 from h2df_common import signals
-from h2df_common.bag import bag_message_counts, message_class, read_messages, recover_bag
+from h2df_common.bag import bag_message_counts, read_messages, recover_bag
+from h2df_common.msgtypes import message_class
 from h2df_common.stamps import ns_from_stamp
 from h2df_common.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES,
                                SELECTOR_STATUS_TOPIC)

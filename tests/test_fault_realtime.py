@@ -27,7 +27,8 @@ from h2df_bringup.rig.plan import RigConfig, plan_graph
 from h2df_bringup.rig.run import RigRun
 from h2df_mabx_bridge.virtual_mabx import DIAGNOSTIC_NAME as VIRTUAL_MABX
 from h2df_common import signals
-from h2df_common.bag import message_class, read_messages
+from h2df_common.bag import read_messages
+from h2df_common.msgtypes import message_class
 from h2df_common.diagnostics import values_of
 from h2df_common.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES,
                                SELECTOR_STATUS_TOPIC)

@@ -16,7 +16,7 @@ import pytest
 from h2df_bringup.live_view import AGENTS, CYCLE_SCRIPT_TOPIC, LAYOUT_FILE, TURNAROUND_SCRIPT_TOPIC, layout, layout_json
 from h2df_bringup.rig.plan import shipped_params_file
 from h2df_common import signals
-from h2df_common.bag import message_class, message_definition, typestore
+from h2df_common.msgtypes import message_class, message_definition, typestore
 from h2df_common.topics import ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, resolved
 from websockets.sync.client import connect
 

@@ -10,7 +10,8 @@ import pytest
 import rclpy
 from h2df_msgs.msg import Actuation, EngineCycle
 from h2df_common import signals
-from h2df_common.bag import BagWriter, message_class
+from h2df_common.bag import BagWriter
+from h2df_common.msgtypes import message_class
 from h2df_common.graph import ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC
 
 from ros_processes import ros_run, wait_until

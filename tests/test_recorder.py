@@ -13,7 +13,8 @@ import time
 import pytest
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
-from h2df_common.bag import BagWriter, bag_message_counts, message_class, read_messages, recover_bag
+from h2df_common.bag import BagWriter, bag_message_counts, read_messages, recover_bag
+from h2df_common.msgtypes import message_class
 from h2df_common.diagnostics import values_of
 from h2df_common.recorder_status import DIAGNOSTIC_NAME, RecorderStatus
 from h2df_common.topics import (ACTUATION_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC,

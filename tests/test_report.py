@@ -12,7 +12,8 @@ from importlib.resources import files
 
 import numpy as np
 import pytest
-from h2df_common.bag import BagWriter, message_class
+from h2df_common.bag import BagWriter
+from h2df_common.msgtypes import message_class
 from h2df_common.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC,
                                MESSAGE_TYPES, REFERENCE_TOPIC, SELECTOR_STATUS_TOPIC)
 

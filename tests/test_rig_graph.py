@@ -28,7 +28,8 @@ from h2df_bringup.rig.plan import (START_ORDER, RigConfig, Role, parse_overrides
 from h2df_bringup.rig.run import CONFIG_FILE, RigRun
 from h2df_msgs.msg import EngineCycle, LoadReference
 from h2df_common import signals
-from h2df_common.bag import BagWriter, message_class, read_messages
+from h2df_common.bag import BagWriter, read_messages
+from h2df_common.msgtypes import message_class
 from h2df_common.diagnostics import values_of
 from h2df_common.graph import CYCLE_QOS
 from h2df_common.topics import (ACTUATION_TOPIC, CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES,

@@ -14,7 +14,7 @@ from h2df_agent.selector import (FALLBACK, HOLD, NEAR_LIMIT, SELECTOR_OBJECTIVE,
                                  EngineInput, Selector, SelectorConfig, operating_state, refinement_moves)
 from h2df_agent.shield import bound_and_rate_limit
 from h2df_common import signals
-from h2df_common.bag import message_class
+from h2df_common.msgtypes import message_class
 from h2df_plant.gru import load_plant
 from h2df_plant.plant_core import GruPlantSimulation
 from hypothesis import HealthCheck, given, settings

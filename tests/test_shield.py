@@ -7,7 +7,7 @@ import pytest
 from h2df_agent.shield import (CLIPPED_BOUNDS, INCREMENT_DEAD_ZONE, NON_FINITE, RATE_LIMITED, action_to_actuation,
                                actuation_to_action, bound_and_rate_limit, increment_to_actuation)
 from h2df_common import signals
-from h2df_common.bag import message_class
+from h2df_common.msgtypes import message_class
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from hypothesis.extra.numpy import arrays

@@ -51,7 +51,8 @@ import torch
 from h2df_agent.observation import observation_scaling
 from h2df_agent.policy import load_policy, plant_sha256
 from h2df_common import signals
-from h2df_common.bag import BagWriter, message_class
+from h2df_common.bag import BagWriter
+from h2df_common.msgtypes import message_class
 from h2df_common.artifact import provenance
 from h2df_plant.gru import load_plant
 from h2df_common.stamps import stamp_from_ns

@@ -14,7 +14,8 @@ from __future__ import annotations
 import pathlib
 
 from h2df_common.artifact import file_sha256
-from h2df_common.bag import BagWriter, message_class
+from h2df_common.bag import BagWriter
+from h2df_common.msgtypes import message_class
 from h2df_common.signals import ACTUATOR_FIELDS, CYCLE_TIME_S, OUTPUT_FIELDS
 from h2df_common.stamps import stamp_from_ns
 from h2df_common.topics import ENGINE_CYCLE_TOPIC

@@ -7,7 +7,8 @@ from collections.abc import Sequence
 import numpy as np
 from h2df_agent.selector import Decision
 from h2df_common import signals
-from h2df_common.bag import BagWriter, message_class
+from h2df_common.bag import BagWriter
+from h2df_common.msgtypes import message_class
 from h2df_common.stamps import stamp_from_ns
 from h2df_common.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES, REFERENCE_TOPIC
 

@@ -10,7 +10,7 @@ and per load band, limits, emissions, fuel, actuator travel, shield activity.
 from __future__ import annotations
 
 import numpy as np
-from h2df_common.bag import message_class
+from h2df_common.msgtypes import message_class
 from h2df_common.signals import ACTUATOR_MAX_STEP, ACTUATORS, OUTPUT_HARD_LIMITS, OUTPUT_SOFT_LIMITS, OUTPUTS
 
 

@@ -60,7 +60,8 @@ from dataclasses import dataclass
 import matplotlib
 import numpy as np
 from h2df_common import signals
-from h2df_common.bag import bag_message_counts, message_class, read_messages, recover_bag
+from h2df_common.bag import bag_message_counts, read_messages, recover_bag
+from h2df_common.msgtypes import message_class
 from h2df_common.stamps import ns_from_stamp
 from h2df_common.topics import (ACTUATION_TOPIC, BAG_DIR, CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES,
                                REFERENCE_TOPIC, SELECTOR_STATUS_TOPIC)

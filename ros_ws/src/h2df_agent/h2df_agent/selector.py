@@ -139,7 +139,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from h2df_common.bag import message_class
+from h2df_common.msgtypes import message_class
 from h2df_plant.gru import GruPlant
 from h2df_common.signals import (ACTUATOR_MAX_STEP, ACTUATOR_NAMES, BASE_CALIBRATION, OUTPUT_HARD_LIMITS,
                                  OUTPUT_SOFT_LIMITS, OUTPUTS, clip_to_bounds, limit_rate)

@@ -38,7 +38,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from h2df_common.bag import message_class
+from h2df_common.msgtypes import message_class
 from h2df_common.signals import ACTUATOR_LOWER, ACTUATOR_MAX_STEP, ACTUATOR_UPPER, clip_to_bounds, limit_rate
 
 Actuation = message_class("h2df_msgs/msg/Actuation")

@@ -4,7 +4,7 @@ Foxglove layout that shows a live rig and a recorded bag alike (pure: no rclpy).
 :class:`LiveServer` serves each topic as a channel under its resolved name (``/h2df/engine_cycle``;
 ``/rig1/h2df/engine_cycle`` under a namespace), with the messages as the recorder writes them into its bag:
 message encoding ``cdr``, the schema named by the ROS type (``h2df_msgs/msg/EngineCycle``) in encoding
-``ros2msg`` with its definition (:func:`h2df_common.bag.message_definition`). These are the channels and schemas
+``ros2msg`` with its definition (:func:`h2df_common.msgtypes.message_definition`). These are the channels and schemas
 of the recorder's MCAP file, so the one layout of :func:`layout` (shipped as ``config/foxglove_layout.json``)
 opens both (docs/live_view.md).
 
@@ -24,7 +24,7 @@ import foxglove
 import foxglove.layouts as fl
 from h2df_agent.selector import SelectorConfig
 from h2df_common import signals
-from h2df_common.bag import message_definition
+from h2df_common.msgtypes import message_definition
 from h2df_common.topics import (CANDIDATE_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, SELECTOR_STATUS_TOPIC,
                                resolved)
 

@@ -4,7 +4,7 @@ Bags are rosbag2 directories (``metadata.yaml`` + one ``.mcap`` file, CDR,
 metadata version 9, profile ``ros2``), readable by ``ros2 bag``, rosbags and
 the mcap tools. They are written with the ``mcap`` library's writer and read
 with rosbags; the h2df message types are registered from the ``.msg`` files
-that the ``h2df_msgs`` package installs, found through the ament index.
+that the ``h2df_msgs`` package installs (:mod:`h2df_common.msgtypes`).
 ``metadata.yaml`` carries, as the ROS 2 recorder writes it, each topic's
 type, type hash and offered QoS profiles, and ``ros_distro: jazzy`` (the
 distribution whose message definitions the bags use).
@@ -36,7 +36,6 @@ cuts a torn last record off and ends the file as a flush does, and
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
 import os
 import pathlib
@@ -49,16 +48,12 @@ from mcap.opcode import Opcode
 from mcap.records import DataEnd, Footer
 from mcap.writer import MCAP0_MAGIC, CompressionType, Writer
 from rosbags.rosbag2 import Reader, ReaderError
-from rosbags.typesys import Stores, get_types_from_msg, get_typestore
-from rosbags.typesys.store import Typestore
 
+from h2df_common.msgtypes import ROS_DISTRO, message_definition, typestore
 from h2df_common.topics import find_recorded, resolved
 from h2df_common.yaml12 import read_yaml_file
 
-MESSAGE_PACKAGE = "h2df_msgs"
 METADATA_VERSION = 9
-ROS_DISTRO = "jazzy"
-"""The ROS 2 distribution of the bags' message definitions (the typestore's, :func:`typestore`)."""
 METADATA_FILE = "metadata.yaml"
 
 
@@ -72,44 +67,6 @@ def _open_end() -> bytes:
 
 OPEN_END = _open_end()
 """What ends an MCAP file that is still being written: DataEnd, a footer with no summary, the closing magic."""
-
-
-def message_definitions_dir() -> pathlib.Path:
-    """The ``msg/`` folder of the installed ``h2df_msgs`` package.
-
-    Raises ``FileNotFoundError`` that says to build and source the workspace
-    when the package is not on ``AMENT_PREFIX_PATH``.
-    """
-    from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
-
-    try:
-        return pathlib.Path(get_package_share_directory(MESSAGE_PACKAGE)) / "msg"
-    except (PackageNotFoundError, KeyError, ValueError):
-        raise FileNotFoundError(
-            f"the {MESSAGE_PACKAGE} package is not installed on AMENT_PREFIX_PATH; "
-            "run `make setup` and `source env.sh`") from None
-
-
-@functools.cache
-def typestore() -> Typestore:
-    """A ROS 2 Jazzy typestore with every ``h2df_msgs`` type registered."""
-    store = get_typestore(Stores.ROS2_JAZZY)
-    types = {}
-    for msg_file in sorted(message_definitions_dir().glob("*.msg")):
-        types.update(get_types_from_msg(msg_file.read_text(), f"{MESSAGE_PACKAGE}/msg/{msg_file.stem}"))
-    store.register(types)
-    return store
-
-
-def message_class(msgtype: str):
-    """The rosbags dataclass of ``msgtype``, e.g. ``"h2df_msgs/msg/EngineCycle"``."""
-    return typestore().types[msgtype]
-
-
-def message_definition(msgtype: str) -> str:
-    """The ``ros2msg`` schema text of ``msgtype`` with the definitions it uses, as MCAP files (and Foxglove) carry
-    it."""
-    return typestore().generate_msgdef(msgtype, ros_version=2)[0]
 
 
 @dataclasses.dataclass

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from h2df_common.bag import message_class
+from h2df_common.msgtypes import message_class
 
 _STATUS = message_class("diagnostic_msgs/msg/DiagnosticStatus")
 OK, WARN, ERROR = _STATUS.OK, _STATUS.WARN, _STATUS.ERROR

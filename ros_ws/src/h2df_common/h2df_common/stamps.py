@@ -9,7 +9,7 @@ def stamp_from_ns(nanoseconds: int, time_class: type | None = None):
     """The ``builtin_interfaces/Time`` of ``nanoseconds``: an instance of ``time_class``, by default the rosbags
     class (for bags); a node passes rclpy's ``builtin_interfaces.msg.Time``."""
     if time_class is None:
-        from h2df_common.bag import message_class
+        from h2df_common.msgtypes import message_class
 
         time_class = message_class("builtin_interfaces/msg/Time")
     sec, nanosec = divmod(int(nanoseconds), NS_PER_S)

@@ -33,7 +33,7 @@ from dataclasses import dataclass
 from typing import Any
 
 from h2df_common import signals
-from h2df_common.bag import message_class
+from h2df_common.msgtypes import message_class
 
 MAGIC = b"H2MX"
 """First four bytes of every datagram."""

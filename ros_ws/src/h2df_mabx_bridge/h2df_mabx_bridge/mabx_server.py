@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from h2df_common import signals
-from h2df_common.bag import message_class
+from h2df_common.msgtypes import message_class
 from h2df_common.config import HELP
 from h2df_plant.virtual_engine import VirtualEngine, VirtualEngineParams
 

@@ -13,12 +13,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from h2df_common import bag, signals
+from h2df_common import signals
+from h2df_common.msgtypes import message_class
 from h2df_plant.gru import GruPlant
 from h2df_common.topics import ENGINE_CYCLE_TOPIC, MESSAGE_TYPES
 
 ENGINE_CYCLE_TYPE = MESSAGE_TYPES[ENGINE_CYCLE_TOPIC]
-EngineCycle = bag.message_class(ENGINE_CYCLE_TYPE)
+EngineCycle = message_class(ENGINE_CYCLE_TYPE)
 """The rosbags EngineCycle class, for its STATUS_* constants (defined once, in the .msg file)."""
 
 
@@ -103,7 +104,9 @@ class BagReplay:
 
     def __init__(self, path: str | pathlib.Path) -> None:
         """Read every EngineCycle of the bag; ``ValueError`` if it has none, ``FileNotFoundError`` if it is absent."""
-        messages = [m for _, _, m in bag.read_messages(path, [ENGINE_CYCLE_TOPIC])]
+        from h2df_common.bag import read_messages   # here: a GRU plant node starts without the bag libraries
+
+        messages = [m for _, _, m in read_messages(path, [ENGINE_CYCLE_TOPIC])]
         if not messages:
             raise ValueError(f"{path} has no {ENGINE_CYCLE_TYPE} messages on {ENGINE_CYCLE_TOPIC}; "
                              "replay needs a bag recorded by h2df (or made by `h2df data import`)")
