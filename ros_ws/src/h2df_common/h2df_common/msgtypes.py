@@ -4,7 +4,7 @@ from the ``.msg`` files that package installs, found through the ament index.
 The cores take their messages' constants from here (``message_class("h2df_msgs/msg/EngineCycle").STATUS_RL_ACTIVE``:
 one source of truth, the ``.msg`` file), :mod:`h2df_common.bag` its types, hashes and schemas. It is apart from
 the bag's reading and writing so that a node that needs a constant does not import the bag libraries (mcap,
-rosbags' reader): 0.13 of the 0.7 s a node took to import.
+rosbags' reader): the agent node's imports 0.47 s with them, 0.38 s without (best of 5).
 """
 
 from __future__ import annotations
