@@ -335,7 +335,10 @@ def test_closed_loop_in_lockstep_forwards_every_cycle_once_in_order(loop, tmp_pa
     first_applied = next(i for i, c in enumerate(loop.cycles) if c.status_flags & EngineCycle.STATUS_RL_ACTIVE)
     answered = loop.cycles[first_applied:]
     assert answered[0].cycle < 40
-    assert all(c.status_flags == EngineCycle.STATUS_RL_ACTIVE for c in answered)
+    not_applied = [(c.cycle, c.status_flags, c.safety_stop_flags) for c in answered
+                   if c.status_flags != EngineCycle.STATUS_RL_ACTIVE]
+    assert not_applied == [], f"cycles not applied (cycle, status, safety) from cycle {answered[0].cycle}: " \
+                              f"{not_applied}; MABX {mabx}"
     for cycle in answered:
         np.testing.assert_allclose([getattr(cycle, f) for f in signals.ACTUATOR_FIELDS], COMMANDED)
         assert cycle.source == EngineCycle.SOURCE_MABX and cycle.header.frame_id == bridge_node.FRAME_ID
