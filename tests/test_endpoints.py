@@ -1,16 +1,20 @@
 """The graph's publishers and subscriptions go without rclpy's two default QoS-event handlers per endpoint, which
 every node's executor would otherwise rebuild into its wait set at each wake-up (docs/graph.md, The executor's
-wait): ``h2df_common.graph.create_publisher`` and ``create_subscription`` make them, and every node uses them."""
+wait): ``h2df_common.graph.create_publisher`` and ``create_subscription`` make them, and every node uses them;
+``run_node`` takes them off the ``/parameter_events`` publisher rclpy makes for every node."""
 
 from __future__ import annotations
 
 import pathlib
 import re
+import time
 
 import rclpy
-from h2df_common.graph import CYCLE_QOS, create_publisher, create_subscription
+from h2df_common.graph import CYCLE_QOS, _drop_parameter_event_handlers, create_publisher, create_subscription
 from h2df_msgs.msg import EngineCycle
+from rcl_interfaces.msg import ParameterEvent
 from rclpy.event_handler import EventHandler
+from rclpy.parameter import Parameter
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SOURCES = (ROOT / "ros_ws" / "src", ROOT / "training" / "h2df_training")
@@ -34,6 +38,32 @@ def test_the_helpers_make_endpoints_without_handlers_and_keep_a_matched_callback
         create_subscription(node, EngineCycle, "lean", lambda message: None, CYCLE_QOS, raw=True,
                             matched=lambda info: None)
         assert event_handlers(node) == own + 3   # the matched callback's handler only
+        node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+
+
+def test_a_node_without_the_parameter_events_handlers_still_publishes_its_parameter_changes():
+    rclpy.init()
+    try:
+        node = rclpy.create_node("test_parameter_events")
+        node.declare_parameter("force", "")
+        _drop_parameter_event_handlers(node)
+        assert event_handlers(node) == 0
+        listener = rclpy.create_node("test_parameter_events_listener")
+        heard = []
+        create_subscription(listener, ParameterEvent, "/parameter_events", heard.append, 100)
+        end_s, value = time.monotonic() + 20.0, 0
+        # /parameter_events is volatile: set the parameter again until the listener is matched and hears a change.
+        while not any(event.node == "/test_parameter_events" and event.changed_parameters for event in heard):
+            assert time.monotonic() < end_s, "no parameter change of the node came on /parameter_events in 20 s"
+            value += 1
+            assert node.set_parameters([Parameter("force", value=f"agent_{value}")])[0].successful
+            rclpy.spin_once(listener, timeout_sec=0.1)
+        changed = next(event for event in heard if event.node == "/test_parameter_events" and event.changed_parameters)
+        assert changed.changed_parameters[0].name == "force"
+        assert changed.changed_parameters[0].value.string_value.startswith("agent_")
+        listener.destroy_node()
         node.destroy_node()
     finally:
         rclpy.try_shutdown()

@@ -17,6 +17,7 @@ from collections.abc import Callable
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.duration import Duration
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
@@ -67,6 +68,8 @@ STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 """What stops a node (:func:`run_node`): Ctrl-C, and ``kill`` or launch's escalation."""
 WAKE_S = 0.1
 """Longest the node's loop waits for work before it looks whether a stop signal came."""
+PARAMETER_EVENTS_TOPIC = "/parameter_events"
+"""Where every node publishes its parameter changes (rclpy's publisher, made with the node)."""
 ACK_TIMEOUT_S = 2.0
 """Longest a stopping node, or a source that ran its cycles (:func:`finish`), waits for its subscribers to
 acknowledge what it published; it goes on as soon as they did. A reliable publisher's data goes out at once, but a
@@ -295,12 +298,17 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     try:
         node = make_node()
         check_parameters(node)
+        _drop_parameter_event_handlers(node)
+        # The loop wakes at least every WAKE_S to look for a stop signal: by a timer of the node's, made once, not by
+        # spin_once's timeout, which makes and destroys an rcl timer at every wait.
+        wake = node.create_timer(WAKE_S, _no_work, clock=Clock(clock_type=ClockType.STEADY_TIME))
         executor.add_node(node)
         if cycle_critical:
             gc.collect()
             gc.freeze()
         while not stopping.requested and rclpy.ok():
-            executor.spin_once(timeout_sec=WAKE_S)
+            executor.spin_once()
+        wake.cancel()   # the drain below waits for a quiet spell
         if stop_producing is not None:
             stop_producing(node)
         if rclpy.ok():   # not after a source ran its cycles: it published its last status as it finished
@@ -322,6 +330,22 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(status)   # no rclpy or DDS teardown (see above); no signal can land in the interpreter's own exit
+
+
+def _no_work() -> None:
+    """The wake-up timer's callback: the loop around ``spin_once`` does the looking."""
+
+
+def _drop_parameter_event_handlers(node: Node) -> None:
+    """Remove the default QoS-event handlers of the ``/parameter_events`` publisher that rclpy makes for every node:
+    the waitables :func:`create_subscription` keeps off the graph's own endpoints. The publisher still publishes
+    every parameter change."""
+    for publisher in node.publishers:
+        if publisher.topic_name == PARAMETER_EVENTS_TOPIC:
+            for handler in publisher.event_handlers:
+                node.remove_waitable(handler)
+                handler.destroy()
+            publisher.event_handlers = []
 
 
 def finish(node: Node) -> None:
