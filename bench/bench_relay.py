@@ -6,7 +6,8 @@ agents (as many as the graph's cascade has, three; one with ``--agents 1``) answ
 a selector waiting for the cycle and every candidate and answering the
 source, and a recorder subscribed to all three topics. Reliable QoS, depth
 50, as the graph's cycle topics (``h2df_common.graph.CYCLE_QOS``), each endpoint made as the graph's are
-(``h2df_common.graph.create_publisher``: without rclpy's default event handlers). Each relay runs its cycles after
+(``h2df_common.graph.create_publisher``: without rclpy's default event handlers), each node on the graph's executor spun
+as ``run_node`` spins the graph's (``h2df_common.graph.prepare_to_spin``, then ``spin_once()``). Each relay runs its cycles after
 50 warm-up cycles and reports the cycles per second between its first and last timed
 cycle, and whether the recorder heard every cycle on every topic.
 
@@ -93,7 +94,8 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
     """Run one node of the relay until the stop index passed through it; the source and the recorder write what
     they measured as JSON to ``out``."""
     import rclpy
-    from h2df_common.graph import ACK_TIMEOUT_S, create_publisher, create_subscription, wait_for_acks
+    from h2df_common.graph import (ACK_TIMEOUT_S, WAKE_S, create_publisher, create_subscription, prepare_to_spin,
+                                   wait_for_acks)
     from h2df_common.graph import CYCLE_QOS as qos   # the graph's cycle topics' QoS
     from std_msgs.msg import Float64MultiArray
 
@@ -187,10 +189,16 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
         for topic in TOPICS:
             create_subscription(node, Float64MultiArray, topic, recorder_callback(topic), qos)
 
+    # The graph's executor spins as h2df_common.graph.run_node spins it. The others wait with spin_once's timeout: on
+    # the wake-up timer of prepare_to_spin every process of an EventsExecutor relay waited for good (and its
+    # spin_until_future_complete never returns in this rclpy).
+    timeout_s = None if executor_name == GRAPH_EXECUTOR else WAKE_S
+    if timeout_s is None:
+        prepare_to_spin(node)
     executor = make_executor(executor_name)
     executor.add_node(node)
-    while not done.done():   # as h2df_common.graph.run_node spins (EventsExecutor's spin_until_future_complete
-        executor.spin_once(timeout_sec=0.1)   # without a timeout never returns in this rclpy)
+    while not done.done():
+        executor.spin_once(timeout_sec=timeout_s)
     if role == "source":
         out.write_text(json.dumps({key: state[key] for key in ("seconds", "resent", "stalled_at")}))
     elif role == "recorder":

@@ -1,7 +1,7 @@
 """The graph's publishers and subscriptions go without rclpy's two default QoS-event handlers per endpoint, which
 every node's executor would otherwise rebuild into its wait set at each wake-up (docs/graph.md, The executor's
 wait): ``h2df_common.graph.create_publisher`` and ``create_subscription`` make them, and every node uses them;
-``run_node`` takes them off the ``/parameter_events`` publisher rclpy makes for every node."""
+``prepare_to_spin`` (what ``run_node`` does before it spins) takes them off the ``/parameter_events`` publisher rclpy makes for every node."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import re
 import time
 
 import rclpy
-from h2df_common.graph import CYCLE_QOS, _drop_parameter_event_handlers, create_publisher, create_subscription
+from h2df_common.graph import CYCLE_QOS, create_publisher, create_subscription, prepare_to_spin
 from h2df_msgs.msg import EngineCycle
 from rcl_interfaces.msg import ParameterEvent
 from rclpy.event_handler import EventHandler
@@ -48,7 +48,7 @@ def test_a_node_without_the_parameter_events_handlers_still_publishes_its_parame
     try:
         node = rclpy.create_node("test_parameter_events")
         node.declare_parameter("force", "")
-        _drop_parameter_event_handlers(node)
+        prepare_to_spin(node)
         assert event_handlers(node) == 0
         listener = rclpy.create_node("test_parameter_events_listener")
         heard = []

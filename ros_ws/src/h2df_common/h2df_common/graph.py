@@ -26,6 +26,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
+from rclpy.timer import Timer
 
 from h2df_common.diagnostics import Health, values_of
 from h2df_common.recorder_status import DIAGNOSTIC_NAME as RECORDER_DIAGNOSTIC_NAME
@@ -298,10 +299,7 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     try:
         node = make_node()
         check_parameters(node)
-        _drop_parameter_event_handlers(node)
-        # The loop wakes at least every WAKE_S to look for a stop signal: by a timer of the node's, made once, not by
-        # spin_once's timeout, which makes and destroys an rcl timer at every wait.
-        wake = node.create_timer(WAKE_S, _no_work, clock=Clock(clock_type=ClockType.STEADY_TIME))
+        wake = prepare_to_spin(node)
         executor.add_node(node)
         if cycle_critical:
             gc.collect()
@@ -332,20 +330,25 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     os._exit(status)   # no rclpy or DDS teardown (see above); no signal can land in the interpreter's own exit
 
 
-def _no_work() -> None:
-    """The wake-up timer's callback: the loop around ``spin_once`` does the looking."""
+def prepare_to_spin(node: Node) -> Timer:
+    """Make ``node`` cheaper to wake, as :func:`run_node` spins it; the wake-up timer made.
 
-
-def _drop_parameter_event_handlers(node: Node) -> None:
-    """Remove the default QoS-event handlers of the ``/parameter_events`` publisher that rclpy makes for every node:
-    the waitables :func:`create_subscription` keeps off the graph's own endpoints. The publisher still publishes
-    every parameter change."""
+    The default QoS-event handlers of the ``/parameter_events`` publisher that rclpy makes for every node go (the
+    waitables :func:`create_subscription` keeps off the graph's own endpoints; the publisher still publishes every
+    parameter change), and a timer of :data:`WAKE_S` on the steady clock wakes the executor, so that
+    ``spin_once()`` without a timeout returns at least that often to look for a stop signal: with a timeout,
+    ``spin_once`` makes and destroys an rcl timer at every wait."""
     for publisher in node.publishers:
         if publisher.topic_name == PARAMETER_EVENTS_TOPIC:
             for handler in publisher.event_handlers:
                 node.remove_waitable(handler)
                 handler.destroy()
             publisher.event_handlers = []
+    return node.create_timer(WAKE_S, _no_work, clock=Clock(clock_type=ClockType.STEADY_TIME))
+
+
+def _no_work() -> None:
+    """The wake-up timer's callback: the loop around ``spin_once`` does the looking."""
 
 
 def finish(node: Node) -> None:
