@@ -40,7 +40,7 @@ from h2df_bringup.processes import free_udp_port, ros_run, stop
 from h2df_msgs.msg import Actuation, EngineCycle
 from h2df_common import signals
 from h2df_common.graph import (ACTUATION_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, create_publisher,
-                               create_subscription)
+                               create_subscription, prepare_to_spin)
 from tqdm import tqdm
 
 from h2df_mabx_bridge import bridge_node
@@ -145,6 +145,7 @@ def lockstep_through_bridge(config: BenchConfig, log_dir: pathlib.Path) -> dict:
 
     cycles = create_subscription(node, EngineCycle, ENGINE_CYCLE_TOPIC, on_cycle, CYCLE_QOS)
     create_subscription(node, DiagnosticArray, DIAGNOSTICS_TOPIC, on_diagnostics, 10)
+    prepare_to_spin(node)   # spun as the graph's nodes are: spin_once() returns at least every WAKE_S
     executor = rclpy.executors.SingleThreadedExecutor()
     executor.add_node(node)
     try:
@@ -152,7 +153,7 @@ def lockstep_through_bridge(config: BenchConfig, log_dir: pathlib.Path) -> dict:
                      log_dir=log_dir):
             deadline = time.monotonic() + 60.0
             while not (cycles.get_publisher_count() and actuations.get_subscription_count()):
-                executor.spin_once(timeout_sec=0.1)
+                executor.spin_once()
                 if time.monotonic() > deadline:
                     raise RuntimeError(f"the bridge did not come up; see {log_dir / 'bridge_node.log'}")
             mabx = start_virtual_mabx(port, config)
@@ -160,14 +161,14 @@ def lockstep_through_bridge(config: BenchConfig, log_dir: pathlib.Path) -> dict:
                 with tqdm(total=config.cycles, desc="lockstep through the bridge", unit="cycle",
                           disable=None) as progress:
                     while len(received) < config.cycles and mabx.poll() is None:
-                        executor.spin_once(timeout_sec=0.1)
+                        executor.spin_once()
                         progress.update(len(received) - progress.n)
                 status = final_status(mabx)
             finally:
                 stop(mabx)
             settle = time.monotonic() + 2.5  # one more bridge diagnostics message with the final counters
             while time.monotonic() < settle:
-                executor.spin_once(timeout_sec=0.1)
+                executor.spin_once()
     finally:
         executor.shutdown()
         node.destroy_node()

@@ -22,7 +22,7 @@ from h2df_bringup.processes import find_executable, free_udp_port, ros_run, runn
 from h2df_msgs.msg import Actuation, EngineCycle
 from h2df_common import signals
 from h2df_common.bag import BagWriter
-from h2df_common.graph import CYCLE_QOS, create_publisher, create_subscription
+from h2df_common.graph import CYCLE_QOS, create_publisher, create_subscription, prepare_to_spin
 from h2df_common.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.serialization import deserialize_message, serialize_message
@@ -39,14 +39,15 @@ class SysidDriver:
 
     def __init__(self, config: SysidConfig, writer: BagWriter) -> None:
         self.node = rclpy.create_node("h2df_sysid")
-        self.executor = SingleThreadedExecutor()
-        """Spins the node (its own: ``rclpy.spin_once`` would add it to the global executor and remove it again
-        on every call)."""
-        self.executor.add_node(self.node)
         self._config, self._writer = config, writer
         self._excitation = Excitation(config.excitation, seed=config.seed)
         self._publisher = create_publisher(self.node, Actuation, ACTUATION_TOPIC, CYCLE_QOS)
         create_subscription(self.node, EngineCycle, ENGINE_CYCLE_TOPIC, self._on_cycle, CYCLE_QOS, raw=True)
+        prepare_to_spin(self.node)
+        self.executor = SingleThreadedExecutor()
+        """Spins the node as ``run_node`` spins the graph's (``spin_once()`` returns at least every ``WAKE_S``); its
+        own: ``rclpy.spin_once`` would add it to the global executor and remove it again on every call."""
+        self.executor.add_node(self.node)
         self.recorded = 0
         self.gaps = 0
         self._last_cycle: int | None = None
@@ -126,7 +127,7 @@ def _drive(driver: SysidDriver, config: SysidConfig) -> None:
     last_progress, last_count = time.monotonic(), 0
     with tqdm(total=config.cycles, unit="cycle", desc="sysid", disable=None) as bar:
         while driver.recorded < config.cycles:
-            driver.executor.spin_once(timeout_sec=0.1)
+            driver.executor.spin_once()
             if driver.recorded != last_count:
                 bar.update(driver.recorded - last_count)
                 last_progress, last_count = time.monotonic(), driver.recorded
