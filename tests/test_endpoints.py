@@ -25,7 +25,7 @@ def event_handlers(node) -> int:
     return sum(isinstance(waitable, EventHandler) for waitable in node.waitables)
 
 
-def test_the_helpers_make_endpoints_without_handlers_and_keep_a_matched_callback():
+def test_the_helpers_make_endpoints_without_handlers():
     rclpy.init()
     try:
         node = rclpy.create_node("test_endpoints")
@@ -34,10 +34,8 @@ def test_the_helpers_make_endpoints_without_handlers_and_keep_a_matched_callback
         assert event_handlers(node) == own + 2   # what each endpoint costs by default
         create_publisher(node, EngineCycle, "lean", CYCLE_QOS)
         create_subscription(node, EngineCycle, "lean", lambda message: None, CYCLE_QOS)
+        create_subscription(node, EngineCycle, "lean", lambda message: None, CYCLE_QOS, raw=True)
         assert event_handlers(node) == own + 2
-        create_subscription(node, EngineCycle, "lean", lambda message: None, CYCLE_QOS, raw=True,
-                            matched=lambda info: None)
-        assert event_handlers(node) == own + 3   # the matched callback's handler only
         node.destroy_node()
     finally:
         rclpy.try_shutdown()

@@ -19,8 +19,12 @@ Each topic's ``offered_qos_profiles`` in the bag are those its publishers in
 the graph offer (one per publisher), as the ROS 2 recorder writes them.
 
 The recorder tells the graph what it hears and what it made safe: a
-:class:`h2df_common.recorder_status.RecorderStatus` on ``/diagnostics`` whenever
-one of its subscriptions matched or lost a publisher, and after every flush.
+:class:`h2df_common.recorder_status.RecorderStatus` on ``/diagnostics`` within
+:data:`MATCH_CHECK_S` of one of its subscriptions matching or losing a
+publisher, and after every flush. It counts its subscriptions' publishers on a
+timer rather than through rclpy's ``matched`` event: each event handler is a
+waitable its executor would rebuild into the wait set at every wake-up, seven
+of them 60 µs of a recorder's 190 µs wait (docs/graph.md, The executor's wait).
 
 Stopping: on SIGINT or SIGTERM (once or more often, ``ros2 launch``'s shutdown
 included) it stops after the callback that runs, takes what is still on its
@@ -53,6 +57,8 @@ MAX_FLUSH_PERIOD_S = 1.0
 """The longest allowed flush period: a killed recorder loses at most this much."""
 MIN_FLUSH_PERIOD_S = 0.01
 """The shortest allowed flush period (each flush ends the file and rewrites metadata.yaml)."""
+MATCH_CHECK_S = 0.1
+"""How often the recorder counts the publishers its subscriptions matched."""
 RECORDER_QOS = QoSProfile(depth=1000, reliability=CYCLE_QOS.reliability, history=CYCLE_QOS.history)
 """``CYCLE_QOS`` (reliable, keep last) with a queue of 1,000 messages instead of 50, so that a burst of messages or
 a pause of this process (a flush, a busy machine) loses none (docs/graph.md, The recorder). The depth does not
@@ -122,7 +128,10 @@ class RecorderNode(Node):
         self._status = DiagnosticsPublisher(self, DIAGNOSTIC_NAME, str(bag_dir))
         self._by_topic = {name: create_subscription(
             self, ros_message_type(msgtype), name, lambda cdr, name=name: self._record(name, cdr), RECORDER_QOS,
-            raw=True, matched=lambda _, name=name: self._on_matched(name)) for name, msgtype in names.items()}
+            raw=True) for name, msgtype in names.items()}
+        self._matched = {name: 0 for name in names}
+        """Topic -> the publishers its subscription had matched when last counted."""
+        self.create_timer(MATCH_CHECK_S, self._check_matches)
         self.create_timer(flush_period_s, self._flush)
         self.get_logger().info(f"recording {len(names)} topics into {bag_dir}, flushed every {flush_period_s} s")
         self._publish_status()
@@ -131,14 +140,21 @@ class RecorderNode(Node):
         self._last_ns = max(self._last_ns, self.get_clock().now().nanoseconds)   # unindexed reads need log-time order
         self._bag.write_raw(topic, self._last_ns, cdr)
 
-    def _on_matched(self, topic: str) -> None:
-        """A publisher of ``topic`` came or went: the QoS profiles offered into the bag, the news to the graph."""
-        offered = self._offered[topic]
-        for info in self.get_publishers_info_by_topic(topic):
-            if (profile := offered_qos(info.qos_profile)) not in offered:
-                offered.append(profile)
-        self._bag.offer_qos(topic, offered)
-        self._publish_status()
+    def _check_matches(self) -> None:
+        """Where a publisher came or went since the last count: the QoS profiles offered into the bag, and the news
+        to the graph (one status for every topic that changed)."""
+        changed = False
+        for topic, subscription in self._by_topic.items():
+            count = subscription.get_publisher_count()
+            if count != self._matched[topic]:
+                self._matched[topic], changed = count, True
+                offered = self._offered[topic]
+                for info in self.get_publishers_info_by_topic(topic):
+                    if (profile := offered_qos(info.qos_profile)) not in offered:
+                        offered.append(profile)
+                self._bag.offer_qos(topic, offered)
+        if changed:
+            self._publish_status()
 
     def _flush(self) -> None:
         self._bag.flush()

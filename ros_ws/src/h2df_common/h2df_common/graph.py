@@ -46,9 +46,8 @@ def create_publisher(node: Node, msg_type, topic: str, qos: QoSProfile | int):
 
 
 def create_subscription(node: Node, msg_type, topic: str, callback: Callable, qos: QoSProfile | int, *,
-                        raw: bool = False, matched: Callable | None = None):
-    """``node.create_subscription`` without rclpy's default QoS-event handlers; ``matched`` is called, as rclpy's
-    ``SubscriptionEventCallbacks.matched``, when a publisher is matched or unmatched.
+                        raw: bool = False):
+    """``node.create_subscription`` without rclpy's default QoS-event handlers.
 
     rclpy gives every publisher and subscription two event handlers by default, which log a warning when an
     endpoint of incompatible QoS or type appears on the topic. Each is a waitable that the executor adds to its
@@ -56,7 +55,7 @@ def create_subscription(node: Node, msg_type, topic: str, callback: Callable, qo
     agent's executor took to wait once (``docs/graph.md``, Speed against the limit). The graph's endpoints go
     without them; the endpoint at the other end of an incompatible pair still warns (``ros2 topic echo`` does).
     """
-    events = SubscriptionEventCallbacks(matched=matched, use_default_callbacks=False)
+    events = SubscriptionEventCallbacks(use_default_callbacks=False)
     return node.create_subscription(msg_type, topic, callback, qos, raw=raw, event_callbacks=events)
 
 
