@@ -6,10 +6,10 @@ agents (as many as the graph's cascade has, three; one with ``--agents 1``) answ
 a selector waiting for the cycle and every candidate and answering the
 source, and a recorder subscribed to all three topics. Reliable QoS, depth
 50, as the graph's cycle topics (``h2df_common.graph.CYCLE_QOS``), each endpoint made as the graph's are
-(``h2df_common.graph.create_publisher``: without rclpy's default event handlers), each node on the graph's executor spun
-as ``run_node`` spins the graph's (``h2df_common.graph.prepare_to_spin``, then ``spin_once()``). Each relay runs its cycles after
-50 warm-up cycles and reports the cycles per second between its first and last timed
-cycle, and whether the recorder heard every cycle on every topic.
+(``h2df_common.graph.create_publisher``: without rclpy's default event handlers), each node on the graph's
+executor spun as ``run_node`` spins the graph's (``h2df_common.graph.prepare_to_spin``, then ``spin_once()``).
+Each relay runs its cycles after 50 warm-up cycles and reports the cycles per second between its first and last
+timed cycle, and whether the recorder heard every cycle on every topic.
 
 What runs: the single-threaded executor the graph's nodes spin and
 ``rclpy.experimental.EventsExecutor``, with the graph's agents and with one;

@@ -48,9 +48,11 @@ import bench_policy
 import bench_relay
 from h2df_agent.agent_core import shipped_policy
 from h2df_agent.policy import load_policy
+from h2df_common.bag import read_messages
 from h2df_common.dds import loopback_environment
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 from h2df_common.signals import CYCLE_TIME_S
+from h2df_common.topics import ENGINE_CYCLE_TOPIC
 from h2df_training.sysid import SysidConfig, run_sysid
 from timing import machine
 from tqdm import tqdm
@@ -337,18 +339,24 @@ def plant_fit_figures() -> tuple[dict[str, Figure], dict]:
 
 
 def sysid_figures(config: SuiteConfig, runs: pathlib.Path) -> tuple[dict[str, Figure], dict]:
-    """The time to record 85,000 sysid cycles, extrapolated from a shorter ``h2df rig sysid`` run."""
-    summary = run_sysid(SysidConfig(cycles=config.sysid_cycles), runs / "sysid_bag", runs)
-    rate = summary["cycles"] / summary["seconds"]
-    extrapolated = SYSID_CYCLES / rate
+    """The time to record 85,000 sysid cycles, extrapolated from a shorter ``h2df rig sysid`` run: its start and
+    end (the bridge and the virtual MABX started, the bag closed) once, and the cycles at the rate it recorded them
+    (from the bag's log times)."""
+    bag = runs / "sysid_bag"
+    summary = run_sysid(SysidConfig(cycles=config.sysid_cycles), bag, runs)
+    logged_ns = [stamp for _, stamp, _ in read_messages(bag, [ENGINE_CYCLE_TOPIC])]
+    span_s = (logged_ns[-1] - logged_ns[0]) / 1e9
+    rate = (len(logged_ns) - 1) / span_s
+    overhead_s = summary["seconds"] - span_s
+    extrapolated = overhead_s + (SYSID_CYCLES - 1) / rate
     return {"sysid": Figure(
         f"time to record {SYSID_CYCLES:,} sysid cycles (virtual MABX, lockstep over UDP, into MCAP)", extrapolated,
-        "s", f"{extrapolated:.0f} s ({rate:,.0f} cycles/s over {summary['cycles']:,} cycles in "
-             f"{summary['seconds']:.1f} s)",
+        "s", f"{extrapolated:.0f} s ({rate:,.0f} cycles/s, and {overhead_s:.1f} s to start and stop; "
+             f"{summary['cycles']:,} cycles in {summary['seconds']:.1f} s)",
         f"<= {SYSID_GOAL_S:.0f} s ({SYSID_CYCLES / SYSID_GOAL_S:,.0f} cycles/s)",
         extrapolated <= SYSID_GOAL_S, f"h2df rig sysid --cycles {config.sysid_cycles} --out BAG",
-        f"extrapolated: {SYSID_CYCLES:,} / the rate of a {config.sysid_cycles:,}-cycle run, whose time includes "
-        "starting the bridge and the virtual MABX",
+        f"extrapolated: the start and stop of a {config.sysid_cycles:,}-cycle run (its time less the span of its "
+        f"cycles in the bag) and {SYSID_CYCLES:,} cycles at the rate it recorded them",
         f"the paper: {SYSID_CYCLES:,} cycles on the engine, in real time {SYSID_CYCLES * CYCLE_TIME_S:,.0f} s",
     )}, summary
 

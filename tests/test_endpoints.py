@@ -1,7 +1,8 @@
 """The graph's publishers and subscriptions go without rclpy's two default QoS-event handlers per endpoint, which
 every node's executor would otherwise rebuild into its wait set at each wake-up (docs/graph.md, The executor's
 wait): ``h2df_common.graph.create_publisher`` and ``create_subscription`` make them, and every node uses them;
-``prepare_to_spin`` (what ``run_node`` does before it spins) takes them off the ``/parameter_events`` publisher rclpy makes for every node."""
+``prepare_to_spin`` (what ``run_node`` does before it spins) takes them off the ``/parameter_events`` publisher
+rclpy makes for every node."""
 
 from __future__ import annotations
 
