@@ -120,6 +120,23 @@ def test_offered_qos_profiles_reach_metadata_mcap_channels_and_rosbags(tmp_path)
         "KEEP_LAST", 50, "RELIABLE", "VOLATILE")
 
 
+def test_qos_offered_after_a_topics_first_message_leaves_the_topic_readable(tmp_path):
+    """A publisher of other QoS that joins later changes neither the channel nor metadata.yaml: where they differ,
+    rosbags reads none of the topic's messages."""
+    path = tmp_path / "bag"
+    later = {**RELIABLE_KEEP_LAST_50, "depth": 10}
+    with BagWriter(path) as writer:
+        writer.add_topic("/h2df/engine_cycle", ENGINE_CYCLE)
+        assert writer.offer_qos("/h2df/engine_cycle", [RELIABLE_KEEP_LAST_50])
+        writer.write("/h2df/engine_cycle", 1, engine_cycle(0))
+        assert not writer.offer_qos("/h2df/engine_cycle", [RELIABLE_KEEP_LAST_50, later])
+        writer.write("/h2df/engine_cycle", 2, engine_cycle(1))
+    metadata = read_yaml_file(path / "metadata.yaml")["rosbag2_bagfile_information"]
+    (topic,) = metadata["topics_with_message_count"]
+    assert topic["topic_metadata"]["offered_qos_profiles"] == [RELIABLE_KEEP_LAST_50]
+    assert [message.cycle for _, _, message in read_messages(path)] == [0, 1]
+
+
 def test_rosbags_reads_back_every_message_equal(bag):
     read = list(read_messages(bag))
     assert len(read) == 200

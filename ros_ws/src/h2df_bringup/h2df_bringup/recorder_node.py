@@ -137,12 +137,15 @@ class RecorderNode(Node):
         self._publish_status()
 
     def _record(self, topic: str, cdr: bytes) -> None:
+        if not self._matched[topic]:   # its first message, before the timer counted its publishers: their QoS first
+            self._check_matches()
         self._last_ns = max(self._last_ns, self.get_clock().now().nanoseconds)   # unindexed reads need log-time order
         self._bag.write_raw(topic, self._last_ns, cdr)
 
     def _check_matches(self) -> None:
-        """Where a publisher came or went since the last count: the QoS profiles offered into the bag, and the news
-        to the graph (one status for every topic that changed)."""
+        """Where a publisher came or went since the last count: the QoS profiles offered into the bag (those known
+        by the topic's first message: :meth:`BagWriter.offer_qos`), and the news to the graph (one status for every
+        topic that changed)."""
         changed = False
         for topic, subscription in self._by_topic.items():
             count = subscription.get_publisher_count()

@@ -146,10 +146,18 @@ class BagWriter:
             self._topics[resolved(topic)] = _Topic(msgtype, typestore().hash_rihs01(msgtype),
                                                    list(offered_qos_profiles))
 
-    def offer_qos(self, topic: str, offered_qos_profiles: Sequence[dict]) -> None:
-        """The QoS profiles that ``topic``'s publishers offer now: in ``metadata.yaml`` from the next flush on,
-        and in the MCAP channel if its first message is still to come."""
-        self._topics[resolved(topic)].offered_qos_profiles = list(offered_qos_profiles)
+    def offer_qos(self, topic: str, offered_qos_profiles: Sequence[dict]) -> bool:
+        """The QoS profiles that ``topic``'s publishers offer now, taken while its first message is still to come
+        (into its MCAP channel, and into ``metadata.yaml`` from the next flush on); whether they were taken.
+
+        Once the first message is written its channel's profiles are fixed, and ``metadata.yaml`` keeps them: where
+        the two differ, rosbags reads none of the topic's messages. The ROS 2 recorder, too, writes the profiles of
+        the publishers it knew when it subscribed."""
+        declared = self._topics[resolved(topic)]
+        if declared.channel is not None:
+            return False
+        declared.offered_qos_profiles = list(offered_qos_profiles)
+        return True
 
     def write(self, topic: str, timestamp_ns: int, message: object) -> None:
         """Serialise ``message`` (a rosbags dataclass of the topic's type) and write it."""
