@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import pathlib
 import re
-import time
 
 import rclpy
 from h2df_common.graph import CYCLE_QOS, create_publisher, create_subscription, prepare_to_spin
@@ -19,6 +18,8 @@ from rclpy.parameter import Parameter
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 SOURCES = (ROOT / "ros_ws" / "src", ROOT / "training" / "h2df_training")
+SETTINGS = 200
+"""How often the parameter is set, each followed by up to 0.1 s of listening, before the test gives up."""
 HELPERS = ROOT / "ros_ws" / "src" / "h2df_common" / "h2df_common" / "graph.py"
 
 
@@ -52,16 +53,17 @@ def test_a_node_without_the_parameter_events_handlers_still_publishes_its_parame
         listener = rclpy.create_node("test_parameter_events_listener")
         heard = []
         create_subscription(listener, ParameterEvent, "/parameter_events", heard.append, 100)
-        end_s, value = time.monotonic() + 20.0, 0
+        changed = []
         # /parameter_events is volatile: set the parameter again until the listener is matched and hears a change.
-        while not any(event.node == "/test_parameter_events" and event.changed_parameters for event in heard):
-            assert time.monotonic() < end_s, "no parameter change of the node came on /parameter_events in 20 s"
-            value += 1
-            assert node.set_parameters([Parameter("force", value=f"agent_{value}")])[0].successful
+        for attempt in range(1, SETTINGS + 1):
+            assert node.set_parameters([Parameter("force", value=f"agent_{attempt}")])[0].successful
             rclpy.spin_once(listener, timeout_sec=0.1)
-        changed = next(event for event in heard if event.node == "/test_parameter_events" and event.changed_parameters)
-        assert changed.changed_parameters[0].name == "force"
-        assert changed.changed_parameters[0].value.string_value.startswith("agent_")
+            changed = [event for event in heard if event.node == "/test_parameter_events" and event.changed_parameters]
+            if changed:
+                break
+        assert changed, f"no parameter change of the node came on /parameter_events after {SETTINGS} settings"
+        parameter = changed[0].changed_parameters[0]
+        assert parameter.name == "force" and parameter.value.string_value.startswith("agent_")
         listener.destroy_node()
         node.destroy_node()
     finally:
