@@ -100,8 +100,12 @@ def measure(plant: GruPlant, config: BenchConfig) -> dict:
 
     expression = expression_step(plant.architecture)
 
+    # The limit's input is already scaled, as its first layer would see the core's (message units through random
+    # weights overflow the gates' exp, and floating-point exceptions slow the arithmetic down).
+    scaled_input = rng.standard_normal(plant.architecture["input_size"])
+
     def limit():
-        h, x = plant.initial_state(), np.append(u[0], imep_prev[0])
+        h, x = plant.initial_state(), scaled_input
         for _ in range(config.single_steps):
             _, h = expression(x, h)
 
