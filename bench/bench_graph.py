@@ -9,8 +9,9 @@ by ``h2df report`` (h2df_training.report) from the stamps in its bag:
     time from the first engine cycle to the last), that every cycle is in the bag,
     and where the CPU goes: each node's CPU time (user and system, /proc) per
     cycle, from a tenth of the run to nine tenths (every node runs then: the
-    source exits at the end). Both cores are busy in lockstep,
-    so the rate is about the inverse of the CPU a cycle takes, summed over nodes.
+    source exits at the end), and how often its threads (not DDS's) blocked per
+    cycle (its executor's waits for work: each is one wake-up). Both cores are busy in
+    lockstep, so the rate is about the inverse of the CPU a cycle takes, summed over nodes.
 (b) Real time (``--clock realtime``, GRU plant, one cycle every 0.08 s): agent
     turnaround (engine cycle received to candidate published), the selector's
     turnaround (its last awaited input received to actuation published) and the
@@ -39,7 +40,7 @@ from h2df_bringup.rig.plan import RigConfig, plan_graph
 from h2df_bringup.rig.run import RigRun
 from h2df_training.report import report_run
 
-from timing import cpu_seconds, machine, write_result
+from timing import cpu_seconds, machine, node_waits, write_result
 
 GOALS = {"agent_turnaround_p99_us": 500.0, "selector_turnaround_p99_us": 500.0}
 
@@ -58,37 +59,46 @@ QUICK = BenchConfig(lockstep_cycles=300, realtime_cycles=100)
 """``--quick``'s sizes."""
 
 
-def graph_run(config: RigConfig, run_dir: pathlib.Path) -> tuple[RigRun, dict, dict[str, float]]:
-    """Run the graph of ``config`` into ``run_dir`` and report it: the finished run, its metrics, and each node's
-    CPU time per engine cycle [ms] from a tenth of the run (past the start-up) to nine tenths (before the source
-    exits)."""
+def graph_run(config: RigConfig, run_dir: pathlib.Path) -> tuple[RigRun, dict, dict[str, dict[str, float]]]:
+    """Run the graph of ``config`` into ``run_dir`` and report it: the finished run, its metrics, and per node its
+    CPU time [ms] (``cpu_ms``) and its threads' waits (``waits``, :func:`timing.node_waits`) per engine cycle, from
+    a tenth of the run (past the start-up) to nine tenths (before the source exits)."""
     with RigRun(plan_graph(config, run_dir)) as run:
         run.wait(until_cycle=config.cycles // 10)
-        start = _cpu_by_node(run), run.watch.last_cycle
+        start = _usage_by_node(run), run.watch.last_cycle
         run.wait(until_cycle=config.cycles * 9 // 10)
-        end = _cpu_by_node(run), run.watch.last_cycle
+        end = _usage_by_node(run), run.watch.last_cycle
         run.wait()
     cycles = end[1] - start[1]
-    cpu_ms = {name: round(1e3 * (end[0][name] - start[0][name]) / cycles, 3) for name in start[0]
-              if name in end[0]}
-    return run, report_run(run_dir), cpu_ms
+    nodes = [name for name in start[0] if name in end[0]]
+    usage = {"cpu_ms": {name: round(1e3 * (end[0][name][0] - start[0][name][0]) / cycles, 3) for name in nodes},
+             "waits": {name: round((end[0][name][1] - start[0][name][1]) / cycles, 2) for name in nodes}}
+    return run, report_run(run_dir), usage
 
 
-def _cpu_by_node(run: RigRun) -> dict[str, float]:
-    """Node -> the CPU seconds its process used so far (the nodes still running)."""
-    used = {name: cpu_seconds(run.process(name).pid) for name in run.nodes}
-    return {name: seconds for name, seconds in used.items() if seconds is not None}
+def _usage_by_node(run: RigRun) -> dict[str, tuple[float, int]]:
+    """Node -> the CPU seconds its process used so far and its threads' waits, for the nodes still running."""
+    used = {}
+    for name in run.nodes:
+        pid = run.process(name).pid
+        cpu_s, waits = cpu_seconds(pid), node_waits(pid)
+        if cpu_s is not None and waits is not None:
+            used[name] = (cpu_s, waits)
+    return used
 
 
 def lockstep(plant: str, cycles: int, runs: pathlib.Path) -> dict:
-    """Cycles per second of a lockstep run on ``plant`` (gru or mabx), and each node's CPU per cycle."""
+    """Cycles per second of a lockstep run on ``plant`` (gru or mabx), and each node's CPU and waits per cycle."""
     load = os.getloadavg()[0]
-    run, metrics, cpu_ms = graph_run(RigConfig(plant=plant, clock="lockstep", cycles=cycles),
-                                     runs / f"lockstep_{plant}")
+    run, metrics, usage = graph_run(RigConfig(plant=plant, clock="lockstep", cycles=cycles),
+                                    runs / f"lockstep_{plant}")
+    cpu_ms, waits = usage["cpu_ms"], usage["waits"]
     return {"load_average_1min": load, "cycles": metrics["engine_cycles"], "missing_cycles": metrics["missing_cycles"],
             "every_cycle_recorded": metrics["engine_cycles"] == cycles and metrics["first_cycle"] == 0,
             "seconds": round(run.seconds, 3), "cycles_per_s": round((metrics["engine_cycles"] - 1) / run.seconds, 1),
             "cpu_ms_per_cycle": cpu_ms, "cpu_ms_per_cycle_total": round(sum(cpu_ms.values()), 3),
+            "waits_per_cycle": waits, "cpu_us_per_wait": {name: round(1e3 * cpu_ms[name] / waits[name], 1)
+                                                          for name in cpu_ms if waits[name] > 0},
             "imep_rmse_bar": metrics["imep_rmse_bar"], "run_dir": str(runs / f"lockstep_{plant}")}
 
 

@@ -260,12 +260,15 @@ def graph_figures(config: SuiteConfig, runs: pathlib.Path) -> tuple[dict[str, Fi
             f"measured: {config.graph.lockstep_cycles:,} lockstep cycles of the whole graph (agents, selector, "
             "reference, recorder)")
     gru = result["lockstep"]["gru"]
+    cpu, waits = gru["cpu_ms_per_cycle"], gru["waits_per_cycle"]
+    by_node = ", ".join(f"{name} {cpu[name]:.2f} ({waits[name]:.1f} waits)" for name in sorted(cpu, key=cpu.get,
+                                                                                          reverse=True))
     figures["lockstep_cpu"] = Figure(
-        "lockstep graph, GRU plant node: CPU time per cycle, node by node (user and system)",
-        gru["cpu_ms_per_cycle_total"], "ms", ", ".join(f"{name} {ms:.2f}" for name, ms in sorted(
-            gru["cpu_ms_per_cycle"].items(), key=lambda item: -item[1])) + f"; all {gru['cpu_ms_per_cycle_total']:.1f}"
-        " ms", "", None, command, "measured: each node's /proc/PID/stat from a tenth to nine tenths of the lockstep "
-        "run above; both cores busy, so the rate is about 2 / the sum")
+        "lockstep graph, GRU plant node: CPU time per cycle, node by node (user and system), and its threads' waits "
+        "per cycle", gru["cpu_ms_per_cycle_total"], "ms", f"{by_node}; all {gru['cpu_ms_per_cycle_total']:.1f} ms",
+        "", None, command, "measured: each node's /proc/PID/stat and its threads' voluntary context switches (Fast "
+        "DDS's excluded) from a tenth to nine tenths of the lockstep run above; both cores busy, so the rate is about "
+        "2 / the sum")
     return figures, result
 
 

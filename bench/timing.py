@@ -38,6 +38,24 @@ def write_result(result: dict, path: pathlib.Path | None) -> None:
     print(f"\nwrote {path}")
 
 
+def node_waits(pid: int) -> int | None:
+    """How often the threads of process ``pid`` that are not Fast DDS's (its threads are named ``dds.*``) have
+    blocked so far: their voluntary context switches (``/proc/<pid>/task``, Linux). For a node, about its executor's
+    waits for work, and those of a thread of its own (the bridge's receive loop, the virtual MABX's server); None
+    once it has exited."""
+    waits = 0
+    try:
+        for task in pathlib.Path(f"/proc/{pid}/task").iterdir():
+            if (task / "comm").read_text().startswith("dds."):
+                continue
+            status = (task / "status").read_text()
+            waits += next(int(line.split()[1]) for line in status.splitlines()
+                          if line.startswith("voluntary_ctxt_switches"))
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    return waits
+
+
 def cpu_seconds(pid: int) -> float | None:
     """The CPU time process ``pid`` has used so far, user and system, in seconds (``/proc/<pid>/stat``, Linux), or
     None once it has exited."""
