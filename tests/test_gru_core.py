@@ -182,6 +182,19 @@ def test_batched_step_equals_single_steps(parts):
         np.testing.assert_allclose(h_next[i], h_i, rtol=1e-13, atol=1e-13)
 
 
+def test_one_state_stands_for_a_batch_of_actuations(parts):
+    # the selector tries n actuations from the observer's one state: one h and one previous IMEP for all rows
+    plant = GruPlant(*parts)
+    u, _ = actuation_samples(5)
+    h = np.random.default_rng(4).normal(scale=0.5, size=HIDDEN)
+    expected = plant.step(u, np.full(5, 6.2), np.tile(h, (5, 1)))
+    for shared in (h, h[None]):
+        for result, wanted in zip(plant.step(u, 6.2, shared), expected):
+            np.testing.assert_array_equal(result, wanted)
+    with pytest.raises(ValueError):
+        plant.step(u, 6.2, np.zeros((2, HIDDEN)))   # neither one state nor one per actuation
+
+
 def test_simulate_equals_repeated_steps(parts):
     plant = GruPlant(*parts)
     u, imep_prev = actuation_samples(200)

@@ -478,8 +478,9 @@ def test_the_measured_variability_tightens_the_limit_check(plant, fallback):
 def test_a_decision_prepared_input_by_input_is_the_decision_made_at_once(plant, fallback):
     # the node weighs each input as it arrives (Selector.prepare) and decides when the last is in; validation
     # decides from scratch. On a closed loop with a moving request, scattered MPRR (the variability and the
-    # disturbance at work), candidates in any order, a non-finite one, one replaced after it was weighed and a
-    # force set in between, both give the same decision every cycle, field by field.
+    # disturbance at work), candidates in any order, a non-finite one, one replaced after it was weighed, a force
+    # set in between and a request fallen silent (the last one stands in), both give the same decision every cycle,
+    # field by field.
     rng = np.random.default_rng(11)
     simulation = GruPlantSimulation(plant)
     record = simulation.advance(None)
@@ -491,16 +492,18 @@ def test_a_decision_prepared_input_by_input_is_the_decision_made_at_once(plant, 
         candidates = {name: record.applied + rng.uniform(-1.5, 1.5, 4) * STEP for name in ("ppo", "td3")}
         if k % 17 == 0:
             candidates["td3"] = np.full(4, np.nan)
+        silent = k % 11 == 3
+        request_now = None if silent else request
         engine = EngineInput(cycle=record.cycle, outputs=measured, applied=record.applied)
-        prepared.prepare(engine, None, {})
+        prepared.prepare(engine, None, {}, request_awaited=not silent)
         first = "ppo" if k % 2 else "td3"
         if k % 13 == 0:   # a candidate weighed, then replaced by a newer one of the same agent
-            prepared.prepare(engine, request, {first: candidates[first] + STEP})
-        prepared.prepare(engine, request, {first: candidates[first]})
+            prepared.prepare(engine, request_now, {first: candidates[first] + STEP}, request_awaited=not silent)
+        prepared.prepare(engine, request_now, {first: candidates[first]}, request_awaited=not silent)
         force = "td3" if k % 29 == 5 else ""
         prepared.force = at_once.force = force
-        expected = at_once.decide(EngineInput(record.cycle, measured, record.applied), request, candidates)
-        decision = prepared.decide(engine, request, candidates)
+        expected = at_once.decide(EngineInput(record.cycle, measured, record.applied), request_now, candidates)
+        decision = prepared.decide(engine, request_now, candidates)
         for name in ("actuation", "predicted", "costs"):
             np.testing.assert_array_equal(getattr(decision, name), getattr(expected, name), err_msg=f"cycle {k}")
         for item in dataclasses.fields(Decision):

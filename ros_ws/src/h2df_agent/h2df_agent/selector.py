@@ -134,6 +134,7 @@ has the measurements behind the default orders and thresholds.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
@@ -308,8 +309,10 @@ class EngineInput:
     stale: bool = False
     """The source had no fresh measurement (``EngineCycle.STATUS_STALE``)."""
 
+    @functools.cached_property
     def problem(self) -> str:
-        """Why the cycle cannot be used (``"stale"``, ``"non-finite"``), or ``""`` if it can."""
+        """Why the cycle cannot be used (``"stale"``, ``"non-finite"``), or ``""`` if it can (found once: every
+        input of the cycle asks)."""
         if self.stale:
             return "stale"
         if not (np.isfinite(self.outputs).all() and np.isfinite(self.applied).all()):
@@ -499,7 +502,7 @@ class Selector:
         """Step the GRU observer with engine cycle k as soon as it is measured, before the candidates for k+1 came:
         the decision then does not wait for it. :meth:`decide` calls it too; a cycle observed already is not stepped
         again."""
-        if not engine.problem() and engine.cycle != self._synced_cycle:
+        if not engine.problem and engine.cycle != self._synced_cycle:
             self._track(engine)
 
     def decide(self, engine: EngineInput, reference: float | None,
@@ -511,7 +514,7 @@ class Selector:
         offered for k+1 in time (a configured agent without one is "late";
         names that are not configured are ignored).
         """
-        problem = engine.problem()
+        problem = engine.problem
         if problem:
             self._synced_cycle = None
             base = self._last_actuation
@@ -531,15 +534,19 @@ class Selector:
         self._prepared = None
         return decision
 
-    def prepare(self, engine: EngineInput, reference: float | None, candidates: Mapping[str, np.ndarray]) -> None:
+    def prepare(self, engine: EngineInput, reference: float | None, candidates: Mapping[str, np.ndarray], *,
+                request_awaited: bool = True) -> None:
         """Do ahead of :meth:`decide` what it will need of these inputs while the rest is still to come: step the
         observer with ``engine`` and, once there is a request, weigh the held and the fallback actuations and each
-        candidate in ``candidates`` (as :meth:`decide` takes them). The decision on the same ``engine`` (the same
-        object), request and force is the one :meth:`decide` makes without it, with less left to do; a candidate
-        that changed is weighed again."""
+        candidate in ``candidates`` (as :meth:`decide` takes them). While the decision waits for the request for
+        k+1 (``request_awaited``), only that one counts (``reference`` finite): the last request, which
+        :meth:`decide` stands in for a missing one, would be weighed in vain when the awaited one differs. The
+        decision on the same ``engine`` (the same object), request and force is the one :meth:`decide` makes without
+        it, with less left to do; a candidate that changed is weighed again."""
         self.observe(engine)
-        reference = self._request(reference)
-        if engine.problem() or reference is None:
+        if not request_awaited:
+            reference = self._request(reference)
+        if engine.problem or reference is None or not math.isfinite(reference):
             return
         cycle = self._cycle(engine, clip_to_bounds(np.asarray(engine.applied, dtype=float)), reference)
         for name in self.config.agents:
@@ -611,8 +618,7 @@ class Selector:
     def _predict(self, actuation: np.ndarray) -> np.ndarray:
         """The observer's one-step prediction (m, 4) for each of m actuations (m, 4), in one batched call."""
         observer = self.observer
-        return observer.plant.step(actuation, observer.imep_prev,
-                                   np.broadcast_to(observer.hidden, (len(actuation), observer.plant.hidden_size)))[0]
+        return observer.plant.step(actuation, observer.imep_prev, observer.hidden)[0]
 
     def _violation(self, predicted: np.ndarray) -> str:
         """``""`` if every predicted output is within :attr:`limit`, else which are not, in words."""

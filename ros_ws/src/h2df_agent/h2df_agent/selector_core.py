@@ -193,7 +193,8 @@ class SelectorCore:
         if (cycle in self._references or self._reference_silent) and all(a in arrived for a in self.awaited()):
             return self._decide(now_ns)
         self.selector.prepare(self._pending.engine, self._references.get(cycle),
-                              {agent: offer.actuation for agent, offer in arrived.items()})
+                              {agent: offer.actuation for agent, offer in arrived.items()},
+                              request_awaited=not self._reference_silent)
         return None
 
     def _decide(self, last_input_ns: int) -> Decided:

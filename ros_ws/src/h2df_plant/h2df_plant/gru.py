@@ -257,7 +257,9 @@ class GruPlant:
         One plant: ``u`` (4,) in message units, ``imep_prev`` a float [bar],
         ``h`` (hidden_size,); gives ``y`` (4,) in message units and ``h_next``
         (hidden_size,). n plants: ``u`` (n, 4), ``imep_prev`` (n,), ``h``
-        (n, hidden_size) give ``y`` (n, 4) and ``h_next`` (n, hidden_size).
+        (n, hidden_size) give ``y`` (n, 4) and ``h_next`` (n, hidden_size);
+        one ``imep_prev`` (a float) and one ``h`` ((hidden_size,) or (1,
+        hidden_size)) stand for all n (n actuations tried from one state).
         The results are new arrays; the arguments are not changed.
         """
         single = np.ndim(u) == 1
@@ -265,7 +267,7 @@ class GruPlant:
         ws = self._workspaces.get(n) or self._workspaces.setdefault(n, _Workspace(self.architecture, n))
         ws.actuation[...] = np.asarray(u).reshape(n, -1).T
         ws.imep_prev[...] = imep_prev
-        ws.h_values[...] = np.asarray(h).reshape(n, self.hidden_size).T
+        ws.h_values[...] = np.asarray(h).reshape(-1, self.hidden_size).T
         self._encode(ws)
         self._recur(ws)
         y = self._decode(ws)
