@@ -430,11 +430,20 @@ def main_open_time_ms(p: VirtualEngineParams, doi_main: np.ndarray) -> np.ndarra
     slopes ``main_injector_slopes`` divided by their mean (so the map follows
     the nominal one on average); beyond the last knot the slope is 1.
     """
-    knots = np.asarray(MAIN_INJECTOR_KNOTS_MS)
-    slopes = np.asarray(p.main_injector_slopes)
-    below = _soft_positive(np.minimum(doi_main, knots[0]) - p.diesel_dead_time_ms, INJECTOR_SMOOTHING_MS)
-    within = np.clip(np.asarray(doi_main)[..., None] - knots[:-1], 0.0, np.diff(knots)) @ (slopes / slopes.mean())
-    return below + within + np.maximum(doi_main - knots[-1], 0.0)
+    widths, relative_slopes = _main_injector_segments(tuple(p.main_injector_slopes))
+    below = _soft_positive(np.minimum(doi_main, _MAIN_KNOTS[0]) - p.diesel_dead_time_ms, INJECTOR_SMOOTHING_MS)
+    within = np.minimum(np.maximum(np.asarray(doi_main)[..., None] - _MAIN_KNOTS[:-1], 0.0), widths) @ relative_slopes
+    return below + within + np.maximum(doi_main - _MAIN_KNOTS[-1], 0.0)
+
+
+_MAIN_KNOTS = np.array(MAIN_INJECTOR_KNOTS_MS)
+
+
+@functools.lru_cache(maxsize=64)
+def _main_injector_segments(slopes: tuple[float, ...]) -> tuple[np.ndarray, np.ndarray]:
+    """The widths of the main injector map's segments [ms] and their slopes divided by the slopes' mean."""
+    slopes_array = np.array(slopes)
+    return np.diff(_MAIN_KNOTS), slopes_array / slopes_array.mean()
 
 
 def fuel_energy(p: VirtualEngineParams, actuation: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
