@@ -153,6 +153,22 @@ def test_the_loop_serves_the_virtual_mabx_in_lockstep_every_cycle_answered():
     assert healths and all(health.level == OK for health, _ in healths)
 
 
+def test_no_report_is_passed_on_after_the_one_that_stopped_the_loop(receiver):
+    # three reports waiting at once: the host stops at the first (its last cycle), the others stay unread
+    core = BridgeCore(BridgeConfig(mabx_port=receiver.getsockname()[1], local_port=0, timeout_s=30.0, deadline_s=5.0),
+                      Clock())
+    for cycle in range(3):
+        receiver.sendto(report(cycle, 1000 * cycle), core.address)
+    passed, stop = [], threading.Event()
+
+    def last_cycle(cycle_report: CycleReport) -> None:
+        passed.append(cycle_report.cycle)
+        stop.set()
+
+    core.serve(stop, last_cycle, lambda *health: None)
+    assert passed == [0]
+
+
 @pytest.mark.parametrize(("settings", "message"), [
     ({"mabx_address": "mabx.local"}, "mabx_address='mabx.local': must be an IPv4 address"),
     ({"mabx_port": 0}, "mabx_port=0: must be a UDP port"),

@@ -1,18 +1,26 @@
-"""System identification: the excitation's holds and range stop, and a short run over UDP through the bridge
-and the virtual MABX whose bag the dataset reader (and so `h2df plant fit`) takes."""
+"""System identification: the excitation's holds and range stop, a short run over UDP with the virtual MABX whose
+bag the dataset reader (and so `h2df plant fit`) takes, its cycles on the graph's topics while it runs, and a
+silent MABX."""
 
 from __future__ import annotations
 
 import json
+import subprocess
 
 import numpy as np
 import pytest
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray
 from h2df_common import signals
 from h2df_common.bag import bag_custom_data, read_messages
+from h2df_common.graph import CYCLE_QOS, DIAGNOSTICS_TOPIC
 from h2df_common.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC
+from h2df_mabx_bridge.bridge_node import DIAGNOSTIC_NAME
+from h2df_msgs.msg import Actuation, EngineCycle
 from h2df_training.dataset import load_dataset
 from h2df_training.excitation import Excitation, ExcitationConfig
 from h2df_training.sysid import SysidConfig, run_sysid
+from ros_processes import H2DF, free_udp_port
 
 QUIET = np.array([5.0, 500.0, 0.3, 4.0])   # outputs well inside every limit
 
@@ -92,3 +100,46 @@ def test_plant_fit_takes_the_sysid_bag(sysid_bag, tmp_path):
 def test_an_existing_bag_is_never_overwritten(sysid_bag):
     with pytest.raises(FileExistsError, match="never overwritten"):
         run_sysid(SysidConfig(cycles=10), sysid_bag[0])
+
+
+@pytest.mark.graph
+def test_a_silent_mabx_stops_the_run_saying_what_to_check(tmp_path):
+    local_port = free_udp_port()
+    config = SysidConfig(cycles=10, mabx_address="127.0.0.1", mabx_port=free_udp_port(), local_port=local_port,
+                         stall_timeout_s=1.0)
+    with pytest.raises(TimeoutError, match=f"after 0 cycles .*does it send to 127.0.0.1:{local_port}"):
+        run_sysid(config, tmp_path / "bag")
+    assert list(read_messages(tmp_path / "bag", [ENGINE_CYCLE_TOPIC])) == []   # the bag is closed, and readable
+
+
+@pytest.mark.graph
+def test_an_address_this_computer_cannot_receive_on_is_refused_before_a_bag_is_made(tmp_path):
+    config = SysidConfig(cycles=10, mabx_address="127.0.0.1", local_address="192.0.2.1")   # TEST-NET-1: not here
+    with pytest.raises(ValueError, match="cannot receive on 192.0.2.1"):
+        run_sysid(config, tmp_path / "bag")
+    assert not (tmp_path / "bag").exists()
+
+
+@pytest.mark.graph
+def test_a_running_sysid_shows_its_cycles_commands_and_link_on_the_graph(tmp_path):
+    # what a live view or `ros2 topic echo` sees of `h2df rig sysid` while it records
+    rclpy.init()
+    try:
+        node = rclpy.create_node("test_sysid_listener")
+        cycles, commands, links = [], {}, []
+        node.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, cycles.append, CYCLE_QOS)
+        node.create_subscription(Actuation, ACTUATION_TOPIC, lambda a: commands.setdefault(a.answers_cycle, a),
+                                 CYCLE_QOS)
+        node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, lambda array: links.extend(
+            status for status in array.status if status.name == DIAGNOSTIC_NAME), 10)
+        with subprocess.Popen([H2DF, "rig", "sysid", "--cycles", "10000", "--out", str(tmp_path / "bag")],
+                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) as sysid:
+            while sysid.poll() is None:
+                rclpy.spin_once(node, timeout_sec=0.05)
+            output = sysid.stdout.read()
+        assert sysid.returncode == 0, output
+        assert cycles and links, output
+        assert all(commands[c.cycle].cycle == c.cycle + 1 for c in cycles[:-1] if c.cycle in commands)
+        assert len(commands) >= len(cycles) - 1
+    finally:
+        rclpy.try_shutdown()

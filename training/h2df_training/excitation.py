@@ -86,7 +86,12 @@ class SysidConfig:
     """Address of a real MABX; empty: start a virtual MABX on this machine."""
     mabx_port: int = 50100
     """UDP port of a real MABX (a virtual one gets a free port)."""
+    local_address: str = "127.0.0.1"
+    """Address this computer receives the MABX's reports on: its address on the rig's network for a real MABX."""
+    local_port: int = 50101
+    """UDP port the MABX sends its reports to (a virtual MABX's go to any free port)."""
     deadline_s: float = 0.5
-    """Virtual MABX in lockstep: longest wait for a command before it runs its base calibration."""
+    """Virtual MABX in lockstep: longest wait for a command before it runs its base calibration; a report delayed
+    longer than this is late, and not recorded."""
     stall_timeout_s: float = 30.0
     """Give up when no cycle arrived for this long."""

@@ -41,10 +41,11 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
 
     sysid = commands.add_parser(
         "sysid", help="system identification: excite the rig with pseudo-random holds and record every cycle",
-        description="Drive the rig through the MABX bridge with amplitude-modulated pseudo-random holds inside the "
-                    "actuator bounds (backing off when an output passes its soft limit) and record every cycle to "
-                    "a new MCAP bag that `h2df plant fit --data` takes. Without --mabx-address a virtual MABX runs "
-                    "on this machine.")
+        description="Drive the rig over the MABX link (the bridge's protocol, heartbeats and checks) with "
+                    "amplitude-modulated pseudo-random holds inside the actuator bounds (backing off when an output "
+                    "passes its soft limit) and record every cycle to a new MCAP bag that `h2df plant fit --data` "
+                    "takes; each cycle and command is published on the graph's topics too. Without --mabx-address "
+                    "a virtual MABX runs on this machine.")
     defaults = SysidConfig()
     sysid.add_argument("--cycles", type=int, default=defaults.cycles, help="cycles to record (default %(default)s)")
     sysid.add_argument("--out", type=pathlib.Path, required=True, help="bag directory to create (must not exist)")
@@ -53,6 +54,10 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
                        help="average cycles per hold (default %(default)s)")
     sysid.add_argument("--mabx-address", default="", help="a real MABX's IP address (default: a virtual MABX)")
     sysid.add_argument("--mabx-port", type=int, default=defaults.mabx_port, help="a real MABX's UDP port")
+    sysid.add_argument("--local-address", default=defaults.local_address,
+                       help="with a real MABX: this computer's address on the rig's network (default %(default)s)")
+    sysid.add_argument("--local-port", type=int, default=defaults.local_port,
+                       help="with a real MABX: the UDP port it sends its reports to (default %(default)s)")
     sysid.set_defaults(func=sysid_command)
 
 
@@ -61,7 +66,7 @@ def sysid_command(args: argparse.Namespace) -> int:
     from h2df_training.sysid import run_sysid   # rclpy loads only for the runs, not for the plan or the parser
 
     config = SysidConfig(cycles=args.cycles, seed=args.seed, mabx_address=args.mabx_address,
-                         mabx_port=args.mabx_port,
+                         mabx_port=args.mabx_port, local_address=args.local_address, local_port=args.local_port,
                          excitation=dataclasses.replace(ExcitationConfig(), mean_hold_cycles=args.mean_hold))
     summary = run_sysid(config, args.out)
     print(f"recorded {summary['cycles']} cycles from the {summary['rig']} in {summary['seconds']} s "

@@ -180,8 +180,9 @@ class BridgeCore:
 
     def serve(self, stop: threading.Event, on_cycle: Callable[[CycleReport], None],
               on_health: Callable[[Health, bool], None], started: threading.Event | None = None) -> None:
-        """Until ``stop`` is set (also by ``on_cycle``): each fresh report to ``on_cycle``, heartbeats out, the health
-        to ``on_health`` (with whether the link's state changed); then close the socket. Before ``started`` is set
+        """Until ``stop`` is set (also by ``on_cycle``: no report is passed on after the one that set it): each fresh
+        report to ``on_cycle``, heartbeats out, the health to ``on_health`` (with whether the link's state changed);
+        then close the socket. Before ``started`` is set
         (``None``: at once) nothing is sent and what arrives is dropped; the first heartbeat goes out as it is
         set."""
         holding = started is not None
@@ -198,7 +199,9 @@ class BridgeCore:
                     for datagram in self._datagrams():
                         if (report := self.receive(datagram, self.now())) is not None:
                             on_cycle(report)
-                if stop.is_set():   # on_cycle may end the loop (the last cycle forwarded)
+                        if stop.is_set():   # on_cycle may end the loop (the last cycle forwarded): none after it
+                            break
+                if stop.is_set():
                     break
                 due = self.due(self.now())
                 if due.heartbeat is not None and not holding:
