@@ -139,6 +139,7 @@ def test_a_running_sysid_shows_its_cycles_commands_and_link_on_the_graph(tmp_pat
             output = sysid.stdout.read()
         assert sysid.returncode == 0, output
         assert cycles and links, output
+        assert links[-1].values and {v.key: v.value for v in links[-1].values}["accepted"] == "10000"   # the last
         assert all(commands[c.cycle].cycle == c.cycle + 1 for c in cycles[:-1] if c.cycle in commands)
         assert len(commands) >= len(cycles) - 1
     finally:

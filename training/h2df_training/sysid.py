@@ -25,7 +25,7 @@ from h2df_msgs.msg import Actuation, EngineCycle
 from h2df_common import signals
 from h2df_common.bag import BagWriter
 from h2df_common.diagnostics import Health
-from h2df_common.graph import CYCLE_QOS, DiagnosticsPublisher, create_publisher
+from h2df_common.graph import ACK_TIMEOUT_S, CYCLE_QOS, DiagnosticsPublisher, create_publisher, wait_for_acks
 from h2df_common.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, MESSAGE_TYPES
 from h2df_mabx_bridge.bridge_core import BridgeConfig, BridgeCore
 from h2df_mabx_bridge.bridge_node import DIAGNOSTIC_NAME, cycle_messages
@@ -88,6 +88,12 @@ class SysidDriver:
         if self.recorded >= self._config.cycles:
             self.stop.set()
 
+    def finish(self) -> None:
+        """The link's last health on the graph, then until every subscriber (a live view, a recorder) acknowledged
+        what the run published, at most ``ACK_TIMEOUT_S``."""
+        self._diagnostics.publish(self._core.health(self._core.now()))
+        wait_for_acks(self._node, ACK_TIMEOUT_S)
+
     def on_health(self, health: Health, changed: bool) -> None:
         """Publish the link's health; ``TimeoutError`` once no cycle came for ``stall_timeout_s``."""
         self._diagnostics.publish(health)
@@ -137,6 +143,7 @@ def run_sysid(config: SysidConfig, out: pathlib.Path, log_dir: pathlib.Path | No
                     tqdm(total=config.cycles, unit="cycle", desc="sysid", disable=None) as progress:
                 driver = SysidDriver(config, writer, core, node, progress)
                 core.serve(driver.stop, driver.on_cycle, driver.on_health)
+            driver.finish()
             node.destroy_node()
             summary = {"cycles": driver.recorded, "gaps": driver.gaps, "range_stops": driver.range_stops,
                        "seconds": round(time.monotonic() - started, 2), "rig": rig,
