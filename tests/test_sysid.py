@@ -20,7 +20,7 @@ from h2df_msgs.msg import Actuation, EngineCycle
 from h2df_training.dataset import load_dataset
 from h2df_training.excitation import Excitation, ExcitationConfig
 from h2df_training.sysid import SysidConfig, run_sysid
-from ros_processes import H2DF, free_udp_port
+from ros_processes import H2DF, free_udp_port, wait_until
 
 QUIET = np.array([5.0, 500.0, 0.3, 4.0])   # outputs well inside every limit
 
@@ -132,14 +132,20 @@ def test_a_running_sysid_shows_its_cycles_commands_and_link_on_the_graph(tmp_pat
                                  CYCLE_QOS)
         node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, lambda array: links.extend(
             status for status in array.status if status.name == DIAGNOSTIC_NAME), 10)
+        def drained() -> bool:   # nothing more arrived in a spin: what the run published is taken
+            before = len(cycles) + len(commands) + len(links)
+            rclpy.spin_once(node, timeout_sec=0.2)
+            return len(cycles) + len(commands) + len(links) == before
+
         with subprocess.Popen([H2DF, "rig", "sysid", "--cycles", "10000", "--out", str(tmp_path / "bag")],
                               stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True) as sysid:
             while sysid.poll() is None:
                 rclpy.spin_once(node, timeout_sec=0.05)
             output = sysid.stdout.read()
+        wait_until(drained, 10.0)
         assert sysid.returncode == 0, output
         assert cycles and links, output
-        assert links[-1].values and {v.key: v.value for v in links[-1].values}["accepted"] == "10000"   # the last
+        assert {v.key: v.value for v in links[-1].values}["accepted"] == "10000"   # the link's last status
         assert all(commands[c.cycle].cycle == c.cycle + 1 for c in cycles[:-1] if c.cycle in commands)
         assert len(commands) >= len(cycles) - 1
     finally:
