@@ -343,7 +343,7 @@ def plant_fit_figures() -> tuple[dict[str, Figure], dict]:
 
 def sysid_figures(config: SuiteConfig, runs: pathlib.Path) -> tuple[dict[str, Figure], dict]:
     """The time to record 85,000 sysid cycles, extrapolated from a shorter ``h2df rig sysid`` run: its start and
-    end (the bridge and the virtual MABX started, the bag closed) once, and the cycles at the rate it recorded them
+    end (the virtual MABX started, the link bound, the bag closed) once, and the cycles at the rate it recorded them
     (from the bag's log times)."""
     bag = runs / "sysid_bag"
     summary = run_sysid(SysidConfig(cycles=config.sysid_cycles), bag, runs)
