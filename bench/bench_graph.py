@@ -34,10 +34,13 @@ import json
 import os
 import pathlib
 import tempfile
+import time
 from dataclasses import asdict, dataclass
 
 from h2df_bringup.rig.plan import RigConfig, plan_graph
 from h2df_bringup.rig.run import RigRun
+from h2df_common.bag import read_messages
+from h2df_common.topics import BAG_DIR, ENGINE_CYCLE_TOPIC
 from h2df_training.report import report_run
 
 from timing import cpu_seconds, machine, node_waits, write_result
@@ -62,18 +65,28 @@ QUICK = BenchConfig(lockstep_cycles=300, realtime_cycles=100)
 def graph_run(config: RigConfig, run_dir: pathlib.Path) -> tuple[RigRun, dict, dict[str, dict[str, float]]]:
     """Run the graph of ``config`` into ``run_dir`` and report it: the finished run, its metrics, and per node its
     CPU time [ms] (``cpu_ms``) and its threads' waits (``waits``, :func:`timing.node_waits`) per engine cycle, from
-    a tenth of the run (past the start-up) to nine tenths (before the source exits)."""
+    a tenth of the run (past the start-up) to nine tenths (before the source exits), per cycle published in between
+    (:func:`_cycles_published_between`)."""
     with RigRun(plan_graph(config, run_dir)) as run:
         run.wait(until_cycle=config.cycles // 10)
-        start = _usage_by_node(run), run.watch.last_cycle
+        start = _usage_by_node(run), time.time_ns()
         run.wait(until_cycle=config.cycles * 9 // 10)
-        end = _usage_by_node(run), run.watch.last_cycle
+        end = _usage_by_node(run), time.time_ns()
         run.wait()
-    cycles = end[1] - start[1]
+    cycles = _cycles_published_between(run_dir, start[1], end[1])
     nodes = [name for name in start[0] if name in end[0]]
     usage = {"cpu_ms": {name: round(1e3 * (end[0][name][0] - start[0][name][0]) / cycles, 3) for name in nodes},
              "waits": {name: round((end[0][name][1] - start[0][name][1]) / cycles, 2) for name in nodes}}
     return run, report_run(run_dir), usage
+
+
+def _cycles_published_between(run_dir: pathlib.Path, start_ns: int, end_ns: int) -> int:
+    """The engine cycles in the run's bag that their source stamped (published) between two system times [ns]: what
+    the graph ran while the nodes' usage was measured. (The runner's count of cycles seen lags the graph by as much
+    as its process waits for a core, at either end of the interval.)"""
+    stamps = (cycle.header.stamp.sec * 10 ** 9 + cycle.header.stamp.nanosec
+              for _, _, cycle in read_messages(run_dir / BAG_DIR, [ENGINE_CYCLE_TOPIC]))
+    return sum(start_ns <= stamp <= end_ns for stamp in stamps)
 
 
 def _usage_by_node(run: RigRun) -> dict[str, tuple[float, int]]:
