@@ -122,8 +122,8 @@ class RecorderNode(Node):
             self._bag.add_topic(name, msgtype)
         self._bag.flush()   # metadata.yaml names every topic from the start
         self._flushed = self._bag.counts
-        self._offered: dict[str, list[dict]] = {name: [] for name in names}
-        """Topic -> every distinct QoS profile its publishers offered so far."""
+        self._offered: dict[str, list[dict] | None] = {name: [] for name in names}
+        """Topic -> every distinct QoS profile its publishers offered so far; ``None`` once its channel holds them."""
         self._last_ns = 0
         self._status = DiagnosticsPublisher(self, DIAGNOSTIC_NAME, str(bag_dir))
         self._by_topic = {name: create_subscription(
@@ -152,10 +152,13 @@ class RecorderNode(Node):
             if count != self._matched[topic]:
                 self._matched[topic], changed = count, True
                 offered = self._offered[topic]
+                if offered is None:
+                    continue
                 for info in self.get_publishers_info_by_topic(topic):
                     if (profile := offered_qos(info.qos_profile)) not in offered:
                         offered.append(profile)
-                self._bag.offer_qos(topic, offered)
+                if not self._bag.offer_qos(topic, offered):
+                    self._offered[topic] = None
         if changed:
             self._publish_status()
 
@@ -165,10 +168,10 @@ class RecorderNode(Node):
         self._publish_status()
 
     def _publish_status(self) -> None:
-        """The :class:`RecorderStatus`: publishers matched per topic, and the messages as of the last flush."""
-        matched = {topic: subscription.get_publisher_count() for topic, subscription in self._by_topic.items()}
-        status = RecorderStatus(matched, self._flushed)
-        self._status.publish(Health(OK, f"recording {len(matched)} topics", status.values()))
+        """The :class:`RecorderStatus`: publishers matched per topic as last counted, and the messages as of the last
+        flush."""
+        status = RecorderStatus(dict(self._matched), self._flushed)
+        self._status.publish(Health(OK, f"recording {len(self._matched)} topics", status.values()))
 
     def close_bag(self) -> None:
         """Close the bag (indexed summary, final metadata.yaml); the last thing the recorder does."""
