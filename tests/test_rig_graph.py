@@ -25,6 +25,7 @@ from h2df_mabx_bridge.virtual_mabx import DIAGNOSTIC_NAME as VIRTUAL_MABX_STATUS
 from h2df_bringup.processes import ros_args
 from h2df_bringup.rig.plan import (START_ORDER, RigConfig, Role, parse_overrides, plan_graph, read_params_file,
                                    shipped_params_file)
+from h2df_bringup.rig.record import make_run_dir, write_parameters
 from h2df_bringup.rig.run import CONFIG_FILE, RigRun
 from h2df_msgs.msg import EngineCycle, LoadReference
 from h2df_common import signals
@@ -197,6 +198,30 @@ def test_an_int_set_for_a_double_parameter_reaches_the_node_as_a_double(tmp_path
     assert "deadline_s:=1.0" in ros_args(selector.parameters)
     assert (plant.parameters["seed"], plant.parameters["n_cycles"]) == (3, 7)
     assert all(isinstance(plant.parameters[name], int) for name in ("seed", "n_cycles"))
+
+
+def test_a_launchs_parameter_file_gives_each_node_its_values_with_their_types(tmp_path):
+    """rig.launch.py hands the nodes ``RUN_DIR/parameters.yaml``: rcl reads each value back as the plan holds it, a
+    string that reads as a number included (launch_ros's own file of a dict wrote ``fault: nan`` unquoted, rcl read
+    a double, and the agent refused it and exited)."""
+    overrides = ("agent_ppo.fault=nan", "selector.deadline_s=0.03", "selector.force=''", "plant.seed=3")
+    plan = plan_graph(RigConfig(agents=("ppo", "td3"), overrides=overrides), tmp_path / "run")
+    make_run_dir(plan.run_dir)
+    path = write_parameters(plan, {launch.name: launch.parameters for launch in plan.nodes})
+    assert path.parent == plan.run_dir
+    rclpy.init(args=["--ros-args", "--params-file", str(path)])
+    try:
+        for launch in plan.nodes:
+            node = rclpy.create_node(launch.name, automatically_declare_parameters_from_overrides=True)
+            read = {name: node.get_parameter(name).value for name in launch.parameters}
+            given = {name: list(value) if isinstance(value, tuple) else value
+                     for name, value in launch.parameters.items()}
+            assert read == given and [type(v) for v in read.values()] == [type(v) for v in given.values()], launch.name
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+    agent = next(launch for launch in plan.nodes if launch.name == "agent_ppo")
+    assert agent.parameters["fault"] == "nan"
 
 
 def test_params_file_numbers_are_yaml_1_2(tmp_path):

@@ -44,8 +44,7 @@ def ros_args(parameters: dict[str, object], params_file: str | pathlib.Path | No
     ``node_name`` renames the node (so that it reads the section of that name
     in a parameter YAML, as ``agent_ppo`` does); ``namespace`` puts it and its
     (relative) topics there; ``parameters`` come after the
-    file and win over it. Values are written as JSON, which rcl reads back as
-    YAML of the same type (a string stays a string even when it reads "1" or "").
+    file and win over it, each value as :func:`parameter_text`.
     """
     args = ["--ros-args"]
     if node_name:
@@ -55,8 +54,14 @@ def ros_args(parameters: dict[str, object], params_file: str | pathlib.Path | No
     if params_file:
         args += ["--params-file", str(params_file)]
     for name, value in parameters.items():
-        args += ["-p", f"{name}:={json.dumps(list(value) if isinstance(value, tuple) else value, default=str)}"]
+        args += ["-p", f"{name}:={parameter_text(value)}"]
     return args
+
+
+def parameter_text(value: object) -> str:
+    """``value`` as the text that rcl reads back as YAML of the same type, in a ``-p`` or a parameter file: JSON (a
+    string quoted, so that ``"nan"``, ``"1e5"`` or ``""`` stay strings; a tuple as a list)."""
+    return json.dumps(list(value) if isinstance(value, tuple) else value, default=str)
 
 
 EPHEMERAL_PORTS = pathlib.Path("/proc/sys/net/ipv4/ip_local_port_range")

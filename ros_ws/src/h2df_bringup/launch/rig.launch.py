@@ -17,19 +17,23 @@ recorder hears every publisher, so no topic misses a cycle. The run directory
 is the runner's (``h2df_bringup.rig.record``): ``bag/``, ``logs/<node>.log``
 (each node's output, also shown on the screen) and ``config.json`` (rewritten
 as nodes start and exit). The launch ends when the node that runs the cycles
-(the plant node, the virtual MABX, the bridge to a real MABX) has run them, or
-at Ctrl-C; every node then stops cleanly and the recorder closes the bag.
-Report the run afterwards with ``h2df report RUN_DIR``.
+(the plant node, the virtual MABX, the bridge to a real MABX) has run them,
+when any other node but an agent exits (as ``h2df rig run`` stops; the run
+goes on without an agent), or at Ctrl-C; every node then stops cleanly and the
+recorder closes the bag. ``ros2 launch`` exits 0 whatever its nodes did, as
+launch does; ``config.json`` has each node's exit status. Report the run
+afterwards with ``h2df report RUN_DIR``.
 """
 
 import time
 
-from h2df_bringup.rig.plan import RigConfig, plan_graph
-from h2df_bringup.rig.record import log_path, make_run_dir, node_entry, write_config
+from h2df_bringup.rig.plan import RigConfig, Role, plan_graph
+from h2df_bringup.rig.record import log_path, make_run_dir, node_entry, write_config, write_parameters
 from h2df_common.config import from_texts, launch_arguments
 from h2df_common.topics import ENGINE_CYCLE_TOPIC
 from launch import LaunchDescription
-from launch.actions import DeclareLaunchArgument, EmitEvent, GroupAction, OpaqueFunction, RegisterEventHandler
+from launch.actions import (DeclareLaunchArgument, EmitEvent, GroupAction, LogInfo, OpaqueFunction,
+                            RegisterEventHandler)
 from launch.event_handlers import OnProcessExit, OnProcessIO, OnProcessStart
 from launch.events import Shutdown
 from launch.substitutions import LaunchConfiguration
@@ -43,15 +47,25 @@ STARTED_BY = "ros2 launch"
 """``started_by`` of a launch's ``config.json``."""
 
 
+def run_parameters(plan) -> dict[str, dict[str, object]]:
+    """Node name -> what this launch sets on it after the parameter file: the plan's settings, and for the source
+    the subscribers of the engine cycles its first cycle waits for (every other node that subscribes to them)."""
+    subscribers = sum(ENGINE_CYCLE_TOPIC in launch.subscribes for launch in plan.nodes)
+    return {launch.name: {**({"min_subscribers": subscribers} if launch.waits_for_subscribers else {}),
+                          **launch.parameters} for launch in plan.nodes}
+
+
 class RunRecord:
     """What the launch keeps in the run directory: each node's output in its log, its command and exit status in
-    ``config.json``."""
+    ``config.json``, and what the run sets on each node in ``parameters.yaml``, which the nodes read."""
 
     def __init__(self, plan) -> None:
         make_run_dir(plan.run_dir)
         self.plan = plan
+        parameters = run_parameters(plan)
+        self.parameters_file = write_parameters(plan, parameters)
         self.nodes = {launch.name: node_entry(launch, [], {**plan.file_parameters.get(launch.name, {}),
-                                                           **launch.parameters}, None) for launch in plan.nodes}
+                                                           **parameters[launch.name]}, None) for launch in plan.nodes}
         self._logs = {launch.name: log_path(plan, launch.name).open("a", buffering=1) for launch in plan.nodes}
         write_config(plan, self.nodes, STARTED_BY)
 
@@ -68,12 +82,23 @@ class RunRecord:
             write_config(self.plan, self.nodes, STARTED_BY)
         return on_start
 
-    def exited(self, name: str):
-        """The handler of node ``name``'s exit: its status into ``config.json``, its log closed."""
-        def on_exit(event, _context) -> None:
+    def exited(self, launch):
+        """The handler of node ``launch``'s exit: its status into ``config.json``, its log closed; and the end of the
+        run, unless it is an agent or the run is ending already: the node that runs the cycles ran them (status 0),
+        or a node the run cannot do without exited."""
+        name = launch.name
+
+        def on_exit(event, context):
             self.nodes[name]["exit_status"] = event.returncode
             self._logs[name].close()
             write_config(self.plan, self.nodes, STARTED_BY)
+            if context.is_shutdown or launch.role is Role.AGENT:
+                return None
+            if launch.exits_when_done and event.returncode == 0:
+                reason = f"{name} ran its cycles"
+            else:
+                reason = f"{name} exited with status {event.returncode}; its log: {log_path(self.plan, name)}"
+            return [LogInfo(msg=f"the run ends: {reason}"), EmitEvent(event=Shutdown(reason=reason))]
         return on_exit
 
 
@@ -87,18 +112,12 @@ def launch_setup(context):
 
     actions = [PushRosNamespace(config.namespace)] if config.namespace else []
     for launch in plan.nodes:
-        parameters = dict(launch.parameters)
-        if launch.waits_for_subscribers:   # its first cycle waits until every other node listens
-            parameters.setdefault("min_subscribers", sum(ENGINE_CYCLE_TOPIC in n.subscribes for n in plan.nodes))
         node = Node(package=launch.package, executable=launch.executable, name=launch.name, output="screen",
-                    parameters=[str(plan.params_file), parameters])
+                    parameters=[str(plan.params_file), str(record.parameters_file)])
         actions += [node, *(RegisterEventHandler(handler) for handler in (
             OnProcessIO(target_action=node, on_stdout=record.log(launch.name), on_stderr=record.log(launch.name)),
             OnProcessStart(target_action=node, on_start=record.started(launch.name)),
-            OnProcessExit(target_action=node, on_exit=record.exited(launch.name))))]
-        if launch.exits_when_done:
-            actions.append(RegisterEventHandler(OnProcessExit(
-                target_action=node, on_exit=[EmitEvent(event=Shutdown(reason=f"{launch.name} ran its cycles"))])))
+            OnProcessExit(target_action=node, on_exit=record.exited(launch))))]
     return [GroupAction(actions)]
 
 
