@@ -15,8 +15,9 @@ file's namespace applies too). Launch starts the nodes together; the source
 heartbeat) holds its first cycle until every other node listens and the
 recorder hears every publisher, so no topic misses a cycle. The run directory
 is the runner's (``h2df_bringup.rig.record``): ``bag/``, ``logs/<node>.log``
-(each node's output, also shown on the screen) and ``config.json`` (rewritten
-as nodes start and exit). The launch ends when the node that runs the cycles
+(each node's output, also shown on the screen), ``config.json`` (rewritten
+as nodes start and exit) and ``parameters.yaml``, what the run sets on each
+node, which the nodes read after the YAML. The launch ends when the node that runs the cycles
 (the plant node, the virtual MABX, the bridge to a real MABX) has run them,
 when any other node but an agent exits (as ``h2df rig run`` stops; the run
 goes on without an agent), or at Ctrl-C; every node then stops cleanly and the
