@@ -129,18 +129,21 @@ def test_the_recorder_stopped_twice_closes_a_complete_bag(way, plant_dir, tmp_pa
     assert read_run(tmp_path / "bag").cycle.tolist() == list(range(400))   # closed: rosbags reads it whole
 
 
-def test_a_parameter_the_node_does_not_have_stops_it_naming_it_and_its_parameters(tmp_path):
-    with ros_run("h2df_plant", "plant_node", {"clok": "realtime"}, tmp_path) as plant:
-        assert plant.wait(60.0) == 2
-    text = (tmp_path / "plant_node.log").read_text()
-    assert "error: plant has no parameter clok; its parameters: " in text
-    assert ", clock, " in text and "Traceback" not in text
-    with ros_run("h2df_bringup", "recorder_node", {"run_dir": str(tmp_path / "run"), "flush_period": 0.2},
-                 tmp_path) as recorder:
-        assert recorder.wait(60.0) == 2
-    assert "recorder has no parameter flush_period; its parameters: flush_period_s," in (
-        tmp_path / "recorder_node.log").read_text()
-    assert not (tmp_path / "run" / "bag").exists()   # refused before the bag was made
+def test_a_node_refuses_a_parameter_it_does_not_have_naming_its_own_before_it_makes_or_logs_anything(tmp_path):
+    nodes = {**NODES, "recorder": ("h2df_bringup", "recorder_node", {"run_dir": str(tmp_path / "run")})}
+    with contextlib.ExitStack() as stack:
+        processes = {name: stack.enter_context(ros_run(package, executable, {**parameters, "no_such_parameter": 1},
+                                                       tmp_path, node_name=name))
+                     for name, (package, executable, parameters) in nodes.items()}
+        statuses = {name: exit_status(process, 60.0, tmp_path / f"{name}.log") for name, process in processes.items()}
+    assert statuses == dict.fromkeys(nodes, 2), statuses
+    for name in nodes:
+        # the error is all it said: no start line, no warning of a file it opened, a socket it bound, a server it ran
+        lines = (tmp_path / f"{name}.log").read_text().splitlines()
+        assert len(lines) == 1 and lines[0].startswith(f"error: {name} has no parameter no_such_parameter; its "
+                                                       "parameters: "), f"{name}: {lines}"
+    assert ", clock, " in (tmp_path / "plant.log").read_text()   # the parameters it has, to find the one meant
+    assert not (tmp_path / "run" / "bag").exists()
 
 
 GRAPH = {

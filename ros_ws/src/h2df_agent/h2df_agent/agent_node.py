@@ -41,7 +41,8 @@ from h2df_msgs.msg import EngineCycle, LoadReference, PolicyAction
 from h2df_common import signals
 from h2df_common.diagnostics import OK, WARN, Health
 from h2df_common.graph import (CANDIDATE_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, DiagnosticsPublisher,
-                              create_publisher, create_subscription, declare_parameter, run_node)
+                              check_parameters, create_publisher, create_subscription, declare_parameter,
+                              run_node)
 from h2df_common.stamps import stamp_from_ns
 from rclpy.node import Node
 
@@ -75,11 +76,12 @@ class AgentNode(Node):
         if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self._agent):
             raise ValueError(f"parameter agent={self._agent!r}: use letters, digits and _ (it names the node "
                              "agent_<agent>), e.g. agent:=ppo")
+        controller, self._artifact = self.make_controller()
+        check_parameters(self)
         if self._fault not in FAULTS:
             raise ValueError(f"parameter fault={self._fault!r}; use one of nan, inf, late, or leave it empty")
         if self._fault == "late" and self._fault_delay_s == 0.0:
             raise ValueError("fault:=late needs fault_delay_s:=<seconds> above 0")
-        controller, self._artifact = self.make_controller()
         self._core = AgentCore(controller)
         self._non_finite_reported = 0
 

@@ -35,8 +35,8 @@ import numpy as np
 from h2df_msgs.msg import Actuation, EngineCycle, LoadReference, PolicyAction, SelectorStatus
 from h2df_common import signals
 from h2df_common.graph import (ACTUATION_TOPIC, CANDIDATE_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC,
-                              SELECTOR_STATUS_TOPIC, DiagnosticsPublisher, create_publisher, create_subscription,
-                              declare_parameter, run_node)
+                              SELECTOR_STATUS_TOPIC, DiagnosticsPublisher, check_parameters, create_publisher,
+                              create_subscription, declare_parameter, run_node)
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
@@ -104,6 +104,7 @@ class SelectorNode(Node):
                 value = declare_parameter(self, field.name, list(default) if isinstance(default, tuple) else default,
                                           description, bounds=bounds)
                 settings[field.name] = tuple(value) if isinstance(value, list) else value
+        check_parameters(self)
 
         config = SelectorConfig(agents=defaults.agents, **settings)
         observer_dir = pathlib.Path(observer) if observer else DEFAULT_PLANT_DIR

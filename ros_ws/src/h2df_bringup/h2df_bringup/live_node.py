@@ -16,7 +16,7 @@ parameter is reported in one line and the node exits with status 2.
 
 from __future__ import annotations
 
-from h2df_common.graph import create_subscription, declare_parameter, run_node
+from h2df_common.graph import check_parameters, create_subscription, declare_parameter, run_node
 from h2df_common.topics import MESSAGE_TYPES, topic_types
 from rclpy.node import Node
 
@@ -32,6 +32,7 @@ class LiveNode(Node):
         host = declare_parameter(self, "host", DEFAULT_HOST, "address to serve on (127.0.0.1: this computer only)")
         port = declare_parameter(self, "port", DEFAULT_PORT, "WebSocket port (0: a free one)", bounds=(0, 65535))
         topics = declare_parameter(self, "topics", list(MESSAGE_TYPES), "topics to serve, relative names")
+        check_parameters(self)
         names = {self.resolve_topic_name(topic): msgtype for topic, msgtype in topic_types(topics).items()}
         self._server = LiveServer(names, host, port)
         for name, msgtype in names.items():

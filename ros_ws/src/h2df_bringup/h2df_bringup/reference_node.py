@@ -27,8 +27,8 @@ from __future__ import annotations
 import numpy as np
 from h2df_agent.reference import generate_load_reference, read_bag_reference, read_load_cycle_csv
 from h2df_msgs.msg import EngineCycle, LoadReference
-from h2df_common.graph import (CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, create_publisher, create_subscription,
-                               declare_parameter, run_node)
+from h2df_common.graph import (CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, check_parameters, create_publisher,
+                               create_subscription, declare_parameter, run_node)
 from rclpy.node import Node
 
 SOURCES = {"generated": LoadReference.ORIGIN_GENERATED, "csv": LoadReference.ORIGIN_CSV,
@@ -49,6 +49,7 @@ class ReferenceNode(Node):
                                      ">0: publish on a timer, s", bounds=(0.0, None))
         self._lead_cycles = declare_parameter(self, "lead_cycles", 1, "answer engine cycle k with the requests up "
                                               "to cycle k + lead_cycles (1: cycle k+1 only)", bounds=(1, None))
+        check_parameters(self)
 
         if source not in SOURCES:
             raise ValueError(f"parameter source={source!r}; use one of {', '.join(SOURCES)}")

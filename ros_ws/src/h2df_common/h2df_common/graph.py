@@ -13,6 +13,7 @@ import signal
 import sys
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
@@ -150,6 +151,29 @@ class DiagnosticsPublisher:
         self._publisher.publish(array)
 
 
+@dataclass(frozen=True)
+class StartGateSettings:
+    """A :class:`StartGate`'s parameters, declared on its node before the node makes any endpoint (so that
+    :func:`check_parameters` knows them)."""
+
+    min_subscribers: int
+    wait_for_recorder: bool
+    timeout_s: float
+
+    @classmethod
+    def declare(cls, node: Node, topic: str) -> StartGateSettings:
+        """Declare ``min_subscribers`` (of ``topic``, the source's), ``wait_for_recorder`` and ``start_timeout_s`` on
+        ``node``."""
+        return cls(
+            min_subscribers=declare_parameter(node, "min_subscribers", 1, f"subscribers of "
+                                              f"{node.resolve_topic_name(topic)} to wait for "
+                                              "before the first cycle", bounds=(0, None)),
+            wait_for_recorder=declare_parameter(node, "wait_for_recorder", False, "hold the first cycle until a "
+                                                "recorder matched every publisher of the graph"),
+            timeout_s=declare_parameter(node, "start_timeout_s", 60.0, "longest wait for the subscribers and the "
+                                        "recorder before the first cycle, s", bounds=(0.1, None)))
+
+
 class StartGate:
     """Holds a source's first cycle (the plant node's, the bridge's) until the graph is ready for it, then calls
     ``start`` once.
@@ -166,31 +190,25 @@ class StartGate:
     exit status 1.
     """
 
-    def __init__(self, node: Node, publisher, start: Callable[[], None]) -> None:
-        """Declare the gate's parameters on ``node`` (``min_subscribers``, ``wait_for_recorder``,
-        ``start_timeout_s``) and begin checking."""
-        self._node, self._publisher, self._start = node, publisher, start
-        self.min_subscribers = declare_parameter(node, "min_subscribers", 1, f"subscribers of {publisher.topic_name} "
-                                                 "to wait for before the first cycle", bounds=(0, None))
-        self._wait_for_recorder = declare_parameter(node, "wait_for_recorder", False, "hold the first cycle until a "
-                                                    "recorder matched every publisher of the graph")
-        self._timeout_s = declare_parameter(node, "start_timeout_s", 60.0, "longest wait for the subscribers and "
-                                            "the recorder before the first cycle, s", bounds=(0.1, None))
+    def __init__(self, node: Node, publisher, start: Callable[[], None], settings: StartGateSettings) -> None:
+        """Begin checking, with ``settings`` declared on ``node`` by :meth:`StartGateSettings.declare`."""
+        self._node, self._publisher, self._start, self._settings = node, publisher, start, settings
         self.open = False
         """Whether the first cycle was let through."""
         self._recorder: RecorderStatus | None = None
         self._diagnostics = create_subscription(node, DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics,
-                                                DIAGNOSTICS_QOS_DEPTH) if self._wait_for_recorder else None
-        self._deadline_s = time.monotonic() + self._timeout_s
+                                                DIAGNOSTICS_QOS_DEPTH) if settings.wait_for_recorder else None
+        self._deadline_s = time.monotonic() + settings.timeout_s
         self._ready_since_s: float | None = None
         self._timer = node.create_timer(START_CHECK_S, self._check)
 
     def waiting_for(self) -> str | None:
         """What the first cycle still waits for, in words; ``None`` when the graph is ready."""
         subscribers = self._publisher.get_subscription_count()
-        if subscribers < self.min_subscribers:
-            return f"{self.min_subscribers} subscribers of {self._publisher.topic_name} ({subscribers} so far)"
-        if not self._wait_for_recorder:
+        wanted = self._settings.min_subscribers
+        if subscribers < wanted:
+            return f"{wanted} subscribers of {self._publisher.topic_name} ({subscribers} so far)"
+        if not self._settings.wait_for_recorder:
             return None
         status = self._recorder
         unmatched = None if status is None else status.unmatched(
@@ -218,14 +236,18 @@ class StartGate:
             return
         self._ready_since_s = None
         if now_s > self._deadline_s:
-            raise TimeoutError(f"{self._node.get_name()}: no first cycle after {self._timeout_s} s of waiting for "
-                               f"{missing}; start the missing nodes, or set min_subscribers or "
+            raise TimeoutError(f"{self._node.get_name()}: no first cycle after {self._settings.timeout_s} s of "
+                               f"waiting for {missing}; start the missing nodes, or set min_subscribers or "
                                "wait_for_recorder:=false")
 
 
 def check_parameters(node: Node) -> None:
     """``ValueError`` naming each parameter given to ``node`` (``-p``, a params file) that it does not declare,
-    with the ones it does: rclpy would drop such a value silently, so a typo would go unnoticed."""
+    with the ones it does: rclpy would drop such a value silently, so a typo would go unnoticed.
+
+    A node calls it once it declared its parameters, before it makes an endpoint, a socket or a file and before it
+    logs, so that a typo leaves nothing behind but the error; :func:`run_node` calls it again once the node is made
+    (for a parameter declared later)."""
     # rclpy keeps what was given for this node in its overrides only; there is no public accessor
     given = node._parameter_overrides
     unknown = sorted(name for name in given if not node.has_parameter(name))
@@ -255,8 +277,9 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
 
     A ``ValueError`` or ``FileNotFoundError`` while the node is made (a bad
     parameter, a missing file) and a parameter it does not have
-    (:func:`check_parameters`) are printed as one line and exit with status 2,
-    before anything was published.
+    (:func:`check_parameters`, which the node calls before it makes anything)
+    are printed as one line and exit with status 2, before anything was
+    published.
 
     It stops on SIGINT or SIGTERM (Ctrl-C, ``kill``, ``ros2 launch``'s
     shutdown), and when the node shuts rclpy down itself (a plant that ran its

@@ -35,8 +35,8 @@ from h2df_msgs.msg import Actuation, EngineCycle, LoadReference
 from h2df_common import signals
 from h2df_common.diagnostics import ERROR, Health
 from h2df_common.graph import (ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, DiagnosticsPublisher,
-                              StartGate, create_publisher, create_subscription, declare_parameter, finish,
-                              run_node)
+                              StartGate, StartGateSettings, check_parameters, create_publisher,
+                              create_subscription, declare_parameter, finish, run_node)
 from rclpy.node import Node
 
 from h2df_mabx_bridge.bridge_core import BridgeConfig, BridgeCore
@@ -88,6 +88,8 @@ class BridgeNode(Node):
                                  for name, (description, bounds) in PARAMETERS.items()})
         self._n_cycles = declare_parameter(self, "n_cycles", 0, "stop after forwarding this many cycles (counted "
                                            "from the first one forwarded; 0: run until stopped)", bounds=(0, None))
+        gate = StartGateSettings.declare(self, ENGINE_CYCLE_TOPIC)
+        check_parameters(self)
         self._last_cycle: int | None = None
         """The cycle whose report ends the run (with ``n_cycles``), once the first one is known."""
         self._core = BridgeCore(config)
@@ -98,7 +100,7 @@ class BridgeNode(Node):
         create_subscription(self, Actuation, ACTUATION_TOPIC, self._on_actuation, CYCLE_QOS)
         self._stop = threading.Event()
         self._started = threading.Event()
-        self._gate = StartGate(self, self._cycles, self._started.set)
+        self._gate = StartGate(self, self._cycles, self._started.set, gate)
         self._thread = threading.Thread(target=self._serve, name="mabx_receive", daemon=True)
         self._thread.start()
         self.get_logger().info(f"bridge {config.local_address}:{self._core.address[1]} <-> MABX "

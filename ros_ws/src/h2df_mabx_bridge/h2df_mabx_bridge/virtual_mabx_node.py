@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from h2df_common.config import HELP
 from h2df_common.diagnostics import ERROR, OK, WARN, Health
-from h2df_common.graph import DiagnosticsPublisher, declare_parameter, finish, run_node
+from h2df_common.graph import DiagnosticsPublisher, check_parameters, declare_parameter, finish, run_node
 from rclpy.node import Node
 
 from h2df_mabx_bridge.mabx_server import VirtualMabxConfig
@@ -27,6 +27,7 @@ class VirtualMabxNode(Node):
                   for option in VirtualMabxConfig.options()}
         idle = declare_parameter(self, "idle_when_finished", False, "after its cycles, answer with heartbeats until "
                                  "stopped instead of exiting")
+        check_parameters(self)
         config = VirtualMabxConfig.from_options(values)
         self._server, self._stop, self._thread = start_server(config, until_finished=config.cycles > 0 and not idle,
                                                               on_finished=self._finish)

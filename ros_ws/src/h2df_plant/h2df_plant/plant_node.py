@@ -35,7 +35,8 @@ from rclpy.node import Node
 from h2df_common import signals
 from h2df_common.diagnostics import OK, WARN, Health
 from h2df_common.graph import (ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC, DiagnosticsPublisher, StartGate,
-                              create_publisher, create_subscription, declare_parameter, finish, run_node)
+                              StartGateSettings, check_parameters, create_publisher, create_subscription,
+                              declare_parameter, finish, run_node)
 from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
 from h2df_plant.plant_core import BagReplay, CycleRecord, GruPlantSimulation
 
@@ -78,6 +79,8 @@ class PlantNode(Node):
         self._n_cycles = declare_parameter(self, "n_cycles", 0, "stop after this many cycles (0: run until stopped)",
                                            bounds=(0, None))
         self._frame_id = declare_parameter(self, "frame_id", "h2df_plant", "header frame_id")
+        gate = StartGateSettings.declare(self, ENGINE_CYCLE_TOPIC)
+        check_parameters(self)
 
         if mode not in MODES:
             raise ValueError(f"parameter mode={mode!r}; use one of {', '.join(MODES)}")
@@ -100,7 +103,7 @@ class PlantNode(Node):
         self._fallback_cycles = 0
         self._ignored_actuations = 0
         self._tick_timer = None
-        self._gate = StartGate(self, self._publisher, self._start)
+        self._gate = StartGate(self, self._publisher, self._start, gate)
         self.create_timer(1.0, self.publish_status)
         self.get_logger().info(f"mode {mode}, clock {self._clock_mode}; cycle 0 once the graph is ready")
 
