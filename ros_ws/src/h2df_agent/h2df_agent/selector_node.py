@@ -113,6 +113,8 @@ class SelectorNode(Node):
         self._core.selector.force = force
 
         self._actuation = create_publisher(self, Actuation, ACTUATION_TOPIC, CYCLE_QOS)
+        self._actuation_message = Actuation()
+        """Each decision's message, every field filled anew (a publish copies it out; making a new one cost more)."""
         self._status = create_publisher(self, SelectorStatus, SELECTOR_STATUS_TOPIC, CYCLE_QOS)
         self._diagnostics = DiagnosticsPublisher(self, DIAGNOSTIC_NAME, "selector")
         create_subscription(self, EngineCycle, ENGINE_CYCLE_TOPIC, self._on_engine_cycle, CYCLE_QOS)
@@ -179,8 +181,12 @@ class SelectorNode(Node):
         """``Actuation``, then ``SelectorStatus`` with both latencies; the diagnostics on a switch to the fallback."""
         decision = decided.decision
         stamp = self.get_clock().now().to_msg()
-        actuation = Actuation(cycle=decision.cycle, answers_cycle=decision.answers_cycle, source=decision.source,
-                              agent=decision.agent, shield_flags=decision.shield_flags)
+        actuation = self._actuation_message
+        actuation.cycle = decision.cycle
+        actuation.answers_cycle = decision.answers_cycle
+        actuation.source = decision.source
+        actuation.agent = decision.agent
+        actuation.shield_flags = decision.shield_flags
         for name, value in zip(signals.ACTUATOR_FIELDS, decision.actuation):
             setattr(actuation, name, float(value))
         actuation.header.stamp = stamp
