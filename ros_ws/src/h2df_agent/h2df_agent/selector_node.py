@@ -114,8 +114,11 @@ class SelectorNode(Node):
 
         self._actuation = create_publisher(self, Actuation, ACTUATION_TOPIC, CYCLE_QOS)
         self._actuation_message = Actuation()
-        """Each decision's message, every field filled anew (a publish copies it out; making a new one cost more)."""
+        """Each decision's message, every field filled anew (a publish copies it out; filling one costs a third of
+        making one)."""
         self._status = create_publisher(self, SelectorStatus, SELECTOR_STATUS_TOPIC, CYCLE_QOS)
+        self._status_message = SelectorStatus()
+        """Each decision's status, every field but the header's frame_id filled anew (as the Actuation)."""
         self._diagnostics = DiagnosticsPublisher(self, DIAGNOSTIC_NAME, "selector")
         create_subscription(self, EngineCycle, ENGINE_CYCLE_TOPIC, self._on_engine_cycle, CYCLE_QOS)
         create_subscription(self, LoadReference, REFERENCE_TOPIC, self._on_reference, CYCLE_QOS)
@@ -193,16 +196,19 @@ class SelectorNode(Node):
         self._actuation.publish(actuation)
         published_ns = time.monotonic_ns()
 
-        status = SelectorStatus(cycle=decision.cycle, answers_cycle=decision.answers_cycle, source=decision.source,
-                                chosen=decision.chosen, leader=decision.leader, reason=decision.reason,
-                                operating_state=decision.operating_state, candidates=list(decision.candidates),
-                                rejections=list(decision.rejections), shield_flags=decision.shield_flags,
-                                interventions=decision.interventions,
-                                turnaround_us=(published_ns - decided.last_input_ns) / 1e3,
-                                loop_latency_us=(published_ns - decided.engine_received_ns) / 1e3,
-                                **inputs_record(decided))
-        for name, value in zip(signals.OUTPUT_FIELDS, decision.predicted):
-            setattr(status, f"predicted_{name}", float(value))
+        status = self._status_message
+        fields = dict(cycle=decision.cycle, answers_cycle=decision.answers_cycle, source=decision.source,
+                      chosen=decision.chosen, leader=decision.leader, reason=decision.reason,
+                      operating_state=decision.operating_state, candidates=list(decision.candidates),
+                      rejections=list(decision.rejections), shield_flags=decision.shield_flags,
+                      interventions=decision.interventions,
+                      turnaround_us=(published_ns - decided.last_input_ns) / 1e3,
+                      loop_latency_us=(published_ns - decided.engine_received_ns) / 1e3,
+                      **inputs_record(decided),
+                      **{f"predicted_{name}": float(value)
+                         for name, value in zip(signals.OUTPUT_FIELDS, decision.predicted)})
+        for name, value in fields.items():
+            setattr(status, name, value)
         status.header.stamp = stamp
         self._status.publish(status)
         if decided.switched_to_fallback:
