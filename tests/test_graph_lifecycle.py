@@ -6,6 +6,7 @@ its first cycle until the recorder hears every publisher."""
 from __future__ import annotations
 
 import contextlib
+import pathlib
 import random
 import shutil
 import signal
@@ -113,6 +114,30 @@ def test_each_node_ends_cleanly_however_it_is_stopped(way, graph_view, tmp_path)
     assert statuses == dict.fromkeys(NODES, 0), f"{statuses}\n" + "\n".join(
         where_it_ended(tmp_path / f"{name}.log") for name, status in statuses.items() if status != 0)
     for name in NODES:
+        clean_end(tmp_path / f"{name}.log")
+
+
+def importing_rclpy(process) -> bool:
+    """Whether rclpy's library is loaded in ``process`` (or it ended): its executable is importing its node's modules,
+    which it does after it took the stop signals and goes on doing for a few hundred milliseconds more."""
+    try:
+        return "_rclpy_pybind11" in pathlib.Path(f"/proc/{process.pid}/maps").read_text()
+    except FileNotFoundError:
+        return True
+
+
+@pytest.mark.parametrize("way", ["SIGINT", "SIGTERM"])
+def test_a_node_stopped_while_it_still_imports_its_modules_ends_quietly(way, tmp_path):
+    nodes = {**NODES, "recorder": ("h2df_bringup", "recorder_node", {"run_dir": str(tmp_path / "run")})}
+    with contextlib.ExitStack() as stack:
+        processes = {name: stack.enter_context(ros_run(package, executable, parameters, tmp_path, node_name=name))
+                     for name, (package, executable, parameters) in nodes.items()}
+        for process in processes.values():
+            assert wait_until(lambda: importing_rclpy(process), 60.0)
+            process.send_signal(getattr(signal, way))   # as a launch stopped as soon as it started
+        statuses = {name: exit_status(process, 30.0, tmp_path / f"{name}.log") for name, process in processes.items()}
+    assert statuses == dict.fromkeys(nodes, 0), statuses
+    for name in nodes:
         clean_end(tmp_path / f"{name}.log")
 
 

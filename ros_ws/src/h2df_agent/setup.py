@@ -16,9 +16,9 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "agent_node = h2df_agent.agent_node:main",
-            "selector_node = h2df_agent.selector_node:main",
-            "mpc_node = h2df_agent.mpc_node:main",
+            "agent_node = h2df_agent.executables:agent_node",
+            "selector_node = h2df_agent.executables:selector_node",
+            "mpc_node = h2df_agent.executables:mpc_node",
         ],
     },
 )

@@ -19,9 +19,9 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "reference_node = h2df_bringup.reference_node:main",
-            "recorder_node = h2df_bringup.recorder_node:main",
-            "live_node = h2df_bringup.live_node:main",
+            "reference_node = h2df_bringup.executables:reference_node",
+            "recorder_node = h2df_bringup.executables:recorder_node",
+            "live_node = h2df_bringup.executables:live_node",
         ],
     },
 )

@@ -15,7 +15,7 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "bridge_node = h2df_mabx_bridge.bridge_node:main",
+            "bridge_node = h2df_mabx_bridge.executables:bridge_node",
             "virtual_mabx = h2df_mabx_bridge.virtual_mabx:main",
         ],
     },

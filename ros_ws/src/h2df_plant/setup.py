@@ -16,7 +16,7 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "plant_node = h2df_plant.plant_node:main",
+            "plant_node = h2df_plant.executables:plant_node",
         ],
     },
 )

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import gc
 import os
-import signal
 import sys
 import time
 from collections.abc import Callable
@@ -32,6 +31,7 @@ from rclpy.timer import Timer
 from h2df_common.diagnostics import Health, values_of
 from h2df_common.recorder_status import DIAGNOSTIC_NAME as RECORDER_DIAGNOSTIC_NAME
 from h2df_common.recorder_status import RecorderStatus, describe_unmatched
+from h2df_common.stop_signals import take_stop_signals
 from h2df_common.topics import (  # noqa: F401  (re-exported for the nodes)
     ACTUATION_TOPIC, CANDIDATE_TOPIC, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, SELECTOR_STATUS_TOPIC)
 
@@ -65,8 +65,6 @@ TYPE_HINTS = {bool: "true or false: {name}:=true", int: "a whole number: {name}:
               str: "quoted text: -p '{name}:=\"VALUE\"' (a bare nan or inf reads as a number)",
               list: "a list: '{name}:=[a, b]'"}
 """How to write a parameter of each type on the command line, for the error when it came with another type."""
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
-"""What stops a node (:func:`run_node`): Ctrl-C, and ``kill`` or launch's escalation."""
 WAKE_S = 0.1
 """Longest the node's loop waits for work before it looks whether a stop signal came."""
 PARAMETER_EVENTS_TOPIC = "/parameter_events"
@@ -256,18 +254,6 @@ def check_parameters(node: Node) -> None:
         raise ValueError(f"{node.get_name()} has no parameter {', '.join(unknown)}; its parameters: {declared}")
 
 
-class StopRequest:
-    """A stop signal's handler, and whether one came: a plain attribute set, no lock taken. A second signal can land
-    while the handler of the first still runs (two Ctrl-Cs at once); with a ``threading.Event`` the second handler
-    waited for the lock the first one held, in the same thread, and the node hung until it was killed."""
-
-    def __init__(self) -> None:
-        self.requested = False
-
-    def __call__(self, *_) -> None:
-        self.requested = True
-
-
 def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle_critical: bool = False,
              drain: bool = False, stop_producing: Callable[[Node], None] | None = None,
              last_status: Callable[[Node], None] | None = None,
@@ -283,7 +269,9 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
 
     It stops on SIGINT or SIGTERM (Ctrl-C, ``kill``, ``ros2 launch``'s
     shutdown), and when the node shuts rclpy down itself (a plant that ran its
-    cycles). The first signal ends the spin after the callback that runs; every
+    cycles). A signal that came before, while the executable still imported
+    its modules (:mod:`h2df_common.stop_signals`), ends the process at once
+    with status 0. The first signal ends the spin after the callback that runs; every
     later one, also one that lands during the shutdown (a terminal's Ctrl-C
     reaches a node under ``ros2 launch`` twice), is ignored. A node that
     publishes from a thread of its own (the bridge's receive loop) stops it
@@ -311,9 +299,9 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     (``gc.freeze``) before it spins, so that no collection inside a cycle
     walks it (what that saves: docs/graph.md, Latency).
     """
-    stopping = StopRequest()
-    for stop_signal in STOP_SIGNALS:
-        signal.signal(stop_signal, stopping)
+    stopping = take_stop_signals()   # taken already by the executable's entry point, before its imports
+    if stopping.requested:   # stopped while it was still being imported: nothing was made
+        os._exit(0)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     executor = SingleThreadedExecutor()
     node = None

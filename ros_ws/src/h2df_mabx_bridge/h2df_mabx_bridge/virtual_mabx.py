@@ -23,6 +23,7 @@ import threading
 from collections.abc import Callable
 
 from h2df_common.config import add_options
+from h2df_common.stop_signals import take_stop_signals
 
 from h2df_mabx_bridge.mabx_server import VirtualMabx, VirtualMabxConfig
 
@@ -80,6 +81,7 @@ def main(args: list[str] | None = None) -> None:
     """``virtual_mabx``: a ROS node when ``--ros-args`` is on the command line, else the plain command."""
     argv = sys.argv[1:] if args is None else args
     if "--ros-args" in argv:
+        take_stop_signals()   # before rclpy is imported; the plain command keeps Ctrl-C as KeyboardInterrupt
         from h2df_mabx_bridge.virtual_mabx_node import main as run_as_node
 
         run_as_node(args)
