@@ -102,11 +102,23 @@ def clean_end(log) -> None:
     assert "Traceback" not in text and "KeyboardInterrupt" not in text, text
 
 
+def every_node(tmp_path) -> dict:
+    """:data:`NODES` and the recorder (its run directory ``tmp_path/run``)."""
+    return {**NODES, "recorder": ("h2df_bringup", "recorder_node", {"run_dir": str(tmp_path / "run")})}
+
+
+def start_nodes(stack: contextlib.ExitStack, nodes: dict, log_dir, extra: dict | None = None) -> dict:
+    """Each of ``nodes`` (name -> (package, executable, parameters)) started at once as `ros2 run` would, with
+    ``extra`` parameters on each, its log in ``log_dir``, stopped when ``stack`` closes; name -> its process."""
+    return {name: stack.enter_context(ros_run(package, executable, {**parameters, **(extra or {})}, log_dir,
+                                              node_name=name))
+            for name, (package, executable, parameters) in nodes.items()}
+
+
 @pytest.mark.parametrize("way", SIGNALS)
 def test_each_node_ends_cleanly_however_it_is_stopped(way, graph_view, tmp_path):
     with contextlib.ExitStack() as stack:
-        processes = {name: stack.enter_context(ros_run(package, executable, parameters, tmp_path, node_name=name))
-                     for name, (package, executable, parameters) in NODES.items()}
+        processes = start_nodes(stack, NODES, tmp_path)
         assert wait_until(lambda: set(NODES) <= names_in_graph(graph_view), 120.0), names_in_graph(graph_view)
         for process in processes.values():
             stop_with(process, SIGNALS[way])
@@ -128,10 +140,9 @@ def importing_rclpy(process) -> bool:
 
 @pytest.mark.parametrize("way", ["SIGINT", "SIGTERM"])
 def test_a_node_stopped_while_it_still_imports_its_modules_ends_quietly(way, tmp_path):
-    nodes = {**NODES, "recorder": ("h2df_bringup", "recorder_node", {"run_dir": str(tmp_path / "run")})}
+    nodes = every_node(tmp_path)
     with contextlib.ExitStack() as stack:
-        processes = {name: stack.enter_context(ros_run(package, executable, parameters, tmp_path, node_name=name))
-                     for name, (package, executable, parameters) in nodes.items()}
+        processes = start_nodes(stack, nodes, tmp_path)
         for process in processes.values():
             assert wait_until(lambda: importing_rclpy(process), 60.0)
             process.send_signal(getattr(signal, way))   # as a launch stopped as soon as it started
@@ -155,11 +166,9 @@ def test_the_recorder_stopped_twice_closes_a_complete_bag(way, plant_dir, tmp_pa
 
 
 def test_a_node_refuses_a_parameter_it_does_not_have_naming_its_own_before_it_makes_or_logs_anything(tmp_path):
-    nodes = {**NODES, "recorder": ("h2df_bringup", "recorder_node", {"run_dir": str(tmp_path / "run")})}
+    nodes = every_node(tmp_path)
     with contextlib.ExitStack() as stack:
-        processes = {name: stack.enter_context(ros_run(package, executable, {**parameters, "no_such_parameter": 1},
-                                                       tmp_path, node_name=name))
-                     for name, (package, executable, parameters) in nodes.items()}
+        processes = start_nodes(stack, nodes, tmp_path, {"no_such_parameter": 1})
         statuses = {name: exit_status(process, 60.0, tmp_path / f"{name}.log") for name, process in processes.items()}
     assert statuses == dict.fromkeys(nodes, 2), statuses
     for name in nodes:
