@@ -244,8 +244,7 @@ def check_parameters(node: Node) -> None:
     with the ones it does: rclpy would drop such a value silently, so a typo would go unnoticed.
 
     A node calls it once it declared its parameters, before it makes an endpoint, a socket or a file and before it
-    logs, so that a typo leaves nothing behind but the error; :func:`run_node` calls it again once the node is made
-    (for a parameter declared later)."""
+    logs, so that a typo leaves nothing behind but the error, which :func:`run_node` prints before it exits 2."""
     # rclpy keeps what was given for this node in its overrides only; there is no public accessor
     given = node._parameter_overrides
     unknown = sorted(name for name in given if not node.has_parameter(name))
@@ -308,7 +307,6 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     status = 0
     try:
         node = make_node()
-        check_parameters(node)
         wake = prepare_to_spin(node)
         executor.add_node(node)
         if cycle_critical:
