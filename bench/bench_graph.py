@@ -8,10 +8,11 @@ by ``h2df report`` (h2df_training.report) from the stamps in its bag:
     node and with the bridge and the virtual MABX over UDP (the cycles over the
     time from the first engine cycle to the last), that every cycle is in the bag,
     and where the CPU goes: each node's CPU time (user and system, /proc) per
-    cycle, from a tenth of the run to nine tenths (every node runs then: the
-    source exits at the end), and how often its threads (not DDS's) blocked per
-    cycle (its executor's waits for work: each is one wake-up). Both cores are busy in
-    lockstep, so the rate is about the inverse of the CPU a cycle takes, summed over nodes.
+    cycle, from a tenth of the run to the latest of its five to nine tenths at
+    which every node still ran its cycles (:func:`graph_run`), and how often its
+    threads (not DDS's) blocked per cycle (its executor's waits for work: each is
+    one wake-up). Both cores are busy in lockstep, so the rate is about the
+    inverse of the CPU a cycle takes, summed over nodes.
 (b) Real time (``--clock realtime``, GRU plant, one cycle every 0.08 s): agent
     turnaround (engine cycle received to candidate published), the selector's
     turnaround (its last awaited input received to actuation published) and the
@@ -38,6 +39,7 @@ import time
 from dataclasses import asdict, dataclass
 
 from h2df_bringup.rig.plan import RigConfig, plan_graph
+from h2df_bringup.rig.record import LOG_DIR
 from h2df_bringup.rig.run import RigRun
 from h2df_common.bag import read_messages
 from h2df_common.topics import BAG_DIR, ENGINE_CYCLE_TOPIC
@@ -64,38 +66,45 @@ QUICK = BenchConfig(lockstep_cycles=300, realtime_cycles=100)
 
 def graph_run(config: RigConfig, run_dir: pathlib.Path) -> tuple[RigRun, dict, dict[str, dict[str, float]]]:
     """Run the graph of ``config`` into ``run_dir`` and report it: the finished run, its metrics, and per node its
-    CPU time [ms] (``cpu_ms``) and its threads' waits (``waits``, :func:`timing.node_waits`) per engine cycle, from
-    a tenth of the run (past the start-up) to nine tenths (before the source exits), per cycle published in between
-    (:func:`_cycles_published_between`)."""
+    CPU time [ms] (``cpu_ms``) and its threads' waits (``waits``, :func:`timing.node_waits`) per engine cycle.
+
+    The usage is read at a tenth of the run (past the start-up) and at five to
+    nine tenths; it is counted from the first reading to the last later one
+    taken while every node still ran and before the last engine cycle (a runner
+    that sees a tenth late may find the source gone, or the graph past its
+    cycles), per engine cycle published in between (the stamps in the bag: the
+    runner's count of cycles seen lags the graph by as much as its process
+    waits for a core). ``RuntimeError`` if no reading after the first was.
+    """
     with RigRun(plan_graph(config, run_dir)) as run:
-        run.wait(until_cycle=config.cycles // 10)
-        start = _usage_by_node(run), time.time_ns()
-        run.wait(until_cycle=config.cycles * 9 // 10)
-        end = _usage_by_node(run), time.time_ns()
+        readings = []
+        for tenth in (1, 5, 6, 7, 8, 9):
+            run.wait(until_cycle=config.cycles * tenth // 10)
+            readings.append((_usage_by_node(run), time.time_ns()))
         run.wait()
-    cycles = _cycles_published_between(run_dir, start[1], end[1])
-    nodes = [name for name in start[0] if name in end[0]]
-    usage = {"cpu_ms": {name: round(1e3 * (end[0][name][0] - start[0][name][0]) / cycles, 3) for name in nodes},
-             "waits": {name: round((end[0][name][1] - start[0][name][1]) / cycles, 2) for name in nodes}}
+    stamps = [cycle.header.stamp.sec * 10 ** 9 + cycle.header.stamp.nanosec
+              for _, _, cycle in read_messages(run_dir / BAG_DIR, [ENGINE_CYCLE_TOPIC])]
+    (start, start_ns), *later = readings
+    ends = [(usage, ns) for usage, ns in later if usage.keys() == start.keys() and ns <= max(stamps)]
+    if not ends:
+        raise RuntimeError(f"the runner read the nodes' CPU time too late ({len(stamps)} engine cycles in the bag, "
+                           f"the last before its readings, or a node gone by half the run): this computer was too "
+                           f"busy; run again with less beside it (see the logs in {run_dir / LOG_DIR})")
+    end, end_ns = ends[-1]
+    cycles = sum(start_ns <= stamp <= end_ns for stamp in stamps)
+    usage = {"cpu_ms": {name: round(1e3 * (end[name][0] - start[name][0]) / cycles, 3) for name in start},
+             "waits": {name: round((end[name][1] - start[name][1]) / cycles, 2) for name in start}}
     return run, report_run(run_dir), usage
 
 
-def _cycles_published_between(run_dir: pathlib.Path, start_ns: int, end_ns: int) -> int:
-    """The engine cycles in the run's bag that their source stamped (published) between two system times [ns]: what
-    the graph ran while the nodes' usage was measured. (The runner's count of cycles seen lags the graph by as much
-    as its process waits for a core, at either end of the interval.)"""
-    stamps = (cycle.header.stamp.sec * 10 ** 9 + cycle.header.stamp.nanosec
-              for _, _, cycle in read_messages(run_dir / BAG_DIR, [ENGINE_CYCLE_TOPIC]))
-    return sum(start_ns <= stamp <= end_ns for stamp in stamps)
-
-
 def _usage_by_node(run: RigRun) -> dict[str, tuple[float, int]]:
-    """Node -> the CPU seconds its process used so far and its threads' waits, for the nodes still running."""
+    """Node -> the CPU seconds its process used so far and its threads' waits, for the nodes that ran all the while
+    they were read (one that exited meanwhile is left out)."""
     used = {}
     for name in run.nodes:
-        pid = run.process(name).pid
-        cpu_s, waits = cpu_seconds(pid), node_waits(pid)
-        if cpu_s is not None and waits is not None:
+        process = run.process(name)
+        cpu_s, waits = cpu_seconds(process.pid), node_waits(process.pid)
+        if cpu_s is not None and waits is not None and process.poll() is None:
             used[name] = (cpu_s, waits)
     return used
 

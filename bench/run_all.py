@@ -267,8 +267,8 @@ def graph_figures(config: SuiteConfig, runs: pathlib.Path) -> tuple[dict[str, Fi
         "lockstep graph, GRU plant node: CPU time per cycle, node by node (user and system), and its threads' waits "
         "per cycle", gru["cpu_ms_per_cycle_total"], "ms", f"{by_node}; all {gru['cpu_ms_per_cycle_total']:.1f} ms",
         "", None, command, "measured: each node's /proc/PID/stat and its threads' voluntary context switches (Fast "
-        "DDS's excluded) from a tenth to nine tenths of the lockstep run above; both cores busy, so the rate is about "
-        "2 / the sum")
+        "DDS's excluded) from a tenth of the lockstep run above to the latest of its five to nine tenths at which "
+        "every node still ran its cycles; both cores busy, so the rate is about 2 / the sum")
     return figures, result
 
 

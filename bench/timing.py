@@ -41,18 +41,22 @@ def write_result(result: dict, path: pathlib.Path | None) -> None:
 def node_waits(pid: int) -> int | None:
     """How often the threads of process ``pid`` that are not Fast DDS's (its threads are named ``dds.*``) have
     blocked so far: their voluntary context switches (``/proc/<pid>/task``, Linux). For a node, about its executor's
-    waits for work, and those of a thread of its own (the bridge's receive loop, the virtual MABX's server); None
-    once it has exited."""
-    waits = 0
+    waits for work, and those of a thread of its own (the bridge's receive loop, the virtual MABX's server). A thread
+    that ends while they are read is left out; None once the process has exited."""
     try:
-        for task in pathlib.Path(f"/proc/{pid}/task").iterdir():
+        tasks = list(pathlib.Path(f"/proc/{pid}/task").iterdir())
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    waits = 0
+    for task in tasks:
+        try:
             if (task / "comm").read_text().startswith("dds."):
                 continue
             status = (task / "status").read_text()
-            waits += next(int(line.split()[1]) for line in status.splitlines()
-                          if line.startswith("voluntary_ctxt_switches"))
-    except (FileNotFoundError, ProcessLookupError):
-        return None
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        waits += next(int(line.split()[1]) for line in status.splitlines()
+                      if line.startswith("voluntary_ctxt_switches"))
     return waits
 
 
