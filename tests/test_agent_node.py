@@ -179,7 +179,7 @@ def run_to_exit(parameters: dict, log_dir, executable: str = "agent_node") -> tu
 @pytest.mark.parametrize("parameters, message", [
     ({"agent": "sac"}, "no shipped policy named 'sac' (shipped: ppo, ppo_h2, td3); use one of those names or give"),
     ({"agent": "agent-1"}, "use letters, digits and _"),
-    ({"fault": "sometimes"}, "fault='sometimes'; use one of nan, inf, late"),
+    ({"fault": "sometimes"}, "fault='sometimes'; use one of nan, inf, late, crash"),
     ({"fault": "late"}, "fault:=late needs fault_delay_s:=<seconds> above 0"),
     ({"fault": "late", "fault_delay_s": 1}, "give fault_delay_s as a float, with a decimal point: fault_delay_s:=1.0"),
     ({"fault_start_cycle": -1}, "parameter fault_start_cycle=-1 must be >= 0"),

@@ -48,7 +48,7 @@ CYCLES = 300
 FAULT_FROM_CYCLE = 100
 """In the fault run, ppo's candidates are NaN from this cycle on."""
 KILL_AT_CYCLE = 200
-"""In the fault run, td3 is killed once this engine cycle has passed."""
+"""In the fault run, td3 crashes (SIGKILL) instead of publishing its candidate for this cycle."""
 AGENTS = SelectorConfig().agents
 """The default graph's agents."""
 FAULT_AGENTS = ("ppo", "td3")
@@ -102,18 +102,17 @@ def replay(runs, cascade):
 
 @pytest.fixture(scope="module")
 def faults(runs):
-    """ppo's policy emits NaN from FAULT_FROM_CYCLE; td3 is killed at KILL_AT_CYCLE: (run dir, metrics, kill cycle).
-    Two agents, so that the fallback drives once both are out."""
+    """ppo's policy emits NaN from FAULT_FROM_CYCLE; td3 crashes at KILL_AT_CYCLE (its own ``fault:=crash``: the
+    cycle is the graph's, where a kill by this runner would come as many cycles late as its view lags the loop):
+    (run dir, metrics). Two agents, so that the fallback drives once both are out."""
     run_dir = runs / "faults"
     config = RigConfig(plant="gru", cycles=CYCLES, agents=FAULT_AGENTS, overrides=(
-        "agent_ppo.fault=nan", f"agent_ppo.fault_start_cycle={FAULT_FROM_CYCLE}"))
+        "agent_ppo.fault=nan", f"agent_ppo.fault_start_cycle={FAULT_FROM_CYCLE}",
+        "agent_td3.fault=crash", f"agent_td3.fault_start_cycle={KILL_AT_CYCLE}"))
     with RigRun(plan_graph(config, run_dir)) as run:
-        run.wait(until_cycle=KILL_AT_CYCLE, progress=False)
-        run.process("agent_td3").kill()
-        killed_after = run.watch.last_cycle
         run.wait(progress=False)
     assert list(run.deaths) == ["agent_td3"]
-    return run_dir, report_run(run_dir), killed_after
+    return run_dir, report_run(run_dir)
 
 
 # The plan: which nodes, in which order, with what; refused before anything starts.
@@ -425,8 +424,8 @@ def test_replay_plays_the_recorded_cycles_and_reference(cascade, replay):
 
 
 @pytest.mark.graph
-def test_nan_policy_and_killed_agent_leave_the_loop_within_one_cycle(faults):
-    run_dir, metrics, killed_after = faults
+def test_nan_policy_and_crashed_agent_leave_the_loop_within_one_cycle(faults):
+    run_dir, metrics = faults
     statuses = {s.cycle: s for s in messages(run_dir, SELECTOR_STATUS_TOPIC)}
     assert statuses[FAULT_FROM_CYCLE - 1].chosen in ("ppo", "td3")
     assert all(s.chosen != "ppo" for k, s in statuses.items() if k >= FAULT_FROM_CYCLE), \
@@ -436,7 +435,7 @@ def test_nan_policy_and_killed_agent_leave_the_loop_within_one_cycle(faults):
     # recorder: the selector got it, the recorder did not)
     offered = [k for k, s in statuses.items() if s.offered[list(s.candidates).index("td3")]]
     last_td3 = max([c.cycle for c in messages(run_dir, CANDIDATE_TOPIC) if c.agent == "td3"] + offered)
-    assert KILL_AT_CYCLE <= killed_after and KILL_AT_CYCLE <= last_td3 < CYCLES - 20
+    assert last_td3 == KILL_AT_CYCLE - 1   # every candidate up to its crash
     for k in range(last_td3 + 1, CYCLES + 1):   # from the first cycle without td3 on: the fallback, every cycle
         assert k in statuses, f"no decision for cycle {k}"
         assert statuses[k].chosen == FALLBACK, f"cycle {k}: {statuses[k].chosen} ({statuses[k].reason})"

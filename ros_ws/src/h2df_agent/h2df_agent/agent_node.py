@@ -10,11 +10,14 @@ name it so; several agents run side by side, one process each) with parameters:
 - ``observer``: the GRU plant artifact the policy was trained on, its state observer; ``""`` takes the one the
   policy names. Either way its hash must be the one in the policy's spec.
 - ``fault``, ``fault_delay_s``, ``fault_start_cycle``: the test rig's fault injection for the fault matrix
-  (tests/test_fault_matrix.py). From candidate cycle ``fault_start_cycle`` on, ``fault:=nan`` or ``fault:=inf`` publishes every
-  actuation value as NaN or +infinity, and ``fault:=late`` publishes each candidate ``fault_delay_s`` after it was
-  computed (from a timer: the node goes on taking its input meanwhile). ``""`` (the default): no fault. On the command line quote the text (``-p 'fault:="nan"'``): a bare
-  ``nan`` or ``inf`` reads as a number. Never set on a real engine: the selector must reject such candidates,
-  which is what the fault matrix checks.
+  (tests/test_fault_matrix.py). From candidate cycle ``fault_start_cycle`` on, ``fault:=nan`` or ``fault:=inf``
+  publishes every actuation value as NaN or +infinity, ``fault:=late`` publishes each candidate ``fault_delay_s``
+  after it was computed (from a timer: the node goes on taking its input meanwhile), and ``fault:=crash`` ends the
+  process with SIGKILL, as a crash would, instead of publishing that cycle's candidate (an agent lost at a cycle of
+  the graph's, not at whichever one its runner sees when it kills it). ``""`` (the default): no fault. On the
+  command line quote the text (``-p 'fault:="nan"'``): a bare ``nan`` or ``inf`` reads as a number. Never set on a
+  real engine: the selector must reject such candidates and go on without a lost agent, which is what the fault
+  matrix checks.
 
 It subscribes to ``EngineCycle`` (``/h2df/engine_cycle``) and ``LoadReference`` (``/h2df/reference``) and,
 once it has engine cycle k and the request for k+1, publishes a ``PolicyAction`` on ``/h2df/candidates``:
@@ -33,7 +36,9 @@ A bad parameter or artifact is reported in one line and the node exits with stat
 from __future__ import annotations
 
 import math
+import os
 import re
+import signal
 
 import numpy as np
 from builtin_interfaces.msg import Time
@@ -51,7 +56,7 @@ from h2df_agent.policy import load_policy
 
 FAULT_VALUES = {"nan": math.nan, "inf": math.inf}
 """What ``fault:=nan|inf`` writes into every actuation value of a candidate."""
-FAULTS = ("", *FAULT_VALUES, "late")
+FAULTS = ("", *FAULT_VALUES, "late", "crash")
 
 
 class AgentNode(Node):
@@ -67,7 +72,8 @@ class AgentNode(Node):
         super().__init__("agent")
         self._agent = declare_parameter(self, "agent", self.DEFAULT_AGENT,
                                         "agent name: in each candidate and the diagnostics name agent_<agent>")
-        self._fault = declare_parameter(self, "fault", "", "test-rig fault injection: empty (none) | nan | inf | late")
+        self._fault = declare_parameter(self, "fault", "", "test-rig fault injection: empty (none) | nan | inf | "
+                                                           "late | crash")
         self._fault_delay_s = declare_parameter(self, "fault_delay_s", 0.0, "fault:=late: delay before each "
                                                 "candidate, s", bounds=(0.0, None))
         self._fault_start_cycle = declare_parameter(self, "fault_start_cycle", 0, "first candidate cycle with the "
@@ -79,7 +85,7 @@ class AgentNode(Node):
         controller, self._artifact = self.make_controller()
         check_parameters(self)
         if self._fault not in FAULTS:
-            raise ValueError(f"parameter fault={self._fault!r}; use one of nan, inf, late, or leave it empty")
+            raise ValueError(f"parameter fault={self._fault!r}; use one of nan, inf, late, crash, or leave it empty")
         if self._fault == "late" and self._fault_delay_s == 0.0:
             raise ValueError("fault:=late needs fault_delay_s:=<seconds> above 0")
         self._core = AgentCore(controller)
@@ -128,9 +134,12 @@ class AgentNode(Node):
 
     def _publish(self, candidate: Candidate) -> None:
         """Publish ``candidate``, with the fault injected from its cycle on: NaN or infinity in its values, or, for
-        ``late``, ``fault_delay_s`` later from a one-shot timer, so that no callback blocks meanwhile."""
+        ``late``, ``fault_delay_s`` later from a one-shot timer, so that no callback blocks meanwhile; for ``crash``,
+        the process ends instead."""
         actuation = candidate.actuation
         if self._fault and candidate.cycle >= self._fault_start_cycle:
+            if self._fault == "crash":
+                os.kill(os.getpid(), signal.SIGKILL)
             if self._fault == "late":
                 self._publish_later(candidate)
                 return
