@@ -85,7 +85,8 @@ def graph_run(config: RigConfig, run_dir: pathlib.Path) -> tuple[RigRun, dict, d
     stamps = [cycle.header.stamp.sec * 10 ** 9 + cycle.header.stamp.nanosec
               for _, _, cycle in read_messages(run_dir / BAG_DIR, [ENGINE_CYCLE_TOPIC])]
     (start, start_ns), *later = readings
-    ends = [(usage, ns) for usage, ns in later if usage.keys() == start.keys() and ns <= max(stamps)]
+    last_cycle_ns = max(stamps)
+    ends = [(usage, ns) for usage, ns in later if usage.keys() == start.keys() and ns <= last_cycle_ns]
     if not ends:
         raise RuntimeError(f"the runner read the nodes' CPU time too late ({len(stamps)} engine cycles in the bag, "
                            f"the last before its readings, or a node gone by half the run): this computer was too "
