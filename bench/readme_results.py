@@ -59,9 +59,11 @@ def speed_section(results: dict) -> list[str]:
 def goal_sentence(comparison: dict) -> str:
     """The cascade's goals on one plant and cycle, each met or not, in words."""
     cascade, mpc = comparison["controllers"]["cascade"], comparison["controllers"]["mpc"]
-    verdicts = [f"{GOALS[goal]}: {'met' if met else '**not met**'}" for goal, met in comparison["cascade_goals"].items()]
+    words = {True: "met", False: "**not met**", None: "not judged (no steady state in this load cycle)"}
+    verdicts = [f"{GOALS[goal]}: {words[met]}" for goal, met in comparison["cascade_goals"].items()]
+    steady = cascade["imep_rmse_steady_bar"]
     return (f"IMEP RMSE {cascade['imep_rmse_bar']:.3f} bar (the NMPC's {mpc['imep_rmse_bar']:.3f}), in steady state "
-            f"{cascade['imep_rmse_steady_bar']:.3f} bar; " + "; ".join(verdicts) + ".")
+            f"{'n/a' if steady is None else f'{steady:.3f} bar'}; " + "; ".join(verdicts) + ".")
 
 
 def comparison_section(comparison_dir: pathlib.Path, readme_dir: pathlib.Path) -> list[str]:

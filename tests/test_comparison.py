@@ -19,7 +19,7 @@ from h2df_plant.gru import load_plant
 from h2df_common.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
 
 from h2df_training import cli
-from h2df_training.comparison import COLUMNS, CONTROLLERS
+from h2df_training.comparison import COLUMNS, CONTROLLERS, cascade_goals
 
 CYCLES = 80
 
@@ -127,6 +127,36 @@ def test_compare_writes_one_table_and_the_plots(plant, plant_dir, short_config, 
     assert rows == ["controller", "PPO", "TD3", "PPO-H2", "cascade (PPO, TD3, PPO-H2)", "GRU NMPC"] * 2
     for png in ("comparison_imep.png", "comparison_limits.png"):
         assert (run_dir / png).stat().st_size > 0
+
+
+@pytest.mark.slow
+def test_compare_on_a_load_cycle_that_never_holds_judges_no_steady_state(tmp_path, capsys):
+    """A cycle whose request moves every cycle (a ramp) has no steady state: the comparison is still written, its
+    steady-state goal left unjudged, on the engine with variability as on one without."""
+    ramp = tmp_path / "ramp.csv"
+    ramp.write_text("imep_ref_bar\n" + "".join(f"{value:.4f}\n" for value in np.linspace(4.0, 7.0, 60)))
+    run_dir = tmp_path / "compare"
+    status = cli.main(["agent", "compare", "--plant", "virtual", "--reference", str(ramp), "--out", str(run_dir)])
+    assert status == 0
+    comparison = json.loads((run_dir / "comparison.json").read_text())
+    assert comparison["cycles"] == 60
+    assert comparison["controllers"]["cascade"]["imep_rmse_steady_bar"] is None
+    assert comparison["cascade_goals"]["steady_state_rmse_within_its_limit"] is None
+    assert "steady state rmse within its limit: not judged" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("floor_bar", [0.0, 0.2])   # the GRU plant's (none) and the virtual engine's variability
+def test_the_steady_state_goal_is_judged_against_its_limit_only_where_there_was_a_steady_state(floor_bar):
+    row = {column.key: 0.1 for column in COLUMNS} | {"variability_floor_bar": floor_bar,
+                                                     "variability_floor_steady_bar": floor_bar,
+                                                     "cycles_above_hard": 0, "doi_h2_change_ms": 0.01}
+    rows = {name: dict(row) for name in CONTROLLERS}
+    limit = 1.25 * floor_bar if floor_bar else 0.06
+    for steady_rmse, met in ((limit - 0.01, True), (limit + 0.01, False), (None, None)):
+        rows["cascade"]["imep_rmse_steady_bar"] = steady_rmse
+        goals = cascade_goals(rows)
+        assert goals["steady_state_rmse_within_its_limit"] is met, steady_rmse
+        assert goals["imep_rmse_at_most_the_nmpcs"] and goals["zero_cycles_above_a_hard_limit"]
 
 
 def test_compare_never_overwrites_a_run_directory(plant_dir, tmp_path, capsys):

@@ -194,8 +194,8 @@ def compare_command(args: argparse.Namespace) -> int:
     config = load_config(ValidationConfig(), args.config)
     comparison = compare(args.plant, args.reference, config, args.out)
     print((args.out / "comparison.md").read_text(), end="")
-    goals = ", ".join(f"{goal.replace('_', ' ')}: {'yes' if met else 'no'}"
-                      for goal, met in comparison["cascade_goals"].items())
+    verdicts = {True: "yes", False: "no", None: "not judged (no steady state in this load cycle)"}
+    goals = ", ".join(f"{goal.replace('_', ' ')}: {verdicts[met]}" for goal, met in comparison["cascade_goals"].items())
     print(f"the cascade against the NMPC: {goals}")
     print(f"wrote {args.out}")
     return 0

@@ -133,16 +133,21 @@ GOAL_CASCADE_OVER_BEST_BAR = 0.01
 """The cascade's IMEP RMSE at most its best member's plus this [bar]."""
 
 
-def cascade_goals(rows: dict[str, dict]) -> dict[str, bool]:
+def cascade_goals(rows: dict[str, dict]) -> dict[str, bool | None]:
     """The control-quality goals on this load cycle and plant: the cascade against the NMPC and its members, the
-    steady state against its limit, the actuator travel of every agent."""
+    steady state against its limit, the actuator travel of every agent. The steady-state goal is ``None`` (not
+    judged) on a load cycle that never holds its request long enough to count as steady."""
     cascade, mpc = rows["cascade"], rows["mpc"]
     members = [rows[name] for name in AGENTS]
-    varies = cascade["variability_floor_bar"] > 0.0
-    steady_limit = (GOAL_FLOOR_FACTOR * cascade["variability_floor_steady_bar"] if varies
-                    else GOAL_STEADY_RMSE_BAR)
+    steady_rmse = cascade["imep_rmse_steady_bar"]
+    if steady_rmse is None:
+        steady_met = None
+    elif cascade["variability_floor_bar"] > 0.0:
+        steady_met = steady_rmse <= GOAL_FLOOR_FACTOR * cascade["variability_floor_steady_bar"]
+    else:
+        steady_met = steady_rmse <= GOAL_STEADY_RMSE_BAR
     return {"imep_rmse_at_most_the_nmpcs": cascade["imep_rmse_bar"] <= mpc["imep_rmse_bar"],
-            "steady_state_rmse_within_its_limit": (cascade["imep_rmse_steady_bar"] or 0.0) <= steady_limit,
+            "steady_state_rmse_within_its_limit": steady_met,
             "at_most_the_best_member_plus_0_01_bar":
                 cascade["imep_rmse_bar"] <= min(m["imep_rmse_bar"] for m in members) + GOAL_CASCADE_OVER_BEST_BAR,
             "doi_h2_change_at_most_0_03_ms": all(row["doi_h2_change_ms"] <= GOAL_DOI_H2_CHANGE_MS
