@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from h2df_agent.observation import observation_scaling
 from h2df_agent.policy import PolicyArtifactError, plant_sha256
+from h2df_agent.reference import read_load_cycle_csv
 from h2df_common import signals
 from h2df_common.bag import read_messages
 from h2df_common.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
@@ -40,6 +41,13 @@ def load_cycle(tmp_path):
     path = tmp_path / "load_cycle.csv"
     path.write_text("imep_ref_bar\n" + "\n".join(f"{v:.4f}" for v in reference) + "\n")
     return path, np.round(reference, 4)
+
+
+def test_a_load_cycle_saved_by_a_spreadsheet_reads_as_written(tmp_path):
+    """Excel's "CSV UTF-8": a byte-order mark, CRLF line ends; here also a time column and spaces in the header."""
+    path = tmp_path / "bench_cycle.csv"
+    path.write_bytes("time_s, imep_ref_bar \r\n0.00,5.0\r\n0.08,5.25\r\n0.16,7.5\r\n".encode("utf-8-sig"))
+    np.testing.assert_array_equal(read_load_cycle_csv(path), [5.0, 5.25, 7.5])
 
 
 def test_validation_run_writes_bag_metrics_config_and_plot(plant_dir, policy_dir, load_cycle, tmp_path):

@@ -74,14 +74,18 @@ def generate_load_reference(n_cycles: int, rng: np.random.Generator,
 def read_load_cycle_csv(path: str | pathlib.Path) -> np.ndarray:
     """The ``imep_ref_bar`` column of a CSV load cycle, one row per cycle, in bar.
 
-    Raises ``ValueError`` naming the file and row when the column is missing, a
-    value is not a finite positive number, or there are no rows.
+    Other columns are ignored; a spreadsheet's UTF-8 byte-order mark, CRLF line
+    ends and spaces around the column names are taken as they come. Raises
+    ``ValueError`` naming the file and row when the column is missing, a value
+    is not a finite positive number, or there are no rows.
     """
     path = pathlib.Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"load cycle {path} does not exist")
-    with path.open(newline="") as f:
+    with path.open(newline="", encoding="utf-8-sig") as f:
         reader = csv.DictReader(f)
+        if reader.fieldnames is not None:
+            reader.fieldnames = [name.strip() for name in reader.fieldnames]
         if reader.fieldnames is None or CSV_COLUMN not in reader.fieldnames:
             raise ValueError(f"{path}: no column {CSV_COLUMN!r} (found {reader.fieldnames}); "
                              f"a load cycle has one row per engine cycle with the requested IMEP in bar")
