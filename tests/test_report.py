@@ -127,6 +127,7 @@ def test_metrics_of_a_synthetic_run_are_those_worked_out_by_hand(synthetic_run, 
     assert (m["engine_cycles"], m["first_cycle"], m["last_cycle"]) == (5, 0, 5)
     assert (m["missing_cycles"], m["missing_cycle_ranges"], m["duplicate_cycles"]) == (1, [[3, 3]], 1)
     assert m["closed_loop_from_cycle"] == 1 and m["cycles"] == 4 and m["tracked_cycles"] == 4
+    assert m["engine_replayed"] is False
     # IMEP errors against 6.0 bar in cycles 1, 2, 4, 5: 0.5, -1.0, 0.0, 4.5
     assert m["imep_rmse_bar"] == pytest.approx(math.sqrt((0.25 + 1.0 + 0.0 + 20.25) / 4))
     assert m["imep_mean_abs_error_bar"] == pytest.approx(1.5)
@@ -191,6 +192,22 @@ def test_the_report_flags_each_decision_whose_inputs_the_bag_lacks(drop, flagged
     assert metrics["missing_inputs"] == flagged and metrics["decisions_with_missing_inputs"] == len(flagged)
     said = capsys.readouterr().out
     assert ("decisions whose inputs are missing from the bag: 1 (first: cycle 3" in said) == bool(flagged)
+
+
+@pytest.mark.parametrize("source, replayed", [(EngineCycle.SOURCE_REPLAY, True), (EngineCycle.SOURCE_IMPORT, True),
+                                              (EngineCycle.SOURCE_MABX, False)])
+def test_a_run_on_replayed_engine_cycles_is_reported_as_open_loop(source, replayed, tmp_path, capsys):
+    """The graph's commands act on a plant or an engine, never on cycles played back from a recording."""
+    messages = [(t, m) for k in range(1, 6) for t, m in complete_decision(k)]
+    for _, message in messages:
+        if isinstance(message, EngineCycle):
+            message.source = source
+    write_bag(tmp_path / "run" / "bag", messages)
+    assert cli.main(["report", str(tmp_path / "run")]) == 0
+    assert json.loads((tmp_path / "run" / "metrics.json").read_text())["engine_replayed"] is replayed
+    said = capsys.readouterr().out
+    assert ("open loop: replayed engine cycles, on which the commands from cycle 1 did not act" in said) == replayed
+    assert ("closed loop from cycle 1" in said) != replayed
 
 
 def test_a_decision_that_repeats_the_last_request_lacks_nothing(tmp_path):

@@ -21,7 +21,9 @@ validation run).
 
 The closed loop starts at the first cycle an ``Actuation`` was published for:
 the cycles before it are the plant's start (cycle 0 of a validation run), not
-control. Tracking, limits, emissions, fuel (:func:`h2df_training.metrics.closed_loop_metrics`,
+control. Where every engine cycle is a recorded one (``plant_node mode:=replay``,
+an imported test file), the commands did not act on it: ``engine_replayed`` is
+true and the summary says open loop. Tracking, limits, emissions, fuel (:func:`h2df_training.metrics.closed_loop_metrics`,
 the same as validation's) and the shares of sources cover the cycles from
 there on; a bag without any ``Actuation`` is reported whole. Missing cycles
 are the gaps in the EngineCycle counters over the whole bag.
@@ -79,6 +81,8 @@ WRITTEN_BY = "h2df report"
 """The ``written_by`` of the report's ``metrics.json`` (a ``metrics.json`` without it is another command's)."""
 SOURCE_NAMES = {Actuation.SOURCE_FALLBACK: "fallback", Actuation.SOURCE_HOLD: "hold"}
 """``Actuation.source`` -> the name of a source that is not an agent."""
+RECORDED_SOURCES = frozenset({EngineCycle.SOURCE_REPLAY, EngineCycle.SOURCE_IMPORT})
+"""``EngineCycle.source`` of cycles played back from a recording, on which no command acts."""
 MAX_LISTED_GAPS = 20
 """Gaps in the cycle counters listed one by one in the metrics (all are counted)."""
 MAX_LISTED_DECISIONS = 20
@@ -109,6 +113,9 @@ class RunRecord:
     """(N,) the selector's shield interventions per cycle, ``None`` when the bag has no selector status."""
     duplicate_cycles: int
     """EngineCycle messages that repeated a counter already seen (the first one is kept)."""
+    replayed: bool
+    """Every engine cycle came from a recording (``EngineCycle.SOURCE_REPLAY`` or ``SOURCE_IMPORT``): the commands
+    did not act on it."""
     agent_turnaround_us: dict[str, np.ndarray]
     """Agent -> turnaround of each of its candidates [us] (engine cycle received to candidate published)."""
     agent_compute_us: dict[str, np.ndarray]
@@ -182,6 +189,7 @@ def read_run(bag: pathlib.Path) -> RunRecord:
         shield_flags=np.array([actuation[k].shield_flags if k in actuation else 0 for k in cycles], np.uint32),
         interventions=np.array([status[k].interventions if k in status else 0 for k in cycles]) if status else None,
         duplicate_cycles=duplicates,
+        replayed=all(m.source in RECORDED_SOURCES for m in messages),
         agent_turnaround_us={a: np.array(v) for a, v in sorted(turnaround.items())},
         agent_compute_us={a: np.array(v) for a, v in sorted(compute.items())},
         selector_turnaround_us=np.array([s.turnaround_us for s in status.values()]),
@@ -279,6 +287,7 @@ def run_metrics(run: RunRecord) -> dict:
         "missing_cycle_ranges": [list(gap) for gap in gaps[:MAX_LISTED_GAPS]],
         "duplicate_cycles": run.duplicate_cycles,
         "closed_loop_from_cycle": int(run.cycle[run.loop_start]),
+        "engine_replayed": run.replayed,
         **closed_loop_metrics(run.reference[loop], run.outputs[loop], run.applied[loop], run.shield_flags[loop],
                               run.h2_energy_share_pct[loop]),
     }
@@ -405,8 +414,11 @@ def metrics_targets(run_dir: pathlib.Path, json_path: pathlib.Path | None = None
 def format_summary(metrics: dict) -> str:
     """A few lines for the terminal: cycles, tracking, limits, sources and latency p99s of the report's metrics."""
     rmse = metrics["imep_rmse_bar"]
+    first = metrics["closed_loop_from_cycle"]
+    loop = (f"open loop: replayed engine cycles, on which the commands from cycle {first} did not act"
+            if metrics["engine_replayed"] else f"closed loop from cycle {first}")
     lines = [f"cycles {metrics['engine_cycles']} ({metrics['first_cycle']}..{metrics['last_cycle']}), "
-             f"missing {metrics['missing_cycles']}, closed loop from cycle {metrics['closed_loop_from_cycle']}",
+             f"missing {metrics['missing_cycles']}, {loop}",
              f"IMEP RMSE {'n/a' if rmse is None else f'{rmse:.3f} bar'}, cycles above a hard limit "
              f"{metrics['cycles_above_any_hard_limit']}, above a soft limit {metrics['cycles_above_any_soft_limit']}, "
              f"plant fallback cycles {metrics['plant_fallback_cycles']}",
