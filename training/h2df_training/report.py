@@ -23,10 +23,11 @@ The closed loop starts at the first cycle an ``Actuation`` was published for:
 the cycles before it are the plant's start (cycle 0 of a validation run), not
 control. Where every engine cycle is a recorded one (``plant_node mode:=replay``,
 an imported test file), the commands did not act on it: ``engine_replayed`` is
-true and the summary says open loop. Tracking, limits, emissions, fuel (:func:`h2df_training.metrics.closed_loop_metrics`,
-the same as validation's) and the shares of sources cover the cycles from
-there on; a bag without any ``Actuation`` is reported whole. Missing cycles
-are the gaps in the EngineCycle counters over the whole bag.
+true and the summary says open loop. Tracking, limits, emissions, fuel
+(:func:`h2df_training.metrics.closed_loop_metrics`, the same as validation's)
+and the shares of sources cover the cycles from there on; a bag without any
+``Actuation`` is reported whole. Missing cycles are the gaps in the
+EngineCycle counters over the whole bag.
 
 Every decision is checked against the bag (:func:`missing_inputs`): the engine cycle it answers, the load
 request it decided for and each candidate that reached the selector in time must be in the bag, so that the
