@@ -16,7 +16,7 @@ import json
 import os
 import pathlib
 
-from h2df_training.comparison import markdown_table
+from h2df_training.comparison import NOT_JUDGED, markdown_table
 
 REPOSITORY = pathlib.Path(__file__).resolve().parent.parent
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
@@ -59,7 +59,7 @@ def speed_section(results: dict) -> list[str]:
 def goal_sentence(comparison: dict) -> str:
     """The cascade's goals on one plant and cycle, each met or not, in words."""
     cascade, mpc = comparison["controllers"]["cascade"], comparison["controllers"]["mpc"]
-    words = {True: "met", False: "**not met**", None: "not judged (no steady state in this load cycle)"}
+    words = {True: "met", False: "**not met**", None: NOT_JUDGED}
     verdicts = [f"{GOALS[goal]}: {words[met]}" for goal, met in comparison["cascade_goals"].items()]
     steady = cascade["imep_rmse_steady_bar"]
     return (f"IMEP RMSE {cascade['imep_rmse_bar']:.3f} bar (the NMPC's {mpc['imep_rmse_bar']:.3f}), in steady state "

@@ -188,13 +188,13 @@ def add_compare(commands: argparse._SubParsersAction) -> None:
 
 def compare_command(args: argparse.Namespace) -> int:
     """Validate each controller, write the comparison, print its table."""
-    from h2df_training.comparison import compare
+    from h2df_training.comparison import NOT_JUDGED, compare
     from h2df_training.validation import ValidationConfig
 
     config = load_config(ValidationConfig(), args.config)
     comparison = compare(args.plant, args.reference, config, args.out)
     print((args.out / "comparison.md").read_text(), end="")
-    verdicts = {True: "yes", False: "no", None: "not judged (no steady state in this load cycle)"}
+    verdicts = {True: "yes", False: "no", None: NOT_JUDGED}
     goals = ", ".join(f"{goal.replace('_', ' ')}: {verdicts[met]}" for goal, met in comparison["cascade_goals"].items())
     print(f"the cascade against the NMPC: {goals}")
     print(f"wrote {args.out}")

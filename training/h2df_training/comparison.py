@@ -133,6 +133,10 @@ GOAL_CASCADE_OVER_BEST_BAR = 0.01
 """The cascade's IMEP RMSE at most its best member's plus this [bar]."""
 
 
+NOT_JUDGED = "not judged (no steady state in this load cycle)"
+"""What a goal of :func:`cascade_goals` that is ``None`` says, in words."""
+
+
 def cascade_goals(rows: dict[str, dict]) -> dict[str, bool | None]:
     """The control-quality goals on this load cycle and plant: the cascade against the NMPC and its members, the
     steady state against its limit, the actuator travel of every agent. The steady-state goal is ``None`` (not
