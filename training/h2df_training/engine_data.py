@@ -6,8 +6,9 @@ The file layout, the row filter and the one-row alignment follow
 
 - keep rows with ``mabx_Control_Mode == 2`` (random excitation) and ``mabx_DOI_H2 > 0``;
 - the FPGA outputs are logged one row late: the inputs of row t pair with
-  IMEP and MPRR of row t+1 and with NOx and soot of row t; the previous IMEP
-  of that sample is the IMEP of row t;
+  IMEP and MPRR of row t+1 of the file (the next kept row, where the kept
+  rows are consecutive, as in Test_502) and with NOx and soot of row t; the
+  previous IMEP of that sample is the IMEP of row t;
 - P2M is computed from the injection timings as the public code does,
   P2M = ((SOIpre - SOImain) / 360 / (rpm / 60) - DOIpre) * 1e6 with rpm from
   ``fpga_lastCycle_engine_speed``: the published model was trained on it (the
@@ -125,7 +126,11 @@ def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
     keep = np.flatnonzero((raw["mabx_Control_Mode"] == 2) & (raw["mabx_DOI_H2"] > 0))
     if len(keep) < 2:
         raise ValueError(f"{path}: fewer than 2 rows pass the filter {ROW_FILTER}")
-    rows, late = keep[:-1], keep[1:]   # row t and the next kept row, which holds t's FPGA outputs
+    # Row t and row t+1 of the file, which holds t's FPGA outputs even where it does not pass the filter itself
+    # (the excitation paused there): the cycle after a gap is not the one that answered t. The last kept row has
+    # no answer in the filtered rows, so it is left out, as the public code leaves it out.
+    rows = keep[:-1]
+    late = rows + 1
 
     def stack(names: dict, at: np.ndarray) -> np.ndarray:
         return np.column_stack([raw[name][at] for name in names])
