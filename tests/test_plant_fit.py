@@ -14,7 +14,7 @@ from h2df_training.data_files import TEST_502
 from h2df_training.data_import import import_test_file
 from h2df_training.dataset import load_dataset
 from h2df_training.metrics import fit_metrics
-from h2df_training.plant_fit import FitConfig, PlantNetwork, load_config, train_network
+from h2df_training.plant_fit import FitConfig, PlantNetwork, load_config, train_network, window_starts
 
 SMALL = {"max_epochs": 40, "validate_every": 5, "batch_windows": 64, "window": 24, "warmup": 4, "stride": 8,
          "learning_rate": 0.003, "seed": 1}
@@ -106,6 +106,21 @@ def test_eval_writes_the_metrics_of_the_fit(run, bag, tmp_path, capsys):
 
 
 @pytest.mark.slow
+def test_no_training_window_runs_across_a_gap_in_the_cycles():
+    """Cycles 50 to 59 lost: windows of 10 every 2 samples lie wholly before the gap or wholly after it."""
+    cycle = np.concatenate([np.arange(0, 50), np.arange(60, 100)])
+    starts = window_starts(cycle, window=10, stride=2)
+    assert all(np.all(np.diff(cycle[start:start + 10]) == 1) for start in starts)
+    np.testing.assert_array_equal(starts, [*range(0, 41, 2), *range(50, 81, 2)])
+    np.testing.assert_array_equal(window_starts(np.arange(100), 10, 2), np.arange(0, 91, 2))   # no gap: all of them
+
+
+def test_a_training_part_without_one_whole_window_is_refused_saying_so(bag):
+    data = load_dataset(bag)
+    with pytest.raises(ValueError, match="no 5000 consecutive cycles for one window"):
+        train_network(data, FitConfig(window=5000, warmup=4), progress=False)
+
+
 def test_fit_refuses_an_existing_run_directory(run, bag, capsys):
     assert cli.main(["plant", "fit", "--data", str(bag), "--out", str(run)]) == 2
     assert "never overwritten" in capsys.readouterr().err

@@ -8,8 +8,8 @@ names, so a fitted network is saved as it is and stepped by
 Training, as the paper's Table 1 where it says something (:class:`FitConfig`):
 
 - Truncated back-propagation over windows of the training series: windows of
-  ``window`` cycles every ``stride`` cycles, shuffled into batches of
-  ``batch_windows``. Each window starts from a zero GRU state and its first
+  ``window`` cycles every ``stride`` cycles (none across a gap in the cycles),
+  shuffled into batches of ``batch_windows``. Each window starts from a zero GRU state and its first
   ``warmup`` cycles only settle that state: they are not in the loss. The
   model forgets fast (from a zero state its NOx, the slowest output, settles
   within about 12 cycles), so a warm-up of 16 gives each window the state an
@@ -179,11 +179,20 @@ def _tensors(data: Dataset, cycles: Cycles) -> tuple[torch.Tensor, torch.Tensor]
             torch.tensor(data.scaling.scale_outputs(cycles.outputs), dtype=torch.float32))
 
 
+def window_starts(cycle: np.ndarray, window: int, stride: int) -> np.ndarray:
+    """The first sample of each training window: every ``stride``-th sample whose ``window`` samples are
+    consecutive engine cycles (``cycle`` (N,), increasing), so that no window runs across a gap in the bag (a
+    cycle lost, a sample left out for a non-finite value)."""
+    starts = np.arange(0, len(cycle) - window + 1, stride)
+    return starts[cycle[starts + window - 1] - cycle[starts] == window - 1]
+
+
 def train_network(data: Dataset, config: FitConfig, progress: bool = True) -> tuple[PlantNetwork, TrainingSummary]:
     """Fit a :class:`PlantNetwork` to ``data.train``, early-stopped on ``data.val``; see the module docstring."""
-    if len(data.train) < config.window:
-        raise ValueError(f"the training part has {len(data.train)} samples, fewer than one window "
-                         f"({config.window}); use a longer bag or a shorter window")
+    starts = window_starts(data.train.cycle, config.window, config.stride)
+    if not len(starts):
+        raise ValueError(f"the training part has no {config.window} consecutive cycles for one window (of "
+                         f"{len(data.train)} samples); use a longer bag, one with fewer gaps, or a shorter window")
     torch.set_num_threads(config.threads)
     torch.use_deterministic_algorithms(True)
     torch.manual_seed(config.seed)
@@ -191,7 +200,7 @@ def train_network(data: Dataset, config: FitConfig, progress: bool = True) -> tu
 
     train_x, train_y = _tensors(data, data.train)
     val_x, val_y = _tensors(data, data.val)
-    starts = torch.arange(0, len(data.train) - config.window + 1, config.stride)
+    starts = torch.from_numpy(starts)
     offsets = torch.arange(config.window)
     weights = torch.tensor(config.loss_weights, dtype=torch.float32) / sum(config.loss_weights)
 
