@@ -42,6 +42,38 @@ def test_a_small_fit_beats_a_constant_on_held_back_cycles(test_502):
     assert np.all(fitted < constant), f"RMSE fitted {fitted} against the training mean's {constant}"
 
 
+@pytest.mark.slow
+def test_sensor_dropouts_are_left_out_of_the_fit_and_its_metrics(test_502):
+    """NOx, soot, IMEP and CA50 not measured in some cycles (NaN, as a dropped CAN message logs): the fit runs on
+    what was measured, its variability is finite, and the metrics leave the unmeasured cycles out."""
+    part = _first(test_502, 3000)
+    outputs, ca50 = part.outputs.copy(), part.ca50_deg.copy()
+    outputs[500:520, 1] = outputs[700, 2] = outputs[900, 0] = outputs[2900:2910, 1] = np.nan
+    ca50[1200:1210] = np.nan
+    part = dataclasses.replace(part, outputs=outputs, ca50_deg=ca50)
+    config = FitConfig(max_evaluations=8, joint_refinement=False, nox_delays=(4,), soot_delays=(3,))
+    params, stages = fit_engine(part, config)
+    assert all(np.isfinite(rms) and rms < 1.0 for rms in stages.values()), stages
+    assert np.all(np.isfinite(params.variability_rel)) and np.all(np.abs(params.variability_autocorrelation) < 1)
+
+    train, _, _ = split_chronological(as_cycles(part))
+    simulated, _ = open_loop(params, part.actuation)
+    metrics = fit_metrics(simulated[len(train):], outputs[len(train):], np.ones(4))
+    measured = np.isfinite(outputs[len(train):, 1])
+    assert metrics["nox"]["rmse"] == pytest.approx(np.sqrt(np.mean((simulated[len(train):, 1] - outputs[len(train):, 1])
+                                                                   [measured] ** 2)))
+    assert all(np.isfinite(m["rmse"]) and m["r2"] > -1.0 for m in metrics.values()), metrics
+
+
+def test_a_logged_test_with_an_actuation_that_is_not_a_number_is_refused_naming_its_row(test_502):
+    part = _first(test_502, 3000)
+    actuation = part.actuation.copy()
+    actuation[1000, 3] = np.nan
+    with pytest.raises(ValueError, match=rf"row {part.row[1000]} of the logged test \(and 0 more of its training "
+                                         r"part\) has an actuation that is not a number"):
+        fit_engine(dataclasses.replace(part, actuation=actuation), FitConfig(max_evaluations=1))
+
+
 def test_shipped_params_meet_the_fidelity_goal_on_the_test_part(test_502):
     cycles = as_cycles(test_502)
     train, val, test = split_chronological(cycles)

@@ -23,7 +23,7 @@ from h2df_training.engine_fit import (
     plot_evaluation,
     run_open_loop,
 )
-from h2df_training.metrics import fit_metrics, format_metrics
+from h2df_training.metrics import finite_range, fit_metrics, format_metrics
 
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
@@ -74,7 +74,7 @@ def fit_command(args: argparse.Namespace) -> int:
 
     cycles = as_cycles(aligned)
     train, val, test = split_chronological(cycles)
-    train_range = np.ptp(train.outputs, axis=0)
+    train_range = finite_range(train.outputs)
     start = len(train) + len(val)
     evaluation = run_open_loop(params, cycles.actuation, start, len(cycles))
     metrics = fit_metrics(evaluation.deterministic, test.outputs, train_range)
@@ -121,7 +121,7 @@ def _recording(args: argparse.Namespace) -> _Recording:
         sha256 = file_sha256(args.data_file)
     bounds = np.cumsum([0] + [len(p) for p in parts])
     start, stop = {"train": bounds[0:2], "val": bounds[1:3], "test": bounds[2:4], "all": (0, bounds[3])}[args.split]
-    return _Recording(cycles, int(start), int(stop), np.ptp(parts[0].outputs, axis=0),
+    return _Recording(cycles, int(start), int(stop), finite_range(parts[0].outputs),
                       {name: values[start:stop] for name, values in context.items()}, sha256)
 
 

@@ -46,6 +46,7 @@ from tqdm import tqdm
 
 from h2df_training.dataset import Cycles, split_chronological
 from h2df_training.engine_data import AlignedCycles
+from h2df_training.metrics import finite_range
 
 matplotlib.use("Agg")
 from matplotlib import pyplot as plt  # noqa: E402  (after choosing the non-interactive backend)
@@ -162,25 +163,34 @@ class _TrainingPart:
     def __init__(self, aligned: AlignedCycles, config: FitConfig) -> None:
         n = len(split_chronological(as_cycles(aligned))[0])
         self.actuation = aligned.actuation[:n]
+        unactuated = np.flatnonzero(~np.isfinite(self.actuation).all(axis=1))
+        if unactuated.size:
+            raise ValueError(f"row {aligned.row[unactuated[0]]} of the logged test (and {unactuated.size - 1} more "
+                             "of its training part) has an actuation that is not a number; the virtual engine is "
+                             "fitted open loop over every commanded actuation: use a test without such rows")
         self.measured = aligned.outputs[:n]
-        self.scale = np.ptp(self.measured, axis=0)
+        self.scale = finite_range(self.measured)
         self.share = aligned.h2_energy_share_pct[:n]
         self.ca50 = aligned.ca50_deg[:n]
-        self.auxiliary_scale = config.auxiliary_weight / np.array([np.ptp(self.share), np.ptp(self.ca50)])
+        self.auxiliary_scale = config.auxiliary_weight / finite_range(np.column_stack([self.share, self.ca50]))
 
     def residuals(self, params: VirtualEngineParams, stage: _Stage) -> np.ndarray:
-        """The stage's scaled residuals, concatenated (non-finite ones replaced by a large value)."""
+        """The stage's scaled residuals, concatenated: zero where nothing was measured (a sensor's dropout), a
+        large value where the engine's output is not finite."""
         simulated, c = open_loop(params, self.actuation, self.ca50 if stage.measured_ca50 else None)
         parts = []
         for group in stage.residuals:
             if group in OUTPUT_RESIDUALS:
                 j = OUTPUT_RESIDUALS.index(group)
-                parts.append((simulated[:, j] - self.measured[:, j]) / self.scale[j])
+                measured = self.measured[:, j]
+                residual = (simulated[:, j] - measured) / self.scale[j]
             elif group == "share":
-                n = len(self.share)
-                parts.append((c.h2_energy_share_pct[:n] - self.share) * self.auxiliary_scale[0])
+                measured = self.share
+                residual = (c.h2_energy_share_pct[:len(measured)] - measured) * self.auxiliary_scale[0]
             else:
-                parts.append((c.ca50_deg - self.ca50) * self.auxiliary_scale[1])
+                measured = self.ca50
+                residual = (c.ca50_deg - measured) * self.auxiliary_scale[1]
+            parts.append(np.where(np.isfinite(measured), residual, 0.0))
         residual = np.concatenate(parts)
         return np.where(np.isfinite(residual), residual, 1e3)
 
@@ -218,14 +228,15 @@ def variability(params: VirtualEngineParams, actuation: np.ndarray, measured: np
     """Standard deviation and lag-one autocorrelation of ``log(measured / simulated)`` per output.
 
     Measured values below 1 % of their median (soot reads zero at times) are
-    raised to it, so that the log stays finite.
+    raised to it, so that the log stays finite; values not measured (not
+    finite) are left out, and so are the pairs of cycles they are in.
     """
     simulated, _ = open_loop(params, actuation)
-    floor = 0.01 * np.median(measured, axis=0)
-    log_ratio = np.log(np.maximum(measured, floor) / simulated)
-    log_ratio -= log_ratio.mean(axis=0)
-    std = log_ratio.std(axis=0)
-    autocorrelation = np.sum(log_ratio[1:] * log_ratio[:-1], axis=0) / np.sum(log_ratio ** 2, axis=0)
+    floor = 0.01 * np.nanmedian(measured, axis=0)
+    log_ratio = np.log(np.maximum(measured, floor) / simulated)   # NaN where nothing was measured
+    log_ratio -= np.nanmean(log_ratio, axis=0)
+    std = np.nanstd(log_ratio, axis=0)
+    autocorrelation = np.nansum(log_ratio[1:] * log_ratio[:-1], axis=0) / np.nansum(log_ratio ** 2, axis=0)
     return tuple(float(s) for s in std), tuple(float(np.clip(a, -0.99, 0.99)) for a in autocorrelation)
 
 

@@ -18,20 +18,27 @@ def fit_metrics(predicted: np.ndarray, measured: np.ndarray, train_range: np.nda
     """Per output (IMEP, NOx, soot, MPRR): ``rmse``, ``rmspe`` (percent of ``train_range``), ``r2``, ``unit``.
 
     ``predicted`` and ``measured`` are (N, 4) in message units; ``train_range``
-    is (4,), max - min of each training target.
+    is (4,), max - min of each training target. A sample whose measured value
+    is not finite (a sensor's dropout in a logged test) is left out of that
+    output's figures; a prediction that is not finite is not (its figures are NaN).
     """
     predicted, measured = np.asarray(predicted, float), np.asarray(measured, float)
     if predicted.shape != measured.shape or predicted.ndim != 2 or predicted.shape[1] != len(OUTPUTS):
         raise ValueError(f"predicted {predicted.shape} and measured {measured.shape} must both be (N, {len(OUTPUTS)})")
-    error = predicted - measured
-    rmse = np.sqrt(np.mean(error ** 2, axis=0))
-    total = np.sum((measured - measured.mean(axis=0)) ** 2, axis=0)
-    r2 = 1.0 - np.sum(error ** 2, axis=0) / total
-    return {
-        o.name: {"rmse": float(rmse[i]), "rmspe": float(100.0 * rmse[i] / train_range[i]),
-                 "r2": float(r2[i]), "unit": o.unit}
-        for i, o in enumerate(OUTPUTS)
-    }
+    figures = {}
+    for i, o in enumerate(OUTPUTS):
+        measured_i = np.isfinite(measured[:, i])
+        error, values = predicted[measured_i, i] - measured[measured_i, i], measured[measured_i, i]
+        rmse = float(np.sqrt(np.mean(error ** 2)))
+        r2 = float(1.0 - np.sum(error ** 2) / np.sum((values - values.mean()) ** 2))
+        figures[o.name] = {"rmse": rmse, "rmspe": float(100.0 * rmse / train_range[i]), "r2": r2, "unit": o.unit}
+    return figures
+
+
+def finite_range(values: np.ndarray) -> np.ndarray:
+    """Max - min of each column of ``values`` (N, m) over its finite entries: a logged test's training range."""
+    values = np.where(np.isfinite(values), values, np.nan)
+    return np.nanmax(values, axis=0) - np.nanmin(values, axis=0)
 
 
 def format_metrics(metrics: dict[str, dict[str, float]]) -> str:

@@ -461,8 +461,9 @@ def combustion(p: VirtualEngineParams, actuation: np.ndarray, thermal_j: np.ndar
                ca50_deg: np.ndarray | None = None) -> Combustion:
     """The in-cylinder quantities of a cycle with ``actuation`` (..., 4) at thermal state ``thermal_j`` (...) [J].
 
-    ``ca50_deg`` replaces the modelled CA50 (the fit uses the measured one to
-    fit the efficiency on its own).
+    ``ca50_deg`` replaces the modelled CA50 where it is finite (the fit uses
+    the measured one to fit the efficiency on its own; where none was
+    measured, the modelled one stands).
     """
     e_main, e_pilot, e_h2 = fuel_energy(p, actuation)
     energy = e_main + e_pilot + e_h2
@@ -488,7 +489,8 @@ def combustion(p: VirtualEngineParams, actuation: np.ndarray, thermal_j: np.ndar
     main_centre = p.main_burn_deg + p.burn_per_injection_deg * main_deg
     ca50 = combustion_start + (premixed * premixed_centre + e_main * main_centre) / (premixed + e_main)
     if ca50_deg is not None:
-        ca50 = np.asarray(ca50_deg, dtype=float)
+        ca50_deg = np.asarray(ca50_deg, dtype=float)
+        ca50 = np.where(np.isfinite(ca50_deg), ca50_deg, ca50)
     earlier = REFERENCE_CA50_DEG - ca50
 
     # IMEP
@@ -567,7 +569,7 @@ def open_loop(p: VirtualEngineParams, actuation: np.ndarray,
     The same as stepping a :class:`VirtualEngine` with ``variability_scale = 0``
     reset at the steady state of ``actuation[0]``, vectorised over the
     sequence (the fit calls it many times). ``ca50_deg`` (N,) replaces the
-    modelled CA50, as in :func:`combustion`.
+    modelled CA50 where it is finite, as in :func:`combustion`.
     """
     applied = clip_to_bounds(np.asarray(actuation, dtype=float))
     energy = sum(fuel_energy(p, applied))
