@@ -9,12 +9,12 @@ Training, as the paper's Table 1 where it says something (:class:`FitConfig`):
 
 - Truncated back-propagation over windows of the training series: windows of
   ``window`` cycles every ``stride`` cycles (none across a gap in the cycles),
-  shuffled into batches of ``batch_windows``. Each window starts from a zero GRU state and its first
-  ``warmup`` cycles only settle that state: they are not in the loss. The
-  model forgets fast (from a zero state its NOx, the slowest output, settles
-  within about 12 cycles), so a warm-up of 16 gives each window the state an
-  open-loop run over the whole series would have, without carrying states
-  between shuffled windows.
+  shuffled into batches of ``batch_windows``. Each window starts from a zero
+  GRU state and its first ``warmup`` cycles only settle that state: they are
+  not in the loss. The model forgets fast (from a zero state its NOx, the
+  slowest output, settles within about 12 cycles), so a warm-up of 16 gives
+  each window the state an open-loop run over the whole series would have,
+  without carrying states between shuffled windows.
 - The measured previous IMEP is fed in (teacher forcing), as the public code does.
 - Loss: weighted mean squared error of the scaled outputs (the scaling maps
   each output's training range to 1, as the RMSPE does). By default IMEP and
