@@ -43,3 +43,30 @@ def plant_dir():
     from h2df_plant.gru import DEFAULT_PLANT_DIR
 
     return DEFAULT_PLANT_DIR
+
+
+@pytest.fixture
+def logged_test_copy(engine_data_dir, tmp_path):
+    """``make(rows, edit)``: a logged test file holding the first ``rows`` rows of every signal the import reads
+    from Test_502, after ``edit(signals)`` changed them in place (name -> (rows,) array); its path."""
+    import h5py
+
+    from h2df_training import engine_data
+
+    names = (*engine_data.INPUT_SIGNALS, *engine_data.OUTPUT_SIGNALS, *engine_data.CONTEXT_SIGNALS,
+             *engine_data.FILTER_SIGNALS, *engine_data.TIMING_SIGNALS)
+    with h5py.File(engine_data_dir / TEST_502, "r") as source:
+        group = source["Test_502_NoPress"]
+        original = {name: group[name][()].ravel() for name in names}
+
+    def make(rows: int, edit) -> pathlib.Path:
+        signals = {name: values[:rows].astype(float) for name, values in original.items()}
+        edit(signals)
+        path = tmp_path / "Test_997.mat"
+        with h5py.File(path, "w") as file:
+            copy = file.create_group("Test_997")
+            for name, values in signals.items():
+                copy.create_dataset(name, data=values[:, None])
+        return path
+
+    return make

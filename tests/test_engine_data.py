@@ -6,8 +6,7 @@ import h5py
 import numpy as np
 import pytest
 from h2df_training.data_files import TEST_502
-from h2df_training.engine_data import (CONTEXT_SIGNALS, FILTER_SIGNALS, INPUT_SIGNALS, OUTPUT_SIGNALS, TIMING_SIGNALS,
-                                       read_test_file)
+from h2df_training.engine_data import read_test_file
 
 
 @pytest.fixture(scope="module")
@@ -34,18 +33,13 @@ def test_fpga_outputs_are_taken_one_row_late(test_502, raw):
     assert test_502.imep_prev_bar[i + 1] == test_502.outputs[i, 0]
 
 
-def test_across_a_pause_of_the_excitation_the_outputs_still_come_from_the_next_row_of_the_file(raw, tmp_path):
+def test_across_a_pause_of_the_excitation_the_outputs_still_come_from_the_next_row_of_the_file(raw, logged_test_copy):
     """Rows 1000 to 1009 of a copy of Test_502's first 2,000 rows fail the filter: the sample of row 999 takes its
     IMEP and MPRR from row 1000, which answered it, not from row 1010, the next kept one."""
-    names = (*INPUT_SIGNALS, *OUTPUT_SIGNALS, *CONTEXT_SIGNALS, *FILTER_SIGNALS, *TIMING_SIGNALS)
-    signals = {name: raw[name][:2000].copy() for name in names}
-    signals["mabx_Control_Mode"][1000:1010] = 0
-    path = tmp_path / "Test_997.mat"
-    with h5py.File(path, "w") as file:
-        group = file.create_group("Test_997")
-        for name, values in signals.items():
-            group.create_dataset(name, data=values[:, None])
-    cycles = read_test_file(path)
+    def pause(signals):
+        signals["mabx_Control_Mode"][1000:1010] = 0
+
+    cycles = read_test_file(logged_test_copy(2000, pause))
     assert 999 in cycles.row and not set(range(1000, 1010)) & set(cycles.row)
     i = int(np.flatnonzero(cycles.row == 999)[0])
     assert cycles.outputs[i, 0] == pytest.approx(raw["fpga_lastCycle_IMEP"][1000] * 1e-5)

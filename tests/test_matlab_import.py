@@ -74,6 +74,21 @@ def test_reproduces_the_readme_rmse_within_1_percent(metrics):
         assert metrics["all"][name]["rmse"] == pytest.approx(rmse, rel=0.01), name
 
 
+def test_a_logged_test_with_sensor_dropouts_is_scored_on_the_samples_it_measured(imported, logged_test_copy):
+    """NOx missing in 20 cycles and IMEP in one of a copy of Test_502's first 8,000 rows: the open-loop run goes
+    on over the other samples (a NaN input would end it) and every figure is finite."""
+    def dropouts(signals):
+        signals["can_NOx_NOx"][3000:3020] = np.nan
+        signals["fpga_lastCycle_IMEP"][5000] = np.nan
+
+    metrics = evaluate_on_test_file(GruPlant(*imported), logged_test_copy(8000, dropouts))
+    # 7,894 aligned samples (rows 105 to 7998 pass the filter); row 4999 lacks its IMEP (row 5000's), row 5000 its
+    # previous IMEP
+    assert metrics["samples"]["all"] == 7894 - 20 - 2
+    for part in ("all", "test"):
+        assert all(np.isfinite(m["rmse"]) and m["rmspe"] < 10.0 for m in metrics[part].values()), metrics[part]
+
+
 def test_scaling_in_message_units_is_the_published_scaling(imported):
     _, spec = imported
     for signal, entry in zip((*ACTUATORS, *OUTPUTS), spec["inputs"][:4] + spec["outputs"]):

@@ -55,6 +55,11 @@ class Cycles:
         """(N, 5) model inputs: the actuation and the previous IMEP."""
         return np.column_stack([self.actuation, self.imep_prev])
 
+    def measured(self) -> Cycles:
+        """The samples whose inputs and outputs are all finite: a logged test's sensor dropouts left out."""
+        keep = np.isfinite(self.inputs()).all(axis=1) & np.isfinite(self.outputs).all(axis=1)
+        return Cycles(self.actuation[keep], self.imep_prev[keep], self.outputs[keep], self.cycle[keep])
+
     def sha256(self) -> str:
         """Hash of the arrays' values (float64/int64 bytes), which identifies the data whatever bag holds it."""
         digest = hashlib.sha256()
@@ -169,10 +174,8 @@ def read_cycles(bag: str | pathlib.Path, topic: str = ENGINE_CYCLE_TOPIC) -> Cyc
         raise ValueError(f"{bag}: cycle {cycle[1:][np.diff(cycle) == 0][0]} appears twice on {topic}; "
                          "a bag must hold one source's cycles")
     follows = np.diff(cycle) == 1   # message i+1 has a previous cycle (message i)
-    actuation, outputs = rows[1:, 2:6], rows[1:, 6:10]
-    imep_prev = rows[:-1, 1]
-    keep = follows & np.isfinite(actuation).all(axis=1) & np.isfinite(outputs).all(axis=1) & np.isfinite(imep_prev)
-    return Cycles(actuation[keep], imep_prev[keep], outputs[keep], cycle[1:][keep])
+    actuation, outputs, imep_prev = rows[1:, 2:6], rows[1:, 6:10], rows[:-1, 1]
+    return Cycles(actuation[follows], imep_prev[follows], outputs[follows], cycle[1:][follows]).measured()
 
 
 def split_chronological(cycles: Cycles) -> tuple[Cycles, Cycles, Cycles]:

@@ -143,27 +143,28 @@ def evaluate_on_test_file(plant: GruPlant, test_file: str | pathlib.Path) -> dic
     """The plant's open-loop fit on a logged test, as the published model was scored.
 
     One :meth:`GruPlant.simulate` run over all aligned samples from a zero
-    state, fed the measured previous IMEP and the P2M of
-    :func:`engine_data.read_test_file` (computed from the timings); metrics (:func:`fit_metrics`) over ``all``
+    state (those with a value not measured left out, as a bag's are), fed the
+    measured previous IMEP and the P2M of :func:`engine_data.read_test_file`
+    (computed from the timings); metrics (:func:`fit_metrics`) over ``all``
     samples and over the ``test`` part (the last 5 %, the same run's tail).
     RMSPE uses the range of the first 80 % of the targets, as for a plant fit
     on this test.
     """
     test_file = pathlib.Path(test_file)
     cycles = read_test_file(test_file)
-    predicted, _ = plant.simulate(cycles.actuation, cycles.imep_prev_bar)
+    samples = Cycles(cycles.actuation, cycles.imep_prev_bar, cycles.outputs, cycles.row).measured()
+    predicted, _ = plant.simulate(samples.actuation, samples.imep_prev)
 
-    samples = Cycles(cycles.actuation, cycles.imep_prev_bar, cycles.outputs, cycles.row)
     train, val, test = split_chronological(samples)
     train_range = Scaling.fit(train).output_scale
     tail = slice(len(train) + len(val), None)
     return {
         "data": test_file.name,
         "data_sha256": file_sha256(test_file),
-        "method": "one open-loop run over all aligned samples from a zero hidden state, measured previous IMEP "
-                  "fed in, P2M computed from the injection timings as in the public code; 'test' is the run's "
-                  "last 5 %; RMSPE relative to the range of the first 80 % of the targets",
+        "method": "one open-loop run over all aligned samples with every value finite from a zero hidden state, "
+                  "measured previous IMEP fed in, P2M computed from the injection timings as in the public code; "
+                  "'test' is the run's last 5 %; RMSPE relative to the range of the first 80 % of the targets",
         "samples": {"all": len(samples), "test": len(test)},
-        "all": fit_metrics(predicted, cycles.outputs, train_range),
-        "test": fit_metrics(predicted[tail], cycles.outputs[tail], train_range),
+        "all": fit_metrics(predicted, samples.outputs, train_range),
+        "test": fit_metrics(predicted[tail], samples.outputs[tail], train_range),
     }
