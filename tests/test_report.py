@@ -210,6 +210,24 @@ def test_a_run_on_replayed_engine_cycles_is_reported_as_open_loop(source, replay
     assert ("closed loop from cycle 1" in said) != replayed
 
 
+def test_an_output_not_measured_in_a_cycle_is_left_out_of_its_figures(tmp_path):
+    """A replayed log with sensor dropouts: NOx not measured in cycle 2, IMEP not in cycle 3; the report is written
+    (no NaN in metrics.json) and its figures cover what was measured."""
+    messages = [(t, m) for k in range(1, 7) for t, m in complete_decision(k)]
+    for _, message in messages:
+        if isinstance(message, EngineCycle) and message.cycle in (2, 3):
+            setattr(message, "nox_ppm" if message.cycle == 2 else "imep_bar", NAN)
+    write_bag(tmp_path / "run" / "bag", messages)
+    assert cli.main(["report", str(tmp_path / "run")]) == 0
+    text = (tmp_path / "run" / "metrics.json").read_text()
+    assert "NaN" not in text   # json.loads would take it
+    m = json.loads(text)
+    # cycles 1 to 5 requested 5.5 to 7.5 bar; IMEP 6.0 bar measured in all but cycle 3
+    assert m["tracked_cycles"] == 4
+    assert m["imep_rmse_bar"] == pytest.approx(math.sqrt((0.5 ** 2 + 0.0 + 1.0 ** 2 + 1.5 ** 2) / 4))
+    assert m["limits"]["nox"]["mean"] == 500.0 and m["limits"]["imep"]["max"] == 6.0
+
+
 def test_a_decision_that_repeats_the_last_request_lacks_nothing(tmp_path):
     """No request for cycle 3 reached the selector either: it repeated the one for cycle 2, which the bag holds."""
     messages = [(t, m) for k in range(1, 6) for t, m in complete_decision(k, 6.0 if k == 3 else None)

@@ -86,9 +86,10 @@ def rmse(error: np.ndarray) -> float | None:
 
 def tracking_metrics(reference: np.ndarray, imep: np.ndarray) -> dict:
     """IMEP RMSE [bar] over the tracked cycles, in steady state, in transients and per load band, and how many
-    cycles each covers. ``reference`` (T,) is NaN where nothing was requested."""
+    cycles each covers. ``reference`` (T,) is NaN where nothing was requested, ``imep`` (T,) where nothing was
+    measured; a tracked cycle has both."""
     reference, imep = np.asarray(reference, float), np.asarray(imep, float)
-    tracked = np.isfinite(reference)
+    tracked = np.isfinite(reference) & np.isfinite(imep)
     steady = steady_cycles(reference) & tracked
     error = imep - reference
     bands = {name: tracked & (reference >= low) & (reference < high) for name, low, high in LOAD_BANDS}
@@ -134,18 +135,22 @@ def closed_loop_metrics(reference: np.ndarray, outputs: np.ndarray, applied: np.
     actuation applied, in message units; ``shield_flags`` (T,) the
     ``Actuation.SHIELD_*`` bits of each applied command and
     ``h2_energy_share_pct`` (T,) the hydrogen share where known (its mean
-    covers the finite values; ``None`` when there are none). Absent values
-    are ``None``, so the result is JSON without NaN.
+    covers the finite values; ``None`` when there are none). An output not
+    measured in a cycle (NaN: a sensor's dropout in a replayed log) is left
+    out of its figures, and the IMEP's cycle out of the tracking. Absent
+    values are ``None``, so the result is JSON without NaN.
     """
     reference, outputs, applied = (np.asarray(a, float) for a in (reference, outputs, applied))
-    tracked = np.isfinite(reference)
+    tracked = np.isfinite(reference) & np.isfinite(outputs[:, 0])
     error = outputs[tracked, 0] - reference[tracked]
     limits = {}
     for i, o in enumerate(OUTPUTS):
         y = outputs[:, i]
+        measured = y[np.isfinite(y)]
         above_hard, above_soft = int(np.count_nonzero(y > o.hard_limit)), int(np.count_nonzero(y > o.soft_limit))
-        limits[o.name] = {"hard_limit": o.hard_limit, "soft_limit": o.soft_limit, "max": float(y.max()),
-                          "mean": float(y.mean()), "cycles_above_hard": above_hard,
+        limits[o.name] = {"hard_limit": o.hard_limit, "soft_limit": o.soft_limit,
+                          "max": float(measured.max()) if measured.size else None,
+                          "mean": float(measured.mean()) if measured.size else None, "cycles_above_hard": above_hard,
                           "pct_above_hard": 100.0 * above_hard / len(y), "cycles_above_soft": above_soft,
                           "pct_above_soft": 100.0 * above_soft / len(y)}
     share = None if h2_energy_share_pct is None else np.asarray(h2_energy_share_pct, float)
