@@ -42,6 +42,7 @@ from h2df_bringup.rig.plan import RigConfig, plan_graph
 from h2df_bringup.rig.record import LOG_DIR
 from h2df_bringup.rig.run import RigRun
 from h2df_common.bag import read_messages
+from h2df_common.stamps import ns_from_stamp
 from h2df_common.topics import BAG_DIR, ENGINE_CYCLE_TOPIC
 from h2df_training.report import report_run
 
@@ -82,8 +83,8 @@ def graph_run(config: RigConfig, run_dir: pathlib.Path) -> tuple[RigRun, dict, d
             run.wait(until_cycle=config.cycles * tenth // 10)
             readings.append((_usage_by_node(run), time.time_ns()))
         run.wait()
-    stamps = [cycle.header.stamp.sec * 10 ** 9 + cycle.header.stamp.nanosec
-              for _, _, cycle in read_messages(run_dir / BAG_DIR, [ENGINE_CYCLE_TOPIC])]
+    cycles_in_bag = read_messages(run_dir / BAG_DIR, [ENGINE_CYCLE_TOPIC])
+    stamps = [ns_from_stamp(cycle.header.stamp) for _, _, cycle in cycles_in_bag]
     (start, start_ns), *later = readings
     last_cycle_ns = max(stamps)
     ends = [(usage, ns) for usage, ns in later if usage.keys() == start.keys() and ns <= last_cycle_ns]
