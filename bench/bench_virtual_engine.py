@@ -37,10 +37,9 @@ from h2df_plant.virtual_engine import DEFAULT_PARAMS_FILE, VirtualEngine, Virtua
 
 from h2df_training.data_files import FETCH_COMMAND, TEST_502, default_data_dir  # noqa: E402
 from h2df_training.dataset import split_chronological  # noqa: E402
-from h2df_training.engine_data import read_test_file  # noqa: E402
+from h2df_training.engine_data import as_cycles, read_test_file  # noqa: E402
 from h2df_training.engine_fit import (  # noqa: E402
     EVALUATION_METHOD,
-    as_cycles,
     linear_sensitivities,
     local_sensitivities,
     run_open_loop,

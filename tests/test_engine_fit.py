@@ -13,8 +13,8 @@ from h2df_training import cli
 from h2df_training.data_files import TEST_502
 from h2df_training.data_import import import_test_file
 from h2df_training.dataset import split_chronological
-from h2df_training.engine_data import AlignedCycles
-from h2df_training.engine_fit import FitConfig, as_cycles, fit_engine, run_open_loop
+from h2df_training.engine_data import AlignedCycles, as_cycles
+from h2df_training.engine_fit import FitConfig, fit_engine, run_open_loop
 from h2df_training.metrics import fit_metrics
 
 FIDELITY_GOAL_RMSPE = 8.0

@@ -19,7 +19,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from h2df_training.dataset import split_chronological
-from h2df_training.engine_fit import as_cycles, run_open_loop
+from h2df_training.engine_data import as_cycles
+from h2df_training.engine_fit import run_open_loop
 
 PARAMS = default_params()
 QUIET = dataclasses.replace(PARAMS, variability_scale=0.0)

@@ -14,11 +14,10 @@ from h2df_plant.virtual_engine import DEFAULT_PARAMS_FILE, VirtualEngineParams
 from h2df_training.cli import refuse_existing
 from h2df_training.data_files import TEST_502, default_data_dir
 from h2df_training.dataset import SPLITS, Cycles, load_dataset, split_chronological
-from h2df_training.engine_data import read_test_file
+from h2df_training.engine_data import as_cycles, read_test_file
 from h2df_training.engine_fit import (
     EVALUATION_METHOD,
     FitConfig,
-    as_cycles,
     fit_engine,
     plot_evaluation,
     run_open_loop,

@@ -26,6 +26,7 @@ import h5py
 import numpy as np
 
 from h2df_training.data_files import FETCH_COMMAND
+from h2df_training.dataset import Cycles
 
 ROW_FILTER = "mabx_Control_Mode == 2 and mabx_DOI_H2 > 0"
 ALIGNMENT = ("inputs of row t with IMEP and MPRR of row t+1 (FPGA logs one row late) "
@@ -82,6 +83,11 @@ class AlignedCycles:
 
     def __len__(self) -> int:
         return len(self.outputs)
+
+
+def as_cycles(aligned: AlignedCycles) -> Cycles:
+    """The samples of a logged test as the dataset's :class:`Cycles` (cycle number = row in the file)."""
+    return Cycles(aligned.actuation, aligned.imep_prev_bar, aligned.outputs, aligned.row)
 
 
 def _signal(group: h5py.Group, name: str, path: pathlib.Path) -> np.ndarray:

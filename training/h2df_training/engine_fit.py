@@ -44,8 +44,8 @@ from h2df_plant.virtual_engine import VirtualEngine, VirtualEngineParams, fuel_e
 from scipy.optimize import least_squares
 from tqdm import tqdm
 
-from h2df_training.dataset import Cycles, split_chronological
-from h2df_training.engine_data import AlignedCycles
+from h2df_training.dataset import split_chronological
+from h2df_training.engine_data import AlignedCycles, as_cycles
 from h2df_training.metrics import finite_range
 
 matplotlib.use("Agg")
@@ -125,11 +125,6 @@ JOINT = _Stage({**EFFICIENCY.fields, **PHASING.fields, **MPRR.fields, **NOX.fiel
                ("imep", "nox", "soot", "mprr", "share", "ca50"))
 
 OUTPUT_RESIDUALS = ("imep", "nox", "soot", "mprr")
-
-
-def as_cycles(aligned: AlignedCycles) -> Cycles:
-    """The samples of a logged test as the dataset's :class:`Cycles` (cycle number = row in the file)."""
-    return Cycles(aligned.actuation, aligned.imep_prev_bar, aligned.outputs, aligned.row)
 
 
 def _vector(params: VirtualEngineParams, stage: _Stage) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

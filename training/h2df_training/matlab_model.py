@@ -34,10 +34,10 @@ from h2df_plant.gru import DEFAULT_ARCHITECTURE, INPUT_SIGNALS, OUTPUT_SIGNALS, 
 from h2df_common.signals import ACTUATOR_NAMES, OUTPUT_NAMES
 
 from h2df_training.data_files import FETCH_COMMAND
-from h2df_training.dataset import Cycles, Scaling, split_chronological
+from h2df_training.dataset import Scaling, split_chronological
 from h2df_training.engine_data import INPUT_SIGNALS as FILE_INPUTS
 from h2df_training.engine_data import OUTPUT_SIGNALS as FILE_OUTPUTS
-from h2df_training.engine_data import read_test_file
+from h2df_training.engine_data import as_cycles, read_test_file
 from h2df_training.metrics import fit_metrics
 
 ATTRIBUTION = ("Published H2DF GRU plant model, alexwin9478/H2dfDnnTrainExpData (Zenodo DOI "
@@ -151,8 +151,7 @@ def evaluate_on_test_file(plant: GruPlant, test_file: str | pathlib.Path) -> dic
     on this test.
     """
     test_file = pathlib.Path(test_file)
-    cycles = read_test_file(test_file)
-    samples = Cycles(cycles.actuation, cycles.imep_prev_bar, cycles.outputs, cycles.row).measured()
+    samples = as_cycles(read_test_file(test_file)).measured()
     predicted, _ = plant.simulate(samples.actuation, samples.imep_prev)
 
     train, val, test = split_chronological(samples)
