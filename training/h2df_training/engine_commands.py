@@ -29,9 +29,9 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     """Add the ``engine`` subcommands."""
     fit = commands.add_parser(
         "fit", help="fit the virtual engine's parameters to a logged test",
-        description="Fit the virtual engine (h2df_plant.virtual_engine) to the first 80 %% of a logged test by "
+        description="Fit the virtual engine (h2df_plant.virtual_engine) to the first 80 % of a logged test by "
                     "staged least squares, and write its parameters as JSON with provenance and the metrics of "
-                    "the last 5 %%.")
+                    "the last 5 %.")
     fit.add_argument("--data-file", type=pathlib.Path, default=None, metavar="MAT",
                      help=f"logged test (default: {TEST_502} in $H2DF_DATA_DIR)")
     fit.add_argument("--out", type=pathlib.Path, required=True, metavar="PARAMS.json",

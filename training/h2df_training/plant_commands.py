@@ -57,8 +57,8 @@ def add_fit(commands: argparse._SubParsersAction) -> None:
     """``h2df plant fit --data BAG_DIR [--config FILE] --out RUN_DIR``."""
     parser = commands.add_parser(
         "fit", help="fit the GRU plant model to a bag of engine cycles",
-        description="Fit the GRU plant model to a bag of EngineCycle messages (first 80 %% train, next 15 %% "
-                    "validation, last 5 %% test) with the paper's training settings, and write the run directory: "
+        description="Fit the GRU plant model to a bag of EngineCycle messages (first 80 % train, next 15 % "
+                    "validation, last 5 % test) with the paper's training settings, and write the run directory: "
                     "the artifact (RUN_DIR/plant/), metrics.json, config.json, training.json and PNG plots.")
     parser.add_argument("--data", type=pathlib.Path, required=True, metavar="BAG_DIR",
                         help="bag of h2df_msgs/EngineCycle on /h2df/engine_cycle (e.g. from `h2df data import`)")
