@@ -149,3 +149,29 @@ def test_fit_fallback_errors_say_what_to_do(engine_data_dir, tmp_path, capsys, a
         arguments += ["--out", str(tmp_path / "new")]
     assert h2df(["agent", "fit-fallback", *arguments]) == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_fit_fallback_keeps_the_map_inside_the_bounds_and_the_safe_reach(logged_test_copy, tmp_path, capsys):
+    """A log whose hydrogen injector ran past the bound (Test_507 holds 4.5 ms against the bound of 4), and a margin
+    that the highest loads of the log cannot keep: the map stays inside the bounds, ends at the first knot the
+    plant cannot reach safely, and is safe at every knot and midpoint."""
+    def h2_beyond_its_bound(signals_):
+        signals_["mabx_DOI_H2"] *= 1.25
+
+    data = logged_test_copy(8000, h2_beyond_its_bound)
+    config = tmp_path / "fit.yaml"
+    config.write_text("min_cycles_per_bin: 30\nmargin: 0.25\n")
+    out = tmp_path / "fit"
+    assert h2df(["agent", "fit-fallback", "--data", str(data), "--config", str(config), "--out", str(out)]) == 0
+    assert "left out: beyond the safe reach" in capsys.readouterr().out
+    fitted = load_fallback_map(out / "fallback_map")
+    assert np.all(signals.clip_to_bounds(fitted.actuation_at_knots) == fitted.actuation_at_knots)
+    bins = fitted.spec["fit"]["bins"]
+    assert max(b["median_actuation"]["doi_h2_ms"] for b in bins) > signals.actuator("doi_h2").upper
+    verification = fitted.spec["verification"]
+    assert verification["summary"]["all_safe"]
+    knots = verification["knots"]
+    assert knots[-1]["imep_error_bar"] < -fitted.spec["fit"]["config"]["reach_tolerance_bar"]
+    assert all(k["imep_error_bar"] >= -0.05 for k in knots[:-1])
+    assert fitted.spec["fit"]["beyond_reach"] == [b["imep_ref_bar"] for b in bins[len(knots):]] != []

@@ -258,8 +258,10 @@ def fit_fallback_command(args: argparse.Namespace) -> int:
     spec = fit_fallback_map(args.data, args.plant or DEFAULT_PLANT_DIR, config, args.out)
     result = spec["verification"]["summary"]
     margins = ", ".join(f"{name} {value:.2f}" for name, value in result["min_margin_to_hard"].items())
+    beyond = spec["fit"]["beyond_reach"]
+    left_out = f" (the bins from {beyond[0]} bar on left out: beyond the safe reach)" if beyond else ""
     print(f"wrote {args.out / ARTIFACT_DIR}: {spec['knots']} knots from {spec['fit']['cycles_kept']} of "
-          f"{spec['fit']['data_cycles']} cycles; steady-state IMEP error at the knots RMS "
+          f"{spec['fit']['data_cycles']} cycles{left_out}; steady-state IMEP error at the knots RMS "
           f"{result['knots_rms_imep_error_bar']:.3f} bar, largest {result['knots_max_abs_imep_error_bar']:.3f} bar; "
           f"smallest margin to the hard limits: {margins} (required {result['required_margin']}); "
           f"all safe: {result['all_safe']}")

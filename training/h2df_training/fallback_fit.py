@@ -12,7 +12,8 @@
 3. Binned by measured IMEP (``bin_width_bar`` wide); each bin with at least
    ``min_cycles_per_bin`` cycles is a knot at the bin's centre, with the median
    of each actuator over the bin's cycles (medians, robust to the outliers of
-   a test bench log).
+   a test bench log), brought inside the actuator bounds (a log may hold actuation beyond them: the map commands
+   only what the shield lets through).
 4. Verified and corrected with the GRU plant in steady state (the actuation
    held for ``steady_cycles`` cycles from the zero state, the model's own IMEP
    fed back): at each knot ``doi_main`` (the load's strongest lever) is
@@ -21,8 +22,13 @@
    grid points whose steady-state outputs all stay at most ``(1 - margin)`` x
    their hard limits, the one whose IMEP comes closest to the knot's request
    is kept. A knot without any safe grid point fails the fit.
-5. The corrected map is verified again at each knot and between each pair of
-   neighbours (the midpoint request); all of it goes into the spec.
+5. The first knot whose steady state falls more than ``reach_tolerance_bar``
+   short of its request is the map's last: the plant cannot reach more safely
+   (or within the actuator bounds), and the knots above it, each at the same
+   edge with other actuators, would not be safe between each other.
+6. The corrected map is verified again at each knot and between each pair of
+   neighbours (the midpoint request); all of it goes into the spec. A map
+   not safe at all of them fails the fit.
 
 The run directory: ``fallback_map/`` (the artifact), ``fallback_map.png`` and ``config.json``.
 """
@@ -78,6 +84,8 @@ class FallbackFitConfig:
     """Cycles the GRU plant is held at an actuation to reach its steady state (it settles in about 100)."""
     doi_main_step_ms: float = 0.0005
     """Grid step of the doi_main search [ms]: about 0.01 bar of IMEP."""
+    reach_tolerance_bar: float = 0.05
+    """A knot whose steady-state IMEP falls further short of its request is beyond the plant's safe reach."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.soft_fraction <= 1.0:
@@ -87,7 +95,7 @@ class FallbackFitConfig:
         for name in ("settle_cycles", "min_cycles_per_bin", "steady_cycles"):
             if getattr(self, name) < 1:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}")
-        for name in ("settle_tolerance", "bin_width_bar", "doi_main_step_ms"):
+        for name in ("settle_tolerance", "bin_width_bar", "doi_main_step_ms", "reach_tolerance_bar"):
             if not getattr(self, name) > 0.0:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
 
@@ -211,6 +219,15 @@ def correct_doi_main(plant: GruPlant, requests: np.ndarray, medians: np.ndarray,
     return corrected
 
 
+def within_reach(knots: list, config: FallbackFitConfig) -> int:
+    """How many of the verified ``knots`` (in request order) the map keeps: up to the first whose steady state
+    falls more than ``config.reach_tolerance_bar`` short of its request, that one included."""
+    for k, knot in enumerate(knots):
+        if knot["imep_error_bar"] < -config.reach_tolerance_bar:
+            return k + 1
+    return len(knots)
+
+
 def verification(plant: GruPlant, requests: np.ndarray, actuation: np.ndarray, config: FallbackFitConfig) -> list:
     """Per request: the actuation, the GRU's steady-state outputs, the IMEP error, each output's margin, safe or not."""
     outputs, change = steady_state(plant, actuation, requests, config.steady_cycles)
@@ -246,7 +263,7 @@ def fit_fallback_map(data_path: str | pathlib.Path, plant_dir: str | pathlib.Pat
     """Fit the map from ``data_path`` and verify it with the plant at ``plant_dir``; write ``run_dir``; the spec.
 
     ``FileExistsError`` if ``run_dir`` exists; ``ValueError`` for data that
-    gives no knot or a knot that cannot be made safe; both before writing.
+    gives no knot, a knot that cannot be made safe or a map not safe between knots; each before writing.
     """
     run_dir = pathlib.Path(run_dir)
     if run_dir.exists():
@@ -254,20 +271,27 @@ def fit_fallback_map(data_path: str | pathlib.Path, plant_dir: str | pathlib.Pat
     data = read_fit_data(data_path)
     plant = load_plant(plant_dir)
     bins = bin_medians(data, config)
-    requests = bins["imep_ref_bar"]
-    actuation = correct_doi_main(plant, requests, bins["actuation"], config)
-    knots = verification(plant, requests, actuation, config)
+    actuation = correct_doi_main(plant, bins["imep_ref_bar"], signals.clip_to_bounds(bins["actuation"]), config)
+    knots = verification(plant, bins["imep_ref_bar"], actuation, config)
+    kept = within_reach(knots, config)
+    requests, actuation, knots = bins["imep_ref_bar"][:kept], actuation[:kept], knots[:kept]
 
     weights = {KNOTS_KEY: requests, ACTUATION_KEY: actuation}
     fit = {"method": METHOD, "config": dataclasses.asdict(config), "data": str(data_path),
            "data_cycles": bins["total"], "cycles_kept": bins["kept"],
            "bins": [{"imep_ref_bar": float(r), "cycles": int(n),
                      "median_actuation": dict(zip(signals.ACTUATOR_FIELDS, u.tolist()))}
-                    for r, n, u in zip(requests, bins["cycles"], bins["actuation"])]}
+                    for r, n, u in zip(bins["imep_ref_bar"], bins["cycles"], bins["actuation"])],
+           "beyond_reach": bins["imep_ref_bar"][kept:].tolist()}
     plant_entry = {"path": str(plant_dir), "sha256": plant_sha256(plant_dir)}
     evaluated = FallbackMap(weights, fallback_map_spec(len(requests), config.margin, plant_entry, fit, {}, {}))
     middle = (requests[1:] + requests[:-1]) / 2
     between = verification(plant, middle, evaluated.actuation(middle), config)
+    unsafe = [round(k["imep_ref_bar"], 3) for k in knots + between if not k["safe"]]
+    if unsafe:
+        raise ValueError(f"the map's steady state is above {1 - config.margin:.2f} x a hard limit at the requests "
+                         f"{unsafe} bar (between knots: the plant is not linear there); the data or the plant "
+                         "model is off, or the margin is too large (nothing written)")
     spec = fallback_map_spec(
         len(requests), config.margin, plant_entry, fit,
         {"method": f"the GRU plant held {config.steady_cycles} cycles at the map's actuation for each knot and "
