@@ -3,6 +3,7 @@ the bag holds the run cycle by cycle as the node graph publishes it, and a wrong
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 
@@ -14,6 +15,7 @@ from h2df_agent.reference import read_load_cycle_csv
 from h2df_common import signals
 from h2df_common.bag import read_messages
 from h2df_common.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
+from h2df_plant.virtual_engine import DEFAULT_PARAMS_FILE, VirtualEngineParams
 
 from h2df_training import cli
 from h2df_training.agent_train import TrainConfig, make_model
@@ -91,6 +93,31 @@ def test_virtual_engine_run_reports_hydrogen_share_and_fuel_masses(policy_dir, l
     cycles = [m for _, _, m in read_messages(tmp_path / "run" / "bag", [ENGINE_CYCLE_TOPIC])]
     assert {c.header.frame_id for c in cycles} == {"virtual_engine"}
     assert np.isfinite([c.h2_energy_share_pct for c in cycles[1:]]).all()
+
+
+def test_a_virtual_engine_fitted_elsewhere_is_validated_on_by_its_parameter_file(policy_dir, load_cycle, tmp_path,
+                                                                                 capsys):
+    """``--plant PARAMS.json``: the virtual engine with another fit's parameters (here the shipped ones with twice
+    the NOx), e.g. `h2df engine fit` on another logged test; a file that is no parameter file is refused."""
+    csv, _ = load_cycle
+    params = VirtualEngineParams.load(DEFAULT_PARAMS_FILE)
+    other = tmp_path / "other_engine.json"
+    dataclasses.replace(params, nox_ref_ppm=2.0 * params.nox_ref_ppm).save(other)
+    shipped = validate(policy_dir, "virtual", csv, ValidationConfig(), tmp_path / "shipped", progress=False)
+    run_dir = tmp_path / "other"
+    assert cli.main(["agent", "validate", "--policy", str(policy_dir), "--plant", str(other), "--reference", str(csv),
+                     "--out", str(run_dir)]) == 0
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    assert metrics["plant"] == str(other) and 0.0 < metrics["h2_energy_share_pct_mean"] < 100.0   # a virtual engine
+    assert metrics["nox_ppm_mean"] > 1.5 * shipped["nox_ppm_mean"]                                # this one
+    cycles = [m for _, _, m in read_messages(run_dir / "bag", [ENGINE_CYCLE_TOPIC])]
+    assert {c.header.frame_id for c in cycles} == {"virtual_engine"}
+
+    not_params = tmp_path / "not_params.json"
+    not_params.write_text('{"format": "something else"}')
+    assert cli.main(["agent", "validate", "--policy", str(policy_dir), "--plant", str(not_params), "--reference",
+                     str(csv), "--out", str(tmp_path / "refused")]) == 2
+    assert "not_params.json" in capsys.readouterr().err and not (tmp_path / "refused").exists()
 
 
 def test_generated_reference_is_the_same_for_every_run(plant_dir, policy_dir, tmp_path):

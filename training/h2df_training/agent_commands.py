@@ -14,6 +14,10 @@ from h2df_training.config import load_config
 from h2df_training.config import overridden
 from h2df_training.sweep_commands import add_sweep
 
+PLANT_UNDER_TEST_HELP = ("GRU plant artifact directory, 'virtual' for the virtual engine, or a virtual engine's "
+                         "parameter file (PARAMS.json of `h2df engine fit`, e.g. fitted to another logged test)")
+"""The help of ``--plant`` where a validation runs (``h2df_training.validation.plant_under_test``)."""
+
 
 def add_commands(commands: argparse._SubParsersAction) -> None:
     """Add the ``agent`` subcommands."""
@@ -89,7 +93,7 @@ def train_command(args: argparse.Namespace) -> int:
 
 
 def add_validate(commands: argparse._SubParsersAction) -> None:
-    """``h2df agent validate [--controller policy|mpc|cascade] --policy POLICY --plant PLANT|virtual ...``."""
+    """``h2df agent validate [--controller policy|mpc|cascade] --policy POLICY --plant PLANT ...``."""
     parser = commands.add_parser(
         "validate", help="run a policy, the GRU NMPC or the cascade closed loop over a long load cycle on the GRU "
                          "plant or the virtual engine",
@@ -105,8 +109,8 @@ def add_validate(commands: argparse._SubParsersAction) -> None:
                              "cascade over the shipped policies")
     parser.add_argument("--policy", type=pathlib.Path, default=None, metavar="POLICY",
                         help="policy artifact (with --controller policy)")
-    parser.add_argument("--plant", required=True, metavar="PLANT|virtual",
-                        help="GRU plant artifact directory, or 'virtual' for the virtual engine")
+    parser.add_argument("--plant", required=True, metavar="PLANT|virtual|PARAMS.json",
+                        help=PLANT_UNDER_TEST_HELP)
     parser.add_argument("--reference", default="generated", metavar="REF.csv|generated",
                         help="load cycle: 'generated' (default) or a CSV file")
     parser.add_argument("--observer", type=pathlib.Path, default=None, metavar="PLANT",
@@ -164,7 +168,7 @@ def validate_command(args: argparse.Namespace) -> int:
 
 
 def add_compare(commands: argparse._SubParsersAction) -> None:
-    """``h2df agent compare --plant PLANT|virtual [--reference generated|REF.csv] [--config FILE] --out RUN_DIR``."""
+    """``h2df agent compare --plant PLANT [--reference generated|REF.csv] [--config FILE] --out RUN_DIR``."""
     parser = commands.add_parser(
         "compare", help="validate PPO, TD3, PPO-H2, the cascade and the GRU NMPC on the same load cycle and plant, and "
                         "tabulate and plot them side by side",
@@ -175,8 +179,8 @@ def add_compare(commands: argparse._SubParsersAction) -> None:
                     "comparison.md (IMEP RMSE, cycles above the hard and soft limits, NOx, soot and MPRR means, "
                     "hydrogen share, fuel, compute time per cycle median and p99), comparison_imep.png and "
                     "comparison_limits.png.")
-    parser.add_argument("--plant", required=True, metavar="PLANT|virtual",
-                        help="GRU plant artifact directory, or 'virtual' for the virtual engine")
+    parser.add_argument("--plant", required=True, metavar="PLANT|virtual|PARAMS.json",
+                        help=PLANT_UNDER_TEST_HELP)
     parser.add_argument("--reference", default="generated", metavar="REF.csv|generated",
                         help="load cycle: 'generated' (default) or a CSV file")
     parser.add_argument("--config", type=pathlib.Path, default=None, metavar="FILE",

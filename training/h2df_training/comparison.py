@@ -163,7 +163,7 @@ def compare(plant: str | pathlib.Path, reference: str | pathlib.Path, config: Va
             run_dir: str | pathlib.Path, progress: bool = True) -> dict:
     """Validate every controller of :data:`CONTROLLERS` on ``plant`` over ``reference`` and write ``run_dir``.
 
-    ``plant`` is a GRU artifact or ``"virtual"``, ``reference`` ``"generated"``
+    ``plant`` is what :func:`h2df_training.validation.plant_under_test` takes, ``reference`` ``"generated"``
     or a CSV load cycle (as for :func:`h2df_training.validation.validate`).
     Returns what ``comparison.json`` holds. Raises ``FileExistsError`` if
     ``run_dir`` exists.
@@ -192,7 +192,10 @@ def compare(plant: str | pathlib.Path, reference: str | pathlib.Path, config: Va
 
 def plant_name(plant: str | pathlib.Path) -> str:
     """``plant`` in words, for titles."""
-    return "the virtual engine" if str(plant) == "virtual" else f"the GRU plant {pathlib.Path(plant).name}"
+    if str(plant) == "virtual":
+        return "the virtual engine"
+    path = pathlib.Path(plant)
+    return f"the virtual engine {path.name}" if path.suffix == ".json" else f"the GRU plant {path.name}"
 
 
 def _cell(value: float | int | None, digits: int) -> str:

@@ -44,7 +44,8 @@ from h2df_agent.reference import ReferenceConfig, generate_load_reference, read_
 from h2df_agent.selector import FALLBACK, HOLD, OPERATING_STATES, Decision, EngineInput, Selector, SelectorConfig
 from h2df_agent.shield import ABSOLUTE, actuation_to_action
 from h2df_common.bag import BagWriter
-from h2df_plant.gru import DEFAULT_PLANT_DIR, load_plant
+from h2df_plant.gru import DEFAULT_PLANT_DIR, GruPlant, load_plant
+from h2df_plant.virtual_engine import VirtualEngineParams
 from h2df_common.topics import BAG_DIR
 
 from h2df_training.env import EnvConfig, H2dfBatch, policy_env_config
@@ -90,18 +91,29 @@ NO_VARIABILITY = (0.0, 0.0, 0.0, 0.0)
 """Validation adds no variability: the plant node's GRU has none, the virtual engine has its own."""
 
 
+def plant_under_test(plant: str | pathlib.Path) -> GruPlant | VirtualEngineParams | str:
+    """What a validation runs on, from what the user named: ``"virtual"``, the shipped virtual engine; a ``.json``
+    file, a virtual engine's parameters (``h2df engine fit``); else a GRU plant artifact directory. Each loaded and
+    checked (``FileNotFoundError``, ``ValueError`` or ``PlantArtifactError`` saying what is wrong)."""
+    if str(plant) == "virtual":
+        return "virtual"
+    if pathlib.Path(plant).suffix == ".json":
+        return VirtualEngineParams.load(plant)
+    return load_plant(plant)
+
+
 def actuation_loop(plant: str | pathlib.Path, cycles: int, config: ValidationConfig) -> H2dfBatch:
     """The closed loop of one engine on ``plant`` for a controller that gives actuation (absolute actions)."""
     env_config = EnvConfig(episode_cycles=cycles, noise_std=config.noise_std, variability_rel=NO_VARIABILITY,
                            augment=False, action=ABSOLUTE)
-    core, _ = make_plant_core("virtual" if str(plant) == "virtual" else load_plant(plant), 1, augment=False)
+    core, _ = make_plant_core(plant_under_test(plant), 1, augment=False)
     return H2dfBatch(core, env_config, None)
 
 
 def validate(policy_dir: str | pathlib.Path, plant: str | pathlib.Path, reference: str | pathlib.Path,
              config: ValidationConfig, run_dir: str | pathlib.Path, observer: str | pathlib.Path | None = None,
              progress: bool = True) -> dict:
-    """Validate the policy at ``policy_dir`` on ``plant`` (a GRU artifact or ``"virtual"``); write ``run_dir``.
+    """Validate the policy at ``policy_dir`` on ``plant`` (:func:`plant_under_test`); write ``run_dir``.
 
     ``reference`` is ``"generated"`` or a CSV load cycle. ``observer``
     overrides where the trained-on plant artifact lies (state augmentation).
@@ -113,9 +125,8 @@ def validate(policy_dir: str | pathlib.Path, plant: str | pathlib.Path, referenc
     policy = load_policy(policy_dir)
     load_cycle, origin = validation_reference(reference, config)
     model = observer_model(policy, observer)
-    virtual = str(plant) == "virtual"
-    plant_arg = "virtual" if virtual else load_plant(plant)
-    if not virtual and model is not None and plant_sha256(plant) == policy.spec["plant"]["sha256"]:
+    plant_arg = plant_under_test(plant)
+    if isinstance(plant_arg, GruPlant) and model is not None and plant_sha256(plant) == policy.spec["plant"]["sha256"]:
         plant_arg = model   # the trained-on plant: its model observes itself, stepped in one call
     layout = policy_layout(policy)
     env_config = policy_env_config(policy, episode_cycles=len(load_cycle), noise_std=config.noise_std,
@@ -174,7 +185,7 @@ class NmpcActor:
 def validate_mpc(plant: str | pathlib.Path, reference: str | pathlib.Path, config: ValidationConfig,
                  run_dir: str | pathlib.Path, nmpc_config: NmpcConfig = NmpcConfig(),
                  model: str | pathlib.Path | None = None, progress: bool = True) -> dict:
-    """Validate the GRU NMPC on ``plant`` (a GRU artifact or ``"virtual"``) as :func:`validate` does a policy.
+    """Validate the GRU NMPC on ``plant`` (:func:`plant_under_test`) as :func:`validate` does a policy.
 
     The NMPC predicts and observes with the GRU artifact ``model`` (default:
     the shipped plant, on which the shipped policies were trained). The
@@ -254,7 +265,7 @@ def validate_cascade(plant: str | pathlib.Path, reference: str | pathlib.Path, c
                      run_dir: str | pathlib.Path, selector_config: SelectorConfig = SelectorConfig(),
                      model: str | pathlib.Path | None = None, progress: bool = True,
                      policies: dict[str, str | pathlib.Path] | None = None) -> dict:
-    """Validate the cascade over the shipped policies on ``plant`` (a GRU artifact or ``"virtual"``) as
+    """Validate the cascade over the shipped policies on ``plant`` (:func:`plant_under_test`) as
     :func:`validate` does a policy.
 
     The agents are ``selector_config.agents`` with the policy artifacts ``policies`` names for them (default:
