@@ -19,7 +19,7 @@ from h2df_plant.gru import load_plant
 from h2df_training.cli import main as h2df
 from h2df_training.data_files import TEST_502
 from h2df_training.data_import import import_test_file
-from h2df_training.fallback_fit import FallbackFitConfig, FitData, settled, steady_state
+from h2df_training.fallback_fit import FallbackFitConfig, FitData, settled, steady_state, within_reach
 
 
 @pytest.fixture(scope="module")
@@ -100,6 +100,13 @@ def test_a_missing_artifact_and_overwriting_are_refused(shipped, tmp_path):
                           shipped.spec)
 
 
+def test_only_a_knot_short_of_its_request_right_above_another_is_left_out():
+    tolerance = FallbackFitConfig().reach_tolerance_bar
+    errors = [0.0, -2 * tolerance, -2 * tolerance, 0.01, -2 * tolerance, -3 * tolerance, -4 * tolerance]
+    kept = within_reach([{"imep_error_bar": e} for e in errors], FallbackFitConfig())
+    assert kept.tolist() == [True, True, False, True, True, False, False]
+
+
 def test_settled_cycles_need_a_steady_actuation_over_consecutive_cycles():
     actuation = np.tile(signals.BASE_CALIBRATION, (12, 1))
     actuation[4, 0] += 0.1                      # a change in cycle 4
@@ -154,8 +161,8 @@ def test_fit_fallback_errors_say_what_to_do(engine_data_dir, tmp_path, capsys, a
 @pytest.mark.slow
 def test_fit_fallback_keeps_the_map_inside_the_bounds_and_the_safe_reach(logged_test_copy, tmp_path, capsys):
     """A log whose hydrogen injector ran past the bound (Test_507 holds 4.5 ms against the bound of 4), and a margin
-    that the highest loads of the log cannot keep: the map stays inside the bounds, ends at the first knot the
-    plant cannot reach safely, and is safe at every knot and midpoint."""
+    that the highest loads of the log cannot keep: the map stays inside the bounds, ends at the first of the knots
+    the plant cannot reach safely, and is safe at every knot and midpoint."""
     def h2_beyond_its_bound(signals_):
         signals_["mabx_DOI_H2"] *= 1.25
 
@@ -164,7 +171,7 @@ def test_fit_fallback_keeps_the_map_inside_the_bounds_and_the_safe_reach(logged_
     config.write_text("min_cycles_per_bin: 30\nmargin: 0.25\n")
     out = tmp_path / "fit"
     assert h2df(["agent", "fit-fallback", "--data", str(data), "--config", str(config), "--out", str(out)]) == 0
-    assert "left out: beyond the safe reach" in capsys.readouterr().out
+    assert "left out, beyond the safe reach: the bins at" in capsys.readouterr().out
     fitted = load_fallback_map(out / "fallback_map")
     assert np.all(signals.clip_to_bounds(fitted.actuation_at_knots) == fitted.actuation_at_knots)
     bins = fitted.spec["fit"]["bins"]

@@ -263,7 +263,8 @@ def fit_fallback_command(args: argparse.Namespace) -> int:
     result = spec["verification"]["summary"]
     margins = ", ".join(f"{name} {value:.2f}" for name, value in result["min_margin_to_hard"].items())
     beyond = spec["fit"]["beyond_reach"]
-    left_out = f" (the bins from {beyond[0]:.4g} bar on left out: beyond the safe reach)" if beyond else ""
+    left_out = (f" (left out, beyond the safe reach: the bins at {', '.join(f'{r:.4g}' for r in beyond)} bar)"
+                if beyond else "")
     print(f"wrote {args.out / ARTIFACT_DIR}: {spec['knots']} knots from {spec['fit']['cycles_kept']} of "
           f"{spec['fit']['data_cycles']} cycles{left_out}; steady-state IMEP error at the knots RMS "
           f"{result['knots_rms_imep_error_bar']:.3f} bar, largest {result['knots_max_abs_imep_error_bar']:.3f} bar; "

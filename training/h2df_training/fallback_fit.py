@@ -22,10 +22,11 @@
    grid points whose steady-state outputs all stay at most ``(1 - margin)`` x
    their hard limits, the one whose IMEP comes closest to the knot's request
    is kept. A knot without any safe grid point fails the fit.
-5. The first knot whose steady state falls more than ``reach_tolerance_bar``
-   short of its request is the map's last: the plant cannot reach more safely
-   (or within the actuator bounds), and the knots above it, each at the same
-   edge with other actuators, would not be safe between each other.
+5. A knot whose steady state falls more than ``reach_tolerance_bar`` short of
+   its request, right above one that did too, is left out: the plant cannot
+   reach more there safely (or within the actuator bounds), and two such
+   knots, each at the same edge with other actuators, would not be safe
+   between each other. The first of them stays.
 6. The corrected map is verified again at each knot and between each pair of
    neighbours (the midpoint request); all of it goes into the spec. A map
    not safe at all of them fails the fit.
@@ -219,13 +220,11 @@ def correct_doi_main(plant: GruPlant, requests: np.ndarray, medians: np.ndarray,
     return corrected
 
 
-def within_reach(knots: list, config: FallbackFitConfig) -> int:
-    """How many of the verified ``knots`` (in request order) the map keeps: up to the first whose steady state
-    falls more than ``config.reach_tolerance_bar`` short of its request, that one included."""
-    for k, knot in enumerate(knots):
-        if knot["imep_error_bar"] < -config.reach_tolerance_bar:
-            return k + 1
-    return len(knots)
+def within_reach(knots: list, config: FallbackFitConfig) -> np.ndarray:
+    """(K,) bool: which of the verified ``knots`` (in request order) the map keeps. Left out: a knot whose steady
+    state falls more than ``config.reach_tolerance_bar`` short of its request right above one that did too."""
+    short = np.array([knot["imep_error_bar"] < -config.reach_tolerance_bar for knot in knots])
+    return ~(short & np.concatenate([[False], short[:-1]]))
 
 
 def verification(plant: GruPlant, requests: np.ndarray, actuation: np.ndarray, config: FallbackFitConfig) -> list:
@@ -274,7 +273,8 @@ def fit_fallback_map(data_path: str | pathlib.Path, plant_dir: str | pathlib.Pat
     actuation = correct_doi_main(plant, bins["imep_ref_bar"], signals.clip_to_bounds(bins["actuation"]), config)
     knots = verification(plant, bins["imep_ref_bar"], actuation, config)
     kept = within_reach(knots, config)
-    requests, actuation, knots = bins["imep_ref_bar"][:kept], actuation[:kept], knots[:kept]
+    requests, actuation = bins["imep_ref_bar"][kept], actuation[kept]
+    knots = [knot for knot, keep in zip(knots, kept) if keep]
 
     weights = {KNOTS_KEY: requests, ACTUATION_KEY: actuation}
     fit = {"method": METHOD, "config": dataclasses.asdict(config), "data": str(data_path),
@@ -282,7 +282,7 @@ def fit_fallback_map(data_path: str | pathlib.Path, plant_dir: str | pathlib.Pat
            "bins": [{"imep_ref_bar": float(r), "cycles": int(n),
                      "median_actuation": dict(zip(signals.ACTUATOR_FIELDS, u.tolist()))}
                     for r, n, u in zip(bins["imep_ref_bar"], bins["cycles"], bins["actuation"])],
-           "beyond_reach": bins["imep_ref_bar"][kept:].tolist()}
+           "beyond_reach": bins["imep_ref_bar"][~kept].tolist()}
     plant_entry = {"path": str(plant_dir), "sha256": plant_sha256(plant_dir)}
     evaluated = FallbackMap(weights, fallback_map_spec(len(requests), config.margin, plant_entry, fit, {}, {}))
     middle = (requests[1:] + requests[:-1]) / 2
