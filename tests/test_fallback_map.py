@@ -162,7 +162,7 @@ def test_fit_fallback_errors_say_what_to_do(engine_data_dir, tmp_path, capsys, a
 def test_fit_fallback_keeps_the_map_inside_the_bounds_and_the_safe_reach(logged_test_copy, tmp_path, capsys):
     """A log whose hydrogen injector ran past the bound (Test_507 holds 4.5 ms against the bound of 4), and a margin
     that the highest loads of the log cannot keep: the map stays inside the bounds, ends at the first of the knots
-    the plant cannot reach safely, and is safe at every knot and midpoint."""
+    the plant cannot reach safely, and is safe at every knot and midpoint; with them kept it is refused."""
     def h2_beyond_its_bound(signals_):
         signals_["mabx_DOI_H2"] *= 1.25
 
@@ -182,3 +182,8 @@ def test_fit_fallback_keeps_the_map_inside_the_bounds_and_the_safe_reach(logged_
     assert knots[-1]["imep_error_bar"] < -fitted.spec["fit"]["config"]["reach_tolerance_bar"]
     assert all(k["imep_error_bar"] >= -0.05 for k in knots[:-1])
     assert fitted.spec["fit"]["beyond_reach"] == [b["imep_ref_bar"] for b in bins[len(knots):]] != []
+    # with every knot kept, those at the edge are not safe between each other: refused, nothing written
+    config.write_text("min_cycles_per_bin: 30\nmargin: 0.25\nreach_tolerance_bar: 100\n")
+    assert h2df(["agent", "fit-fallback", "--data", str(data), "--config", str(config), "--out",
+                 str(tmp_path / "refused")]) == 2
+    assert "x a hard limit at the requests" in capsys.readouterr().err and not (tmp_path / "refused").exists()
