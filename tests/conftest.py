@@ -53,11 +53,9 @@ def logged_test_copy(engine_data_dir, tmp_path):
 
     from h2df_training import engine_data
 
-    names = (*engine_data.INPUT_SIGNALS, *engine_data.OUTPUT_SIGNALS, *engine_data.CONTEXT_SIGNALS,
-             *engine_data.FILTER_SIGNALS, *engine_data.TIMING_SIGNALS)
     with h5py.File(engine_data_dir / TEST_502, "r") as source:
         group = source["Test_502_NoPress"]
-        original = {name: group[name][()].ravel() for name in names}
+        original = {name: group[name][()].ravel() for name in engine_data.SIGNALS_READ}
 
     def make(rows: int, edit) -> pathlib.Path:
         signals = {name: values[:rows].astype(float) for name, values in original.items()}

@@ -56,6 +56,10 @@ CONTEXT_SIGNALS = {
     "mabx_RngStop_Level2": 1.0,
 }
 FILTER_SIGNALS = ("mabx_Control_Mode",)
+SIGNALS_READ = (*INPUT_SIGNALS, *OUTPUT_SIGNALS, *CONTEXT_SIGNALS, *FILTER_SIGNALS, *TIMING_SIGNALS)
+"""Every signal :func:`read_test_file` reads from a logged test."""
+_FACTORS = {**INPUT_SIGNALS, **OUTPUT_SIGNALS, **CONTEXT_SIGNALS}
+"""Signal -> its factor to message units; a signal not here is read as it is."""
 
 
 @dataclass(frozen=True)
@@ -122,9 +126,7 @@ def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
         if len(groups) != 1 or not isinstance(file[groups[0]], h5py.Group):
             raise ValueError(f"{path}: expected one test group (like 'Test_502_NoPress'), found {groups}")
         group = file[groups[0]]
-        wanted = {**INPUT_SIGNALS, **OUTPUT_SIGNALS, **CONTEXT_SIGNALS,
-                  **{s: 1.0 for s in (*FILTER_SIGNALS, *TIMING_SIGNALS)}}
-        raw = {name: _signal(group, name, path) * factor for name, factor in wanted.items()}
+        raw = {name: _signal(group, name, path) * _FACTORS.get(name, 1.0) for name in SIGNALS_READ}
     lengths = {len(v) for v in raw.values()}
     if len(lengths) != 1:
         raise ValueError(f"{path}: signals have different lengths {sorted(lengths)}")
