@@ -295,8 +295,10 @@ CSV = "load_cycle.csv"
                  id="empty file"),
     pytest.param("imep_ref_bar\n", r"no rows under 'imep_ref_bar'", id="no rows"),
     pytest.param("imep\n6.0\n", r"no column 'imep_ref_bar' \(found \['imep'\]\)", id="missing column"),
-    pytest.param("imep_ref_bar;time_s\n6.0;0.0\n", r"no column 'imep_ref_bar' \(found \['imep_ref_bar;time_s'\]\)",
-                 id="semicolons"),
+    pytest.param("imep_ref_bar|time_s\n6.0|0.0\n", r"no column 'imep_ref_bar' \(found \['imep_ref_bar\|time_s'\]\)",
+                 id="pipes"),
+    pytest.param("time_s;imep_ref_bar\n0,0;6,0\n0,08;sechs\n", r":3: imep_ref_bar='sechs' is not a number",
+                 id="semicolons, text"),
     pytest.param(None, r"load cycle .*load_cycle\.csv does not exist", id="missing file"),
 ])
 def test_a_load_cycle_with_bad_rows_is_refused_naming_the_row(content, message, tmp_path, capsys):

@@ -52,6 +52,17 @@ def test_a_load_cycle_saved_by_a_spreadsheet_reads_as_written(tmp_path):
     np.testing.assert_array_equal(read_load_cycle_csv(path), [5.0, 5.25, 7.5])
 
 
+def test_a_load_cycle_saved_by_a_spreadsheet_with_the_decimal_comma_reads_as_written(tmp_path):
+    """A German Excel's "CSV (semicolon separated)": ';' between columns, decimal commas, Windows-1252 (the '°' of
+    another column's name is not UTF-8), quoted names; and a tab-separated file with decimal points."""
+    path = tmp_path / "pruefstand.csv"
+    path.write_bytes('"T_kühl [°C]";"imep_ref_bar"\r\n85,5;5,0\r\n85,6;5,25\r\n85,4;7,5\r\n'.encode("cp1252"))
+    np.testing.assert_array_equal(read_load_cycle_csv(path), [5.0, 5.25, 7.5])
+    path = tmp_path / "tabs.csv"
+    path.write_text("time_s\timep_ref_bar\n0.00\t6.5\n0.08\t6.75\n")
+    np.testing.assert_array_equal(read_load_cycle_csv(path), [6.5, 6.75])
+
+
 def test_validation_run_writes_bag_metrics_config_and_plot(plant_dir, policy_dir, load_cycle, tmp_path):
     csv, reference = load_cycle
     run_dir = tmp_path / "run"

@@ -8,6 +8,7 @@ one distribution.
 from __future__ import annotations
 
 import csv
+import io
 import math
 import pathlib
 from dataclasses import dataclass
@@ -18,6 +19,9 @@ from h2df_common.topics import ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
 
 CSV_COLUMN = "imep_ref_bar"
 """The one column a load-cycle CSV must have: requested IMEP per cycle, bar."""
+CSV_DELIMITERS = (",", ";", "\t")
+"""The column separators a load-cycle CSV may have; the header line tells which. A spreadsheet in a locale with the
+decimal comma (German, French) saves its CSV with ';' and writes 5,5 for 5.5."""
 
 
 @dataclass(frozen=True)
@@ -74,31 +78,42 @@ def generate_load_reference(n_cycles: int, rng: np.random.Generator,
 def read_load_cycle_csv(path: str | pathlib.Path) -> np.ndarray:
     """The ``imep_ref_bar`` column of a CSV load cycle, one row per cycle, in bar.
 
-    Other columns are ignored; a spreadsheet's UTF-8 byte-order mark, CRLF line
-    ends and spaces around the column names are taken as they come. Raises
-    ``ValueError`` naming the file and row when the column is missing, a value
-    is not a finite positive number, or there are no rows.
+    Other columns are ignored. What spreadsheets write is taken as it comes:
+    a UTF-8 byte-order mark, CRLF line ends, spaces around the column names,
+    columns separated by ``;`` or a tab (:data:`CSV_DELIMITERS`) with a
+    decimal comma (``5,5``), and a file that is not UTF-8 (read as Latin-1:
+    the column and its numbers are ASCII either way). Raises ``ValueError``
+    naming the file and row when the column is missing, a value is not a
+    finite positive number, or there are no rows.
     """
     path = pathlib.Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"load cycle {path} does not exist")
-    with path.open(newline="", encoding="utf-8-sig") as f:
-        reader = csv.DictReader(f)
-        if reader.fieldnames is not None:
-            reader.fieldnames = [name.strip() for name in reader.fieldnames]
-        if reader.fieldnames is None or CSV_COLUMN not in reader.fieldnames:
-            raise ValueError(f"{path}: no column {CSV_COLUMN!r} (found {reader.fieldnames}); "
-                             f"a load cycle has one row per engine cycle with the requested IMEP in bar")
-        values = []
-        for row_number, row in enumerate(reader, start=2):
-            text = (row[CSV_COLUMN] or "").strip()
-            try:
-                value = float(text)
-            except ValueError:
-                raise ValueError(f"{path}:{row_number}: {CSV_COLUMN}={text!r} is not a number") from None
-            if not math.isfinite(value) or value <= 0.0:
-                raise ValueError(f"{path}:{row_number}: {CSV_COLUMN}={text!r} must be a finite IMEP above 0 bar")
-            values.append(value)
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        text = data.decode("latin-1")
+    header = text.partition("\n")[0]
+    delimiter = next((d for d in CSV_DELIMITERS
+                      if CSV_COLUMN in [name.strip().strip('"') for name in header.split(d)]), ",")
+    reader = csv.DictReader(io.StringIO(text, newline=""), delimiter=delimiter)
+    if reader.fieldnames is not None:
+        reader.fieldnames = [name.strip() for name in reader.fieldnames]
+    if reader.fieldnames is None or CSV_COLUMN not in reader.fieldnames:
+        raise ValueError(f"{path}: no column {CSV_COLUMN!r} (found {reader.fieldnames}); "
+                         f"a load cycle has one row per engine cycle with the requested IMEP in bar, its columns "
+                         f"separated by ',', ';' or a tab")
+    values = []
+    for row_number, row in enumerate(reader, start=2):
+        cell = (row[CSV_COLUMN] or "").strip()
+        try:
+            value = float(cell if delimiter == "," else cell.replace(",", "."))
+        except ValueError:
+            raise ValueError(f"{path}:{row_number}: {CSV_COLUMN}={cell!r} is not a number") from None
+        if not math.isfinite(value) or value <= 0.0:
+            raise ValueError(f"{path}:{row_number}: {CSV_COLUMN}={cell!r} must be a finite IMEP above 0 bar")
+        values.append(value)
     if not values:
         raise ValueError(f"{path}: no rows under {CSV_COLUMN!r}")
     return np.array(values)
