@@ -101,7 +101,7 @@ def write_hdf5(path, groups):
 
 
 @pytest.mark.parametrize("make_file, match", [
-    (lambda p: p.write_text("not hdf5"), "not a MATLAB v7.3 \\(HDF5\\) file"),
+    (lambda p: p.write_text("not hdf5"), "not a MATLAB v5/v7 .mat file .*MATLAB v7.3 or v5/v7"),
     (lambda p: write_hdf5(p, {"Test_1": {"mabx_DOImain": [1, 2]}}), "signal 'mabx_P2M' missing"),
     (lambda p: write_hdf5(p, {"Test_1": {"a": [1]}, "Test_2": {"a": [1]}}), "expected one test group"),
 ])
@@ -118,7 +118,7 @@ def test_cli_imports_and_reports_errors_in_one_line(engine_data_dir, tmp_path, c
     assert "missing.mat does not exist" in capsys.readouterr().err
     (tmp_path / "text.mat").write_text("text")
     assert cli.main(["data", "import", str(tmp_path / "text.mat"), "--out", str(tmp_path / "b")]) == 2
-    assert "not a MATLAB v7.3" in capsys.readouterr().err
+    assert "not a MATLAB v5/v7 .mat file" in capsys.readouterr().err
     assert cli.main(["data", "import", str(engine_data_dir / TEST_502), "--out", str(tmp_path / "c")]) == 0
     assert "wrote 24892 engine cycles" in capsys.readouterr().out
     assert cli.main(["data", "import", str(engine_data_dir / TEST_502), "--out", str(tmp_path / "c")]) == 2

@@ -5,6 +5,7 @@ from __future__ import annotations
 import h5py
 import numpy as np
 import pytest
+import scipy.io
 from h2df_training.data_files import TEST_502
 from h2df_training.engine_data import read_test_file
 
@@ -62,7 +63,10 @@ def test_units_are_those_of_the_messages(test_502):
     assert 0.05 < soot < 1.0 and 1.0 < mprr < 15.0               # mg/m^3, bar/deg
 
 
-@pytest.mark.parametrize("content, message", [(b"not a mat file", "not a MATLAB v7.3"), (None, "does not exist")])
+@pytest.mark.parametrize("content, message", [
+    (b"not a mat file", "not a MATLAB v5/v7 .mat file .*expected a logged test, MATLAB v7.3 or v5/v7"),
+    (b"MATLAB 5.0 MAT-file" + bytes(200), "not a MATLAB v5/v7 .mat file"),
+    (None, "does not exist")])
 def test_bad_files_say_what_is_wrong(tmp_path, content, message):
     path = tmp_path / "Test_999.mat"
     if content is not None:
@@ -76,4 +80,24 @@ def test_a_file_without_a_signal_names_it(tmp_path):
     with h5py.File(path, "w") as file:
         file.create_group("Test_998").create_dataset("mabx_DOImain", data=np.zeros((10, 1)))
     with pytest.raises(ValueError, match="signal 'mabx_P2M' missing"):
+        read_test_file(path)
+
+
+def test_a_logged_test_saved_by_matlab_as_v7_reads_as_the_v73_file(raw, logged_test_copy, tmp_path):
+    """MATLAB's default ``save`` writes v7 (not HDF5): the same first 3,000 rows of Test_502, once per format, give
+    the same samples."""
+    v73 = logged_test_copy(3000, lambda signals: None)
+    v7 = tmp_path / "Test_996.mat"
+    with h5py.File(v73, "r") as file:
+        scipy.io.savemat(v7, {"Test_996": {name: data[()] for name, data in file["Test_997"].items()}})
+    expected, read = read_test_file(v73), read_test_file(v7)
+    assert len(read) == len(expected) > 2800
+    for field in ("actuation", "outputs", "imep_prev_bar", "row", "safety_stop_level1"):
+        np.testing.assert_array_equal(getattr(read, field), getattr(expected, field))
+
+
+def test_a_v7_file_without_a_signal_names_it(tmp_path):
+    path = tmp_path / "Test_995.mat"
+    scipy.io.savemat(path, {"Test_995": {"mabx_DOImain": np.zeros((10, 1))}})
+    with pytest.raises(ValueError, match="signal 'mabx_P2M' missing from struct 'Test_995'"):
         read_test_file(path)

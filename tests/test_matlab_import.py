@@ -124,11 +124,13 @@ def test_par_of_another_size_is_refused(model_dir, tmp_path):
         read_par(broken)
 
 
-def test_not_a_mat_file_is_refused(tmp_path):
-    junk = tmp_path / "Par_junk.mat"
-    junk.write_bytes(b"not matlab" * 20)
-    with pytest.raises(ValueError, match="not a MATLAB v5 .mat file"):
-        read_par(junk)
+@pytest.mark.parametrize("junk", [b"not matlab" * 20, b"short", b"MATLAB 5.0 MAT-file"],
+                         ids=["text", "short", "header"])
+def test_not_a_mat_file_is_refused(tmp_path, junk):
+    path = tmp_path / "Par_junk.mat"
+    path.write_bytes(junk)
+    with pytest.raises(ValueError, match="not a MATLAB v5/v7 .mat file .*expected a published model Par_"):
+        read_par(path)
 
 
 def test_cli_writes_a_loadable_artifact_and_refuses_to_overwrite(model_dir, engine_data_dir, tmp_path, capsys):

@@ -33,7 +33,7 @@ def add_commands(commands: argparse._SubParsersAction) -> None:
     fetch.set_defaults(func=fetch_command)
 
     imports = commands.add_parser(
-        "import", help="a logged test-bench file (MATLAB v7.3, e.g. Test_502_NoPress.mat) into an MCAP bag",
+        "import", help="a logged test-bench file (MATLAB v7.3 or v5/v7, e.g. Test_502_NoPress.mat) into an MCAP bag",
         description="Write one h2df_msgs/EngineCycle per aligned engine cycle of SRC (row filter and one-row "
                     "alignment of shared/data/h2df_engine/README.md, message units) into a new rosbag2 MCAP bag.")
     imports.add_argument("source", type=pathlib.Path, metavar="SRC.mat", help="logged test file")

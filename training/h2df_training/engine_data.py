@@ -1,4 +1,5 @@
-"""Logged test-bench files of the public H2DF data (MATLAB v7.3) as aligned per-cycle arrays.
+"""Logged test-bench files of the public H2DF data (MATLAB v7.3, or v5/v7 as MATLAB saves by default) as aligned
+per-cycle arrays.
 
 The file layout, the row filter and the one-row alignment follow
 ``shared/data/h2df_engine/README.md`` and the public training code
@@ -24,6 +25,7 @@ from dataclasses import dataclass
 
 import h5py
 import numpy as np
+import scipy.io
 
 from h2df_training.data_files import FETCH_COMMAND
 from h2df_training.dataset import Cycles
@@ -94,11 +96,41 @@ def as_cycles(aligned: AlignedCycles) -> Cycles:
     return Cycles(aligned.actuation, aligned.imep_prev_bar, aligned.outputs, aligned.row)
 
 
-def _signal(group: h5py.Group, name: str, path: pathlib.Path) -> np.ndarray:
-    if name not in group:
-        raise ValueError(f"{path}: signal {name!r} missing from group {group.name!r}; "
-                         f"is this a test-bench file of the public H2DF data?")
-    return np.asarray(group[name][()], dtype=float).ravel()
+def load_matlab_v5(path: pathlib.Path, what: str, **options) -> dict:
+    """The variables of a MATLAB v5/v7 .mat file (``scipy.io.loadmat`` with ``options``); for a file it cannot read, a
+    ``ValueError`` saying so and that ``what`` was expected (a v7.3 file is HDF5: h5py reads it)."""
+    try:
+        return scipy.io.loadmat(path, **options)
+    except Exception as error:   # scipy's parser raises MatReadError, ValueError or IndexError on what it cannot read
+        raise ValueError(f"{path}: not a MATLAB v5/v7 .mat file ({type(error).__name__}: {error}); "
+                         f"expected {what}") from None
+
+
+def _test_signals(path: pathlib.Path) -> dict[str, np.ndarray]:
+    """Every signal of :data:`SIGNALS_READ` from the one test of a logged test file, MATLAB v7.3 (HDF5: a group) or
+    v5/v7 (a struct), each a flat float array in the file's units."""
+    try:
+        file = h5py.File(path, "r")
+    except OSError as error:
+        variables = load_matlab_v5(path, f"a logged test, MATLAB v7.3 or v5/v7 (as v7.3, HDF5: {error})",
+                                   simplify_cells=True)
+        return _signals({name: value for name, value in variables.items() if not name.startswith("__")}, "struct",
+                        path)
+    with file:
+        return _signals({name: file[name] for name in file.keys() if not name.startswith("#")}, "group", path)
+
+
+def _signals(tests: dict, kind: str, path: pathlib.Path) -> dict[str, np.ndarray]:
+    """:func:`_test_signals` from the file's top level ``tests`` (name -> value), which must hold one test ``kind``."""
+    test = next(iter(tests.values())) if len(tests) == 1 else None
+    if not isinstance(test, (h5py.Group, dict)):
+        raise ValueError(f"{path}: expected one test {kind} (like 'Test_502_NoPress'), found {list(tests)}")
+    name = next(iter(tests))
+    for signal in SIGNALS_READ:
+        if signal not in test:
+            raise ValueError(f"{path}: signal {signal!r} missing from {kind} {name!r}; "
+                             f"is this a test-bench file of the public H2DF data?")
+    return {signal: np.asarray(test[signal], dtype=float).ravel() for signal in SIGNALS_READ}
 
 
 def p2m_from_timings_us(soi_pre_deg, soi_main_deg, doi_pre_s, engine_speed_rpm) -> np.ndarray:
@@ -109,24 +141,16 @@ def p2m_from_timings_us(soi_pre_deg, soi_main_deg, doi_pre_s, engine_speed_rpm) 
 def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
     """The aligned samples of a logged test (e.g. ``Test_502_NoPress.mat``).
 
-    Raises ``FileNotFoundError`` if the file is absent and ``ValueError``
-    naming what is wrong for a file that is not MATLAB v7.3, has no single test
-    group, lacks a signal, or has signals of unequal length.
+    Reads MATLAB v7.3 (HDF5, as the public files are) and v5/v7 (MATLAB's
+    default ``save``). Raises ``FileNotFoundError`` if the file is absent and
+    ``ValueError`` naming what is wrong for a file that is neither, has no
+    single test, lacks a signal, or has signals of unequal length.
     """
     path = pathlib.Path(path)
     if not path.is_file():
         problem = "is a directory, not a logged test file" if path.is_dir() else "does not exist"
         raise FileNotFoundError(f"{path} {problem} (`{FETCH_COMMAND}` downloads the public data; README, Data)")
-    try:
-        file = h5py.File(path, "r")
-    except OSError as error:
-        raise ValueError(f"{path}: not a MATLAB v7.3 (HDF5) file ({error})") from None
-    with file:
-        groups = [key for key in file.keys() if not key.startswith("#")]
-        if len(groups) != 1 or not isinstance(file[groups[0]], h5py.Group):
-            raise ValueError(f"{path}: expected one test group (like 'Test_502_NoPress'), found {groups}")
-        group = file[groups[0]]
-        raw = {name: _signal(group, name, path) * _FACTORS.get(name, 1.0) for name in SIGNALS_READ}
+    raw = {name: values * _FACTORS.get(name, 1.0) for name, values in _test_signals(path).items()}
     lengths = {len(v) for v in raw.values()}
     if len(lengths) != 1:
         raise ValueError(f"{path}: signals have different lengths {sorted(lengths)}")

@@ -28,7 +28,6 @@ from __future__ import annotations
 import pathlib
 
 import numpy as np
-import scipy.io
 from h2df_common.artifact import file_sha256, provenance
 from h2df_plant.gru import DEFAULT_ARCHITECTURE, INPUT_SIGNALS, OUTPUT_SIGNALS, GruPlant, plant_spec, weight_shapes
 from h2df_common.signals import ACTUATOR_NAMES, OUTPUT_NAMES
@@ -37,7 +36,7 @@ from h2df_training.data_files import FETCH_COMMAND
 from h2df_training.dataset import Scaling, split_chronological
 from h2df_training.engine_data import INPUT_SIGNALS as FILE_INPUTS
 from h2df_training.engine_data import OUTPUT_SIGNALS as FILE_OUTPUTS
-from h2df_training.engine_data import as_cycles, read_test_file
+from h2df_training.engine_data import as_cycles, load_matlab_v5, read_test_file
 from h2df_training.metrics import fit_metrics
 
 ATTRIBUTION = ("Published H2DF GRU plant model, alexwin9478/H2dfDnnTrainExpData (Zenodo DOI "
@@ -63,10 +62,7 @@ FILE_UNIT_FACTORS = {**dict(zip(ACTUATOR_NAMES, FILE_INPUTS.values(), strict=Tru
 def _load_mat(path: pathlib.Path, what: str) -> dict:
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist ({what}; `{FETCH_COMMAND}` downloads the published models)")
-    try:
-        return scipy.io.loadmat(path, squeeze_me=True, struct_as_record=False)
-    except (ValueError, TypeError, OSError, NotImplementedError) as error:   # MatReadError is a ValueError
-        raise ValueError(f"{path}: not a MATLAB v5 .mat file ({error}); expected {what}") from None
+    return load_matlab_v5(path, what, squeeze_me=True, struct_as_record=False)
 
 
 def read_par(path: str | pathlib.Path) -> dict[str, np.ndarray]:
