@@ -85,11 +85,12 @@ def test_a_file_without_a_signal_names_it(tmp_path):
 
 def test_a_logged_test_saved_by_matlab_as_v7_reads_as_the_v73_file(raw, logged_test_copy, tmp_path):
     """MATLAB's default ``save`` writes v7 (not HDF5): the same first 3,000 rows of Test_502, once per format, give
-    the same samples."""
+    the same samples; a variable beside the test's struct is not read."""
     v73 = logged_test_copy(3000, lambda signals: None)
     v7 = tmp_path / "Test_996.mat"
     with h5py.File(v73, "r") as file:
-        scipy.io.savemat(v7, {"Test_996": {name: data[()] for name, data in file["Test_997"].items()}})
+        scipy.io.savemat(v7, {"Test_996": {name: data[()] for name, data in file["Test_997"].items()},
+                              "note": "saved with the whole workspace"})
     expected, read = read_test_file(v73), read_test_file(v7)
     assert len(read) == len(expected) > 2800
     for field in ("actuation", "outputs", "imep_prev_bar", "row", "safety_stop_level1"):

@@ -120,12 +120,14 @@ def _test_signals(path: pathlib.Path) -> dict[str, np.ndarray]:
         return _signals({name: file[name] for name in file.keys() if not name.startswith("#")}, "group", path)
 
 
-def _signals(tests: dict, kind: str, path: pathlib.Path) -> dict[str, np.ndarray]:
-    """:func:`_test_signals` from the file's top level ``tests`` (name -> value), which must hold one test ``kind``."""
-    test = next(iter(tests.values())) if len(tests) == 1 else None
-    if not isinstance(test, (h5py.Group, dict)):
-        raise ValueError(f"{path}: expected one test {kind} (like 'Test_502_NoPress'), found {list(tests)}")
-    name = next(iter(tests))
+def _signals(variables: dict, kind: str, path: pathlib.Path) -> dict[str, np.ndarray]:
+    """:func:`_test_signals` from the file's top-level ``variables`` (name -> value), of which one must be a test
+    ``kind`` (others, a note saved beside it say, are not read)."""
+    tests = [name for name, value in variables.items() if isinstance(value, (h5py.Group, dict))]
+    if len(tests) != 1:
+        raise ValueError(f"{path}: expected one test {kind} (like 'Test_502_NoPress'), found {list(variables)}")
+    name = tests[0]
+    test = variables[name]
     for signal in SIGNALS_READ:
         if signal not in test:
             raise ValueError(f"{path}: signal {signal!r} missing from {kind} {name!r}; "
