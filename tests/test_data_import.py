@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import warnings
 
 import h5py
 import numpy as np
@@ -14,7 +15,7 @@ from h2df_common.signals import ACTUATOR_FIELDS, CYCLE_TIME_S, OUTPUT_FIELDS
 from h2df_training import cli
 from h2df_training.data_files import TEST_502
 from h2df_training.data_import import import_test_file
-from h2df_training.engine_data import ALIGNMENT, ROW_FILTER, p2m_from_timings_us
+from h2df_training.engine_data import ALIGNMENT, ROW_FILTER, LoggedTestNote, p2m_from_timings_us
 
 SLICE = 600
 EngineCycle = message_class("h2df_msgs/msg/EngineCycle")
@@ -60,6 +61,27 @@ def test_metadata_states_source_filter_and_alignment(sliced_bag, engine_data_dir
     assert custom["source_sha256"] == hashlib.sha256((engine_data_dir / TEST_502).read_bytes()).hexdigest()
     assert custom["row_filter"] == ROW_FILTER
     assert custom["alignment"] == ALIGNMENT
+    assert "corrections" not in custom   # the public file is read as it is
+
+
+def test_a_test_that_logs_mprr_in_tenths_is_imported_corrected_saying_so(logged_test_copy, tmp_path):
+    """Test_480_to_481_conc.mat of the public data logs MPRR in tenths (its training code multiplies it by 10):
+    the same rows of Test_502 with MPRR a tenth import to the same MPRR, with a note and the correction on record."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LoggedTestNote)   # the public file's rows: nothing to correct
+        assert cli.main(["data", "import", str(logged_test_copy(3000, lambda signals: None)), "--out",
+                         str(tmp_path / "a")]) == 0
+    expected = {m.cycle: m.mprr_bar_per_deg for _, _, m in read_messages(tmp_path / "a")}
+
+    def tenths(signals):
+        signals["fpga_lastCycle_MPRR"] /= 10.0
+
+    with pytest.warns(LoggedTestNote, match=r"Test_997\.mat: MPRR multiplied by 10: its median, 0\.\d+ bar/deg"):
+        assert cli.main(["data", "import", str(logged_test_copy(3000, tenths)), "--out", str(tmp_path / "b")]) == 0
+    read = {m.cycle: m.mprr_bar_per_deg for _, _, m in read_messages(tmp_path / "b")}
+    assert read.keys() == expected.keys()
+    np.testing.assert_allclose(list(read.values()), list(expected.values()), rtol=1e-12)
+    assert bag_custom_data(tmp_path / "b")["corrections"].startswith("MPRR multiplied by 10")
 
 
 def test_a_raw_row_lands_in_the_right_fields(sliced_bag, engine_data_dir):

@@ -16,6 +16,7 @@ import argparse
 import importlib
 import pathlib
 import sys
+import warnings
 
 GROUPS = {
     "data": ("h2df_training.data_commands", "import and inspect engine data"),
@@ -57,8 +58,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+_python_format_warning = warnings.formatwarning
+
+
+def format_warning(message, category, filename, lineno, line=None) -> str:
+    """h2df's own warnings (what a command changed in its input, say) as one line, ``note: ...``; others as Python
+    prints them."""
+    if category.__module__.startswith("h2df"):
+        return f"note: {message}\n"
+    return _python_format_warning(message, category, filename, lineno, line)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Run ``h2df`` with ``argv`` (default: the command line); return the exit status."""
+    warnings.formatwarning = format_warning
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)

@@ -5,8 +5,9 @@ One message per aligned sample of :func:`h2df_training.engine_data.read_test_fil
 ``/h2df/engine_cycle``. ``cycle`` is the sample's row index t in the file and
 the header stamp (and log time) is the end of that cycle, ``(t + 1) *
 CYCLE_TIME_S`` after the start of the log (the files carry no wall-clock time).
-The bag's ``custom_data`` states the source file, its sha256, the row filter
-and the alignment, so that a reader of the bag knows what was done to the data.
+The bag's ``custom_data`` states the source file, its sha256, the row filter,
+the alignment and any correction of the reading, so that a reader of the bag
+knows what was done to the data.
 """
 
 from __future__ import annotations
@@ -50,6 +51,8 @@ def import_test_file(source: str | pathlib.Path, bag_dir: str | pathlib.Path, li
         "cycle": "row index t of the sample in the source file; stamp = (t + 1) * cycle time after the log start",
         "samples": str(count),
     }
+    if cycles.corrections:
+        custom_data["corrections"] = "; ".join(cycles.corrections)
     frame_id = source.stem
     with BagWriter(bag_dir, custom_data) as bag:
         bag.add_topic(ENGINE_CYCLE_TOPIC, ENGINE_CYCLE_TYPE)

@@ -21,6 +21,7 @@ Everything is converted to the units of the ROS messages (``h2df_common.signals`
 from __future__ import annotations
 
 import pathlib
+import warnings
 from dataclasses import dataclass
 
 import h5py
@@ -62,6 +63,16 @@ SIGNALS_READ = (*INPUT_SIGNALS, *OUTPUT_SIGNALS, *CONTEXT_SIGNALS, *FILTER_SIGNA
 """Every signal :func:`read_test_file` reads from a logged test."""
 _FACTORS = {**INPUT_SIGNALS, **OUTPUT_SIGNALS, **CONTEXT_SIGNALS}
 """Signal -> its factor to message units; a signal not here is read as it is."""
+MPRR_MOTORED_BAR_PER_DEG = 1.4
+"""The engine's MPRR without combustion (at 1500 rpm): no firing cycle falls below it (0.1 % of Test_502's and
+Test_507's cycles are below 1.47 bar/deg, their medians 4.0 and 4.7)."""
+MPRR_TENTHS_FACTOR = 10.0
+"""What a logged test whose MPRR median lies below :data:`MPRR_MOTORED_BAR_PER_DEG` is taken to log MPRR in tenths
+of: the public training code multiplies the MPRR of Test_480_to_481_conc.mat by 10 before it uses it."""
+
+
+class LoggedTestNote(UserWarning):
+    """What reading a logged test changed beyond the unit conversions (:attr:`AlignedCycles.corrections`)."""
 
 
 @dataclass(frozen=True)
@@ -86,6 +97,8 @@ class AlignedCycles:
     """(N,) bool, the bench's level-2 range stop."""
     row: np.ndarray
     """(N,) row index t of the sample in the file (before filtering)."""
+    corrections: tuple[str, ...] = ()
+    """What the reading changed beyond the unit conversions, in words (none for the public files)."""
 
     def __len__(self) -> int:
         return len(self.outputs)
@@ -146,7 +159,9 @@ def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
     Reads MATLAB v7.3 (HDF5, as the public files are) and v5/v7 (MATLAB's
     default ``save``). Raises ``FileNotFoundError`` if the file is absent and
     ``ValueError`` naming what is wrong for a file that is neither, has no
-    single test, lacks a signal, or has signals of unequal length.
+    single test, lacks a signal, or has signals of unequal length. A file that
+    logs MPRR in tenths is corrected, saying so (:class:`LoggedTestNote`,
+    :attr:`AlignedCycles.corrections`).
     """
     path = pathlib.Path(path)
     if not path.is_file():
@@ -169,6 +184,15 @@ def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
     def stack(names: dict, at: np.ndarray) -> np.ndarray:
         return np.column_stack([raw[name][at] for name in names])
 
+    corrections = []
+    mprr_median = np.nanmedian(raw["fpga_lastCycle_MPRR"][late])
+    if mprr_median < MPRR_MOTORED_BAR_PER_DEG:
+        raw["fpga_lastCycle_MPRR"] *= MPRR_TENTHS_FACTOR
+        corrections.append(f"MPRR multiplied by {MPRR_TENTHS_FACTOR:g}: its median, {mprr_median:.3g} bar/deg, lies "
+                           f"below the engine's without combustion ({MPRR_MOTORED_BAR_PER_DEG} bar/deg), so the file "
+                           f"logs it in tenths (as the public code takes Test_480_to_481_conc.mat)")
+    for correction in corrections:
+        warnings.warn(f"{path.name}: {correction}", LoggedTestNote, stacklevel=2)
     raw["mabx_P2M"] = p2m_from_timings_us(
         raw["mabx_SOIpre"], raw["mabx_SOImain"], raw["mabx_DOIpre"], raw["fpga_lastCycle_engine_speed"])
     outputs = np.column_stack([
@@ -184,4 +208,5 @@ def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
         safety_stop_level1=raw["mabx_RngStop_Level1"][rows] > 0,
         safety_stop_level2=raw["mabx_RngStop_Level2"][rows] > 0,
         row=rows,
+        corrections=tuple(corrections),
     )
