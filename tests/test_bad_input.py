@@ -299,6 +299,9 @@ CSV = "load_cycle.csv"
                  id="pipes"),
     pytest.param("time_s;imep_ref_bar\n0,0;6,0\n0,08;sechs\n", r":3: imep_ref_bar='sechs' is not a number",
                  id="semicolons, text"),
+    pytest.param("time_s,imep_ref_bar\n0.0,6.0\n1.0,6.5\n1.0,7.0\n",
+                 r":4: time_s='1.0' must be a finite time after the row before's", id="time repeated"),
+    pytest.param("time_s,imep_ref_bar\n0.0,6.0\nsoon,6.5\n", r":3: time_s='soon' is not a number", id="time text"),
     pytest.param(None, r"load cycle .*load_cycle\.csv does not exist", id="missing file"),
 ])
 def test_a_load_cycle_with_bad_rows_is_refused_naming_the_row(content, message, tmp_path, capsys):

@@ -52,6 +52,18 @@ def test_a_load_cycle_saved_by_a_spreadsheet_reads_as_written(tmp_path):
     np.testing.assert_array_equal(read_load_cycle_csv(path), [5.0, 5.25, 7.5])
 
 
+def test_a_load_cycle_given_at_a_bench_s_rate_is_run_at_its_times(tmp_path):
+    """A 1 Hz cycle (``time_s``): 5 bar for a second, a ramp to 7 bar in the next; each engine cycle (0.08 s) gets
+    the request at its time, linear between the rows, so the cycle lasts its 2 s, not 3 engine cycles."""
+    path = tmp_path / "one_hertz.csv"
+    path.write_text("time_s,imep_ref_bar\n0,5.0\n1,5.0\n2,7.0\n")
+    reference = read_load_cycle_csv(path)
+    assert len(reference) == 26   # 0 to 2 s in steps of 0.08 s
+    np.testing.assert_allclose(reference[:13], 5.0)                          # up to 0.96 s
+    assert reference[19] == pytest.approx(5.0 + 2.0 * (19 * signals.CYCLE_TIME_S - 1.0))   # on the ramp, 1.52 s
+    assert reference[-1] == pytest.approx(7.0)
+
+
 def test_a_load_cycle_saved_by_a_spreadsheet_with_the_decimal_comma_reads_as_written(tmp_path):
     """A German Excel's "CSV (semicolon separated)": ';' between columns, decimal commas, Windows-1252 (the '°' of
     another column's name is not UTF-8), quoted names; and a tab-separated file with decimal points."""

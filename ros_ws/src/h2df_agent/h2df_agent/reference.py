@@ -15,10 +15,13 @@ from dataclasses import dataclass
 
 import numpy as np
 from h2df_common.bag import read_messages
+from h2df_common.signals import CYCLE_TIME_S
 from h2df_common.topics import ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
 
 CSV_COLUMN = "imep_ref_bar"
 """The one column a load-cycle CSV must have: requested IMEP per cycle, bar."""
+CSV_TIME_COLUMN = "time_s"
+"""An optional column of a load-cycle CSV: each row's time [s], for a cycle not given one row per engine cycle."""
 CSV_DELIMITERS = (",", ";", "\t")
 """The column separators a load-cycle CSV may have; the header line tells which. A spreadsheet in a locale with the
 decimal comma (German, French) saves its CSV with ';' and writes 5,5 for 5.5."""
@@ -76,15 +79,15 @@ def generate_load_reference(n_cycles: int, rng: np.random.Generator,
 
 
 def read_load_cycle_csv(path: str | pathlib.Path) -> np.ndarray:
-    """The ``imep_ref_bar`` column of a CSV load cycle, one row per cycle, in bar.
+    """The load request of each engine cycle of a CSV load cycle, in bar: its ``imep_ref_bar`` column.
 
-    Other columns are ignored. What spreadsheets write is taken as it comes:
-    a UTF-8 byte-order mark, CRLF line ends, spaces around the column names,
-    columns separated by ``;`` or a tab (:data:`CSV_DELIMITERS`) with a
-    decimal comma (``5,5``), and a file that is not UTF-8 (read as Latin-1:
-    the column and its numbers are ASCII either way). Raises ``ValueError``
-    naming the file and row when the column is missing, a value is not a
-    finite positive number, or there are no rows.
+    One row per engine cycle; or, with a column ``time_s`` (:data:`CSV_TIME_COLUMN`) whose rows are not one engine
+    cycle apart, the rows at their times, linear in between (a bench's 1 Hz cycle). Other columns are ignored. What
+    spreadsheets write is taken as it comes: a UTF-8 byte-order mark, CRLF line ends, spaces around the column
+    names, columns separated by ``;`` or a tab (:data:`CSV_DELIMITERS`) with a decimal comma (``5,5``), and a file
+    that is not UTF-8 (read as Latin-1: the columns and their numbers are ASCII either way). Raises ``ValueError``
+    naming the file and row when the column is missing, a value is not a finite positive number, a time not after
+    the one before, or there are no rows.
     """
     path = pathlib.Path(path)
     if not path.is_file():
@@ -104,19 +107,40 @@ def read_load_cycle_csv(path: str | pathlib.Path) -> np.ndarray:
         raise ValueError(f"{path}: no column {CSV_COLUMN!r} (found {reader.fieldnames}); "
                          f"a load cycle has one row per engine cycle with the requested IMEP in bar, its columns "
                          f"separated by ',', ';' or a tab")
-    values = []
-    for row_number, row in enumerate(reader, start=2):
-        cell = (row[CSV_COLUMN] or "").strip()
+
+    def number(row_number: int, row: dict, column: str) -> tuple[str, float]:
+        cell = (row[column] or "").strip()
         try:
-            value = float(cell if delimiter == "," else cell.replace(",", "."))
+            return cell, float(cell if delimiter == "," else cell.replace(",", "."))
         except ValueError:
-            raise ValueError(f"{path}:{row_number}: {CSV_COLUMN}={cell!r} is not a number") from None
+            raise ValueError(f"{path}:{row_number}: {column}={cell!r} is not a number") from None
+
+    timed = CSV_TIME_COLUMN in reader.fieldnames
+    values, times = [], []
+    for row_number, row in enumerate(reader, start=2):
+        cell, value = number(row_number, row, CSV_COLUMN)
         if not math.isfinite(value) or value <= 0.0:
             raise ValueError(f"{path}:{row_number}: {CSV_COLUMN}={cell!r} must be a finite IMEP above 0 bar")
         values.append(value)
+        if timed:
+            cell, time = number(row_number, row, CSV_TIME_COLUMN)
+            if not math.isfinite(time) or (times and time <= times[-1]):
+                raise ValueError(f"{path}:{row_number}: {CSV_TIME_COLUMN}={cell!r} must be a finite time after the "
+                                 f"row before's")
+            times.append(time)
     if not values:
         raise ValueError(f"{path}: no rows under {CSV_COLUMN!r}")
-    return np.array(values)
+    return on_engine_cycles(np.array(times), np.array(values)) if timed else np.array(values)
+
+
+def on_engine_cycles(times_s: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``values`` given at increasing ``times_s``, at each engine cycle from the first time to the last: the values
+    as they are where the rows are one engine cycle apart (within 1 us), else linear between the rows."""
+    steps = np.diff(times_s)
+    if np.all(np.abs(steps - CYCLE_TIME_S) < 1e-6):
+        return values
+    cycles = int(np.floor((times_s[-1] - times_s[0]) / CYCLE_TIME_S + 1e-9)) + 1
+    return np.interp(times_s[0] + CYCLE_TIME_S * np.arange(cycles), times_s, values)
 
 
 def read_bag_reference(path: str | pathlib.Path) -> np.ndarray:

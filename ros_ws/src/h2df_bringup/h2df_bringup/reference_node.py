@@ -4,8 +4,8 @@
 
 - ``source``: ``generated`` (random steps and ramps, seeded), ``csv`` (a load cycle file) or
   ``bag`` (the load requests of a recorded run, by cycle).
-- ``csv_path``: the CSV file for ``source:=csv`` (a column ``imep_ref_bar``, one row per cycle; other columns are
-  ignored).
+- ``csv_path``: the CSV file for ``source:=csv`` (a column ``imep_ref_bar``, one row per cycle or at the times of a
+  column ``time_s``; other columns are ignored: ``h2df_agent.reference.read_load_cycle_csv``).
 - ``bag``: the bag directory for ``source:=bag``: its ``LoadReference`` stream on
   ``/h2df/reference`` or, if it has none, the bench's request in its ``EngineCycle`` stream
   (:func:`h2df_agent.reference.read_bag_reference`).
