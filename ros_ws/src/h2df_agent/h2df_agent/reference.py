@@ -90,23 +90,7 @@ def read_load_cycle_csv(path: str | pathlib.Path) -> np.ndarray:
     the one before, or there are no rows.
     """
     path = pathlib.Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"load cycle {path} does not exist")
-    data = path.read_bytes()
-    try:
-        text = data.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        text = data.decode("latin-1")
-    header = text.partition("\n")[0]
-    delimiter = next((d for d in CSV_DELIMITERS
-                      if CSV_COLUMN in [name.strip().strip('"') for name in header.split(d)]), ",")
-    reader = csv.DictReader(io.StringIO(text, newline=""), delimiter=delimiter)
-    if reader.fieldnames is not None:
-        reader.fieldnames = [name.strip() for name in reader.fieldnames]
-    if reader.fieldnames is None or CSV_COLUMN not in reader.fieldnames:
-        raise ValueError(f"{path}: no column {CSV_COLUMN!r} (found {reader.fieldnames}); "
-                         f"a load cycle has one row per engine cycle with the requested IMEP in bar, its columns "
-                         f"separated by ',', ';' or a tab")
+    reader, delimiter = _load_cycle_table(path)
 
     def number(row_number: int, row: dict, column: str) -> tuple[str, float]:
         cell = (row[column] or "").strip()
@@ -130,10 +114,32 @@ def read_load_cycle_csv(path: str | pathlib.Path) -> np.ndarray:
             times.append(time)
     if not values:
         raise ValueError(f"{path}: no rows under {CSV_COLUMN!r}")
-    return on_engine_cycles(np.array(times), np.array(values)) if timed else np.array(values)
+    return _on_engine_cycles(np.array(times), np.array(values)) if timed else np.array(values)
 
 
-def on_engine_cycles(times_s: np.ndarray, values: np.ndarray) -> np.ndarray:
+def _load_cycle_table(path: pathlib.Path) -> tuple[csv.DictReader, str]:
+    """The rows of the load-cycle CSV ``path`` and its column separator; its column names stripped."""
+    if not path.is_file():
+        raise FileNotFoundError(f"load cycle {path} does not exist")
+    data = path.read_bytes()
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        text = data.decode("latin-1")
+    header = text.partition("\n")[0]
+    delimiter = next((d for d in CSV_DELIMITERS
+                      if CSV_COLUMN in [name.strip().strip('"') for name in header.split(d)]), ",")
+    reader = csv.DictReader(io.StringIO(text, newline=""), delimiter=delimiter)
+    if reader.fieldnames is not None:
+        reader.fieldnames = [name.strip() for name in reader.fieldnames]
+    if reader.fieldnames is None or CSV_COLUMN not in reader.fieldnames:
+        raise ValueError(f"{path}: no column {CSV_COLUMN!r} (found {reader.fieldnames}); "
+                         f"a load cycle has one row per engine cycle with the requested IMEP in bar, its columns "
+                         f"separated by ',', ';' or a tab")
+    return reader, delimiter
+
+
+def _on_engine_cycles(times_s: np.ndarray, values: np.ndarray) -> np.ndarray:
     """``values`` given at increasing ``times_s``, at each engine cycle from the first time to the last: the values
     as they are where the rows are one engine cycle apart (within 1 us), else linear between the rows."""
     steps = np.diff(times_s)
