@@ -124,7 +124,7 @@ def write_hdf5(path, groups):
 
 @pytest.mark.parametrize("make_file, match", [
     (lambda p: p.write_text("not hdf5"), "not a MATLAB v5/v7 .mat file .*MATLAB v7.3 or v5/v7"),
-    (lambda p: write_hdf5(p, {"Test_1": {"mabx_DOImain": [1, 2]}}), "signal 'mabx_P2M' missing"),
+    (lambda p: write_hdf5(p, {"Test_1": {"mabx_DOImain": [1, 2]}}), "signal 'mabx_SOImain' missing"),
     (lambda p: write_hdf5(p, {"Test_1": {"a": [1]}, "Test_2": {"a": [1]}}), "expected one test group"),
 ])
 def test_bad_files_say_what_is_wrong(tmp_path, make_file, match):

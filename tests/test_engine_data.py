@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import json
+
 import h5py
 import numpy as np
 import pytest
 import scipy.io
+from h2df_training import cli
 from h2df_training.data_files import TEST_502
-from h2df_training.engine_data import read_test_file
+from h2df_training.engine_data import OPTIONAL_SIGNALS, LoggedTestNote, read_test_file
+from h2df_training.engine_fit import FitConfig, fit_engine
 
 
 @pytest.fixture(scope="module")
@@ -79,7 +83,7 @@ def test_a_file_without_a_signal_names_it(tmp_path):
     path = tmp_path / "Test_998.mat"
     with h5py.File(path, "w") as file:
         file.create_group("Test_998").create_dataset("mabx_DOImain", data=np.zeros((10, 1)))
-    with pytest.raises(ValueError, match="signal 'mabx_P2M' missing"):
+    with pytest.raises(ValueError, match="signal 'mabx_SOImain' missing"):
         read_test_file(path)
 
 
@@ -100,5 +104,32 @@ def test_a_logged_test_saved_by_matlab_as_v7_reads_as_the_v73_file(raw, logged_t
 def test_a_v7_file_without_a_signal_names_it(tmp_path):
     path = tmp_path / "Test_995.mat"
     scipy.io.savemat(path, {"Test_995": {"mabx_DOImain": np.zeros((10, 1))}})
-    with pytest.raises(ValueError, match="signal 'mabx_P2M' missing from struct 'Test_995'"):
+    with pytest.raises(ValueError, match="signal 'mabx_SOImain' missing from struct 'Test_995'"):
         read_test_file(path)
+
+
+def test_a_test_without_the_optional_context_signals_reads_saying_what_stands_in(raw, logged_test_copy, tmp_path):
+    """The public training code reads neither the logged P2M, the MABX's engine speed, the hydrogen share nor
+    CA50: a test without them imports (the speed from the FPGA's, the others not measured), and only the virtual
+    engine's fit, which needs the share and CA50, refuses it."""
+    def without_context(signals):
+        for name in OPTIONAL_SIGNALS:
+            del signals[name]
+
+    with pytest.warns(LoggedTestNote) as notes:
+        cycles = read_test_file(logged_test_copy(3000, without_context))
+    assert len(notes) == 3 and all("not logged" in str(note.message) for note in notes)
+    assert len(cycles.corrections) == 3
+    np.testing.assert_array_equal(cycles.engine_speed_rpm, raw["fpga_lastCycle_engine_speed"][cycles.row])
+    assert np.isnan(cycles.h2_energy_share_pct).all() and np.isnan(cycles.ca50_deg).all()
+    expected = read_test_file(logged_test_copy(3000, lambda signals: None))
+    np.testing.assert_array_equal(cycles.actuation, expected.actuation)   # P2M is computed from the timings
+    np.testing.assert_array_equal(cycles.outputs, expected.outputs)
+    with pytest.raises(ValueError, match=r"no hydrogen share \(mabx_H2_Energy_Percent\) in its training part"):
+        fit_engine(cycles, FitConfig())
+    out = tmp_path / "eval.json"   # the engine's evaluation leaves out what the test does not log, in valid JSON
+    with pytest.warns(LoggedTestNote):
+        assert cli.main(["engine", "eval", "--data-file", str(logged_test_copy(3000, without_context)), "--json",
+                         str(out)]) == 0
+    result = json.loads(out.read_text(), parse_constant=lambda constant: pytest.fail(f"{constant} in the JSON"))
+    assert "h2_energy_share_pct_rmse" not in result and result["deterministic"]["imep"]["rmse"] > 0.0

@@ -101,7 +101,7 @@ class _Recording:
     train_range: np.ndarray
     """(4,) max - min of the training part's outputs, for the RMSPE."""
     context: dict[str, np.ndarray]
-    """The logged hydrogen share and CA50 of the split, where the source has them (a logged test)."""
+    """The logged hydrogen share and CA50 of the split, where the source logs them (a logged test)."""
     sha256: str
     """Hash of the source: the file's bytes, or a bag's samples (:meth:`Cycles.sha256`)."""
 
@@ -116,7 +116,8 @@ def _recording(args: argparse.Namespace) -> _Recording:
         aligned = read_test_file(args.data_file)
         cycles = as_cycles(aligned)
         parts = split_chronological(cycles)
-        context = {"h2_energy_share_pct": aligned.h2_energy_share_pct, "ca50_deg": aligned.ca50_deg}
+        context = {name: values for name, values in (("h2_energy_share_pct", aligned.h2_energy_share_pct),
+                                                      ("ca50_deg", aligned.ca50_deg)) if np.isfinite(values).any()}
         sha256 = file_sha256(args.data_file)
     bounds = np.cumsum([0] + [len(p) for p in parts])
     start, stop = {"train": bounds[0:2], "val": bounds[1:3], "test": bounds[2:4], "all": (0, bounds[3])}[args.split]

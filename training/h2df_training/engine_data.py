@@ -61,6 +61,10 @@ CONTEXT_SIGNALS = {
 FILTER_SIGNALS = ("mabx_Control_Mode",)
 SIGNALS_READ = (*INPUT_SIGNALS, *OUTPUT_SIGNALS, *CONTEXT_SIGNALS, *FILTER_SIGNALS, *TIMING_SIGNALS)
 """Every signal :func:`read_test_file` reads from a logged test."""
+OPTIONAL_SIGNALS = ("mabx_P2M", "mabx_Engine_RPM", "mabx_H2_Energy_Percent", "fpga_lastCycle_agMFB50")
+"""What a logged test may lack (the public training code reads none of them): the logged P2M (the computed one is
+used), the engine speed (``fpga_lastCycle_engine_speed`` stands in), the hydrogen share and CA50 (not measured:
+NaN; the virtual engine's fit needs them)."""
 _FACTORS = {**INPUT_SIGNALS, **OUTPUT_SIGNALS, **CONTEXT_SIGNALS}
 """Signal -> its factor to message units; a signal not here is read as it is."""
 MPRR_MOTORED_BAR_PER_DEG = 1.4
@@ -142,15 +146,41 @@ def _signals(variables: dict, kind: str, path: pathlib.Path) -> dict[str, np.nda
     name = tests[0]
     test = variables[name]
     for signal in SIGNALS_READ:
-        if signal not in test:
+        if signal not in test and signal not in OPTIONAL_SIGNALS:
             raise ValueError(f"{path}: signal {signal!r} missing from {kind} {name!r}; "
                              f"is this a test-bench file of the public H2DF data?")
-    return {signal: np.asarray(test[signal], dtype=float).ravel() for signal in SIGNALS_READ}
+    return {signal: np.asarray(test[signal], dtype=float).ravel() for signal in SIGNALS_READ if signal in test}
 
 
 def p2m_from_timings_us(soi_pre_deg, soi_main_deg, doi_pre_s, engine_speed_rpm) -> np.ndarray:
     """Pilot-to-main separation [us]: the time from the pilot's end to the main injection's start."""
     return ((soi_pre_deg - soi_main_deg) / 360.0 / (engine_speed_rpm / 60.0) - doi_pre_s) * 1e6
+
+
+def _complete_context(raw: dict[str, np.ndarray]) -> list[str]:
+    """Stand-ins in ``raw`` for the context signals of :data:`OPTIONAL_SIGNALS` the file lacks; what they are, in
+    words."""
+    notes = []
+    if "mabx_Engine_RPM" not in raw:
+        raw["mabx_Engine_RPM"] = raw["fpga_lastCycle_engine_speed"]
+        notes.append("mabx_Engine_RPM not logged: the engine speed is fpga_lastCycle_engine_speed")
+    for name in ("mabx_H2_Energy_Percent", "fpga_lastCycle_agMFB50"):
+        if name not in raw:
+            raw[name] = np.full(len(raw["mabx_Control_Mode"]), np.nan)
+            notes.append(f"{name} not logged: not measured (NaN) in every cycle")
+    return notes
+
+
+def _correct_mprr_scale(raw: dict[str, np.ndarray], late: np.ndarray) -> list[str]:
+    """MPRR in ``raw`` times :data:`MPRR_TENTHS_FACTOR` if the file logs it in tenths (its median over the rows
+    ``late`` below :data:`MPRR_MOTORED_BAR_PER_DEG`); what was done, in words."""
+    median = np.nanmedian(raw["fpga_lastCycle_MPRR"][late])
+    if not median < MPRR_MOTORED_BAR_PER_DEG:
+        return []
+    raw["fpga_lastCycle_MPRR"] *= MPRR_TENTHS_FACTOR
+    return [f"MPRR multiplied by {MPRR_TENTHS_FACTOR:g}: its median, {median:.3g} bar/deg, lies below the engine's "
+            f"without combustion ({MPRR_MOTORED_BAR_PER_DEG} bar/deg), so the file logs it in tenths (as the public "
+            f"code takes Test_480_to_481_conc.mat)"]
 
 
 def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
@@ -160,8 +190,8 @@ def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
     default ``save``). Raises ``FileNotFoundError`` if the file is absent and
     ``ValueError`` naming what is wrong for a file that is neither, has no
     single test, lacks a signal, or has signals of unequal length. A file that
-    logs MPRR in tenths is corrected, saying so (:class:`LoggedTestNote`,
-    :attr:`AlignedCycles.corrections`).
+    lacks a signal of :data:`OPTIONAL_SIGNALS` or logs MPRR in tenths is read
+    so, saying so (:class:`LoggedTestNote`, :attr:`AlignedCycles.corrections`).
     """
     path = pathlib.Path(path)
     if not path.is_file():
@@ -171,6 +201,7 @@ def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
     lengths = {len(v) for v in raw.values()}
     if len(lengths) != 1:
         raise ValueError(f"{path}: signals have different lengths {sorted(lengths)}")
+    corrections = _complete_context(raw)
 
     keep = np.flatnonzero((raw["mabx_Control_Mode"] == 2) & (raw["mabx_DOI_H2"] > 0))
     if len(keep) < 2:
@@ -184,13 +215,7 @@ def read_test_file(path: str | pathlib.Path) -> AlignedCycles:
     def stack(names: dict, at: np.ndarray) -> np.ndarray:
         return np.column_stack([raw[name][at] for name in names])
 
-    corrections = []
-    mprr_median = np.nanmedian(raw["fpga_lastCycle_MPRR"][late])
-    if mprr_median < MPRR_MOTORED_BAR_PER_DEG:
-        raw["fpga_lastCycle_MPRR"] *= MPRR_TENTHS_FACTOR
-        corrections.append(f"MPRR multiplied by {MPRR_TENTHS_FACTOR:g}: its median, {mprr_median:.3g} bar/deg, lies "
-                           f"below the engine's without combustion ({MPRR_MOTORED_BAR_PER_DEG} bar/deg), so the file "
-                           f"logs it in tenths (as the public code takes Test_480_to_481_conc.mat)")
+    corrections += _correct_mprr_scale(raw, late)
     for correction in corrections:
         warnings.warn(f"{path.name}: {correction}", LoggedTestNote, stacklevel=2)
     raw["mabx_P2M"] = p2m_from_timings_us(

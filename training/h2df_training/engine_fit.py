@@ -167,6 +167,11 @@ class _TrainingPart:
         self.scale = finite_range(self.measured)
         self.share = aligned.h2_energy_share_pct[:n]
         self.ca50 = aligned.ca50_deg[:n]
+        for name, values in (("hydrogen share (mabx_H2_Energy_Percent)", self.share),
+                             ("CA50 (fpga_lastCycle_agMFB50)", self.ca50)):
+            if not np.isfinite(values).any():
+                raise ValueError(f"the logged test has no {name} in its training part; the virtual engine is "
+                                 "fitted to it too: use a test that logs it")
         self.auxiliary_scale = config.auxiliary_weight / finite_range(np.column_stack([self.share, self.ca50]))
 
     def residuals(self, params: VirtualEngineParams, stage: _Stage) -> np.ndarray:
