@@ -41,7 +41,7 @@ from h2df_common.topics import BAG_DIR
 
 from h2df_training.report import RunRecord, read_run
 from h2df_training.run_files import write_json
-from h2df_training.validation import ValidationConfig, validate, validate_cascade, validate_mpc
+from h2df_training.validation import ValidationConfig, plant_kind, validate, validate_cascade, validate_mpc
 
 matplotlib.use("Agg")
 from matplotlib import pyplot as plt  # noqa: E402  (after choosing the non-interactive backend)
@@ -192,10 +192,10 @@ def compare(plant: str | pathlib.Path, reference: str | pathlib.Path, config: Va
 
 def plant_name(plant: str | pathlib.Path) -> str:
     """``plant`` in words, for titles."""
-    if str(plant) == "virtual":
+    kind = plant_kind(plant)
+    if kind == "virtual":
         return "the virtual engine"
-    path = pathlib.Path(plant)
-    return f"the virtual engine {path.name}" if path.suffix == ".json" else f"the GRU plant {path.name}"
+    return f"the {'virtual engine' if kind == 'params' else 'GRU plant'} {pathlib.Path(plant).name}"
 
 
 def _cell(value: float | int | None, digits: int) -> str:

@@ -91,15 +91,21 @@ NO_VARIABILITY = (0.0, 0.0, 0.0, 0.0)
 """Validation adds no variability: the plant node's GRU has none, the virtual engine has its own."""
 
 
-def plant_under_test(plant: str | pathlib.Path) -> GruPlant | VirtualEngineParams | str:
-    """What a validation runs on, from what the user named: ``"virtual"``, the shipped virtual engine; a ``.json``
-    file, a virtual engine's parameters (``h2df engine fit``); else a GRU plant artifact directory. Each loaded and
-    checked (``FileNotFoundError``, ``ValueError`` or ``PlantArtifactError`` saying what is wrong)."""
+def plant_kind(plant: str | pathlib.Path) -> str:
+    """What the user named as the plant under test: ``"virtual"``, the shipped virtual engine; ``"params"``, a
+    virtual engine's parameter file (``.json``, of ``h2df engine fit``); else ``"gru"``, a GRU plant artifact."""
     if str(plant) == "virtual":
         return "virtual"
-    if pathlib.Path(plant).suffix == ".json":
-        return VirtualEngineParams.load(plant)
-    return load_plant(plant)
+    return "params" if pathlib.Path(plant).suffix == ".json" else "gru"
+
+
+def plant_under_test(plant: str | pathlib.Path) -> GruPlant | VirtualEngineParams | str:
+    """What a validation runs on (:func:`plant_kind`), loaded and checked (``FileNotFoundError``, ``ValueError`` or
+    ``PlantArtifactError`` saying what is wrong); ``"virtual"`` for the shipped virtual engine."""
+    kind = plant_kind(plant)
+    if kind == "virtual":
+        return "virtual"
+    return VirtualEngineParams.load(plant) if kind == "params" else load_plant(plant)
 
 
 def actuation_loop(plant: str | pathlib.Path, cycles: int, config: ValidationConfig) -> H2dfBatch:
