@@ -46,6 +46,7 @@ from tqdm import tqdm
 from h2df_mabx_bridge import bridge_node
 from h2df_mabx_bridge.codec import ActuationCommand, CycleReport, Heartbeat, Mode, Role, encode
 from h2df_common.diagnostics import values_of
+from h2df_common.executor import LeanExecutor
 from h2df_mabx_bridge.link import LinkConfig, ReceiveLink
 from bench_fuzz import FuzzConfig, fuzz_receive_path
 from timing import write_result
@@ -146,7 +147,7 @@ def lockstep_through_bridge(config: BenchConfig, log_dir: pathlib.Path) -> dict:
     cycles = create_subscription(node, EngineCycle, ENGINE_CYCLE_TOPIC, on_cycle, CYCLE_QOS)
     create_subscription(node, DiagnosticArray, DIAGNOSTICS_TOPIC, on_diagnostics, 10)
     prepare_to_spin(node)   # spun as the graph's nodes are: spin_once() returns at least every WAKE_S
-    executor = rclpy.executors.SingleThreadedExecutor()
+    executor = LeanExecutor()
     executor.add_node(node)
     try:
         with ros_run("h2df_mabx_bridge", "bridge_node", {"mabx_port": port, "local_port": 0, "timeout_s": 5.0},

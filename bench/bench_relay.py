@@ -11,9 +11,10 @@ executor spun as ``run_node`` spins the graph's (``h2df_common.graph.prepare_to_
 Each relay runs its cycles after 50 warm-up cycles and reports the cycles per second between its first and last
 timed cycle, and whether the recorder heard every cycle on every topic.
 
-What runs: the single-threaded executor the graph's nodes spin and
-``rclpy.experimental.EventsExecutor``, with the graph's agents and with one;
-``--executor multi`` adds ``MultiThreadedExecutor``, which relays so slowly
+What runs, with the graph's agents and with one: ``h2df``, the executor the
+graph's nodes spin (``h2df_common.executor.LeanExecutor``), rclpy's
+``SingleThreadedExecutor`` (``single``) and ``rclpy.experimental.EventsExecutor``
+(``events``); ``--executor multi`` adds ``MultiThreadedExecutor``, which relays so slowly
 here (28 cycles/s with two agents, 200 cycles) that it is left out
 of the default. The graph's own lockstep figures (bench_graph.py) are read as a
 ratio to the relay with the same executor, measured in the same run (``make
@@ -21,7 +22,7 @@ bench`` prints both).
 
     python bench/bench_relay.py [--quick] [--executor NAME ...] [--agents N ...] [--json OUT.json]
 
-``--quick`` relays 200 cycles with the single-threaded executor and the graph's agents
+``--quick`` relays 200 cycles with the graph's executor and agents
 (the test suite runs it: that the relay completes, not how fast).
 """
 
@@ -43,8 +44,8 @@ from h2df_common.dds import loopback_environment
 
 from timing import machine, write_result
 
-EXECUTORS = ("single", "multi", "events")
-"""The executors rclpy offers, by the name this script gives them."""
+EXECUTORS = ("h2df", "single", "multi", "events")
+"""The graph's executor and those rclpy offers, by the name this script gives them."""
 WARMUP_CYCLES = 50
 """Cycles relayed before the clock starts (discovery settles, caches warm)."""
 RESEND_S = 0.5
@@ -53,8 +54,10 @@ STALL_S = 5.0
 """A timed cycle not answered within this ends the relay as stalled (a message lost for good): the figure says so."""
 CYCLE_FLOATS = 16
 """Floats of the engine cycle, as h2df_msgs/EngineCycle carries them."""
-GRAPH_EXECUTOR = "single"
+GRAPH_EXECUTOR = "h2df"
 """The executor the graph's nodes spin (h2df_common.graph.run_node): the relay its figures are a ratio to."""
+WAKE_TIMER_EXECUTORS = ("h2df", "single")
+"""The executors that wait without a timeout, woken by ``prepare_to_spin``'s timer, as ``run_node`` spins."""
 GOAL_GRAPH_OVER_RELAY = 0.8
 """The goal: the lockstep graph on the GRU plant at least this fraction of the relay with its executor."""
 GOAL_MABX_OVER_GRAPH = 0.8
@@ -73,21 +76,23 @@ class RelayConfig:
 
     cycles: int = 3000
     """Timed cycles of each relay."""
-    executors: tuple[str, ...] = ("single", "events")
+    executors: tuple[str, ...] = ("h2df", "single", "events")
     """The executors to measure (of :data:`EXECUTORS`)."""
     agent_counts: tuple[int, ...] = (GRAPH_AGENTS, 1)
     """How many agents answer each cycle, one relay each."""
 
 
-QUICK = RelayConfig(cycles=200, executors=("single",), agent_counts=(GRAPH_AGENTS,))
+QUICK = RelayConfig(cycles=200, executors=(GRAPH_EXECUTOR,), agent_counts=(GRAPH_AGENTS,))
 """``--quick``'s sizes."""
 
 
 def make_executor(name: str):
-    """A new rclpy executor of the kind ``name`` (one of :data:`EXECUTORS`)."""
+    """A new executor of the kind ``name`` (one of :data:`EXECUTORS`)."""
+    from h2df_common.executor import LeanExecutor
     from rclpy.executors import MultiThreadedExecutor, SingleThreadedExecutor
     from rclpy.experimental import EventsExecutor
-    return {"single": SingleThreadedExecutor, "multi": MultiThreadedExecutor, "events": EventsExecutor}[name]()
+    return {"h2df": LeanExecutor, "single": SingleThreadedExecutor, "multi": MultiThreadedExecutor,
+            "events": EventsExecutor}[name]()
 
 
 def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int, out: pathlib.Path) -> None:
@@ -189,10 +194,10 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
         for topic in TOPICS:
             create_subscription(node, Float64MultiArray, topic, recorder_callback(topic), qos)
 
-    # The graph's executor spins as h2df_common.graph.run_node spins it. The others wait with spin_once's timeout: on
-    # the wake-up timer of prepare_to_spin every process of an EventsExecutor relay waited for good (and its
-    # spin_until_future_complete never returns in this rclpy).
-    timeout_s = None if executor_name == GRAPH_EXECUTOR else WAKE_S
+    # The graph's executor and rclpy's single-threaded one spin as h2df_common.graph.run_node spins. The others wait
+    # with spin_once's timeout: on the wake-up timer of prepare_to_spin every process of an EventsExecutor relay
+    # waited for good (and its spin_until_future_complete never returns in this rclpy).
+    timeout_s = None if executor_name in WAKE_TIMER_EXECUTORS else WAKE_S
     if timeout_s is None:
         prepare_to_spin(node)
     executor = make_executor(executor_name)
@@ -258,7 +263,7 @@ def measure(config: RelayConfig) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="200 cycles, single-threaded executor, two agents")
+    parser.add_argument("--quick", action="store_true", help="200 cycles, the graph's executor and agents")
     parser.add_argument("--executor", nargs="+", choices=EXECUTORS, default=None, help="executors to measure")
     parser.add_argument("--agents", nargs="+", type=int, default=None, help="agent counts to measure")
     parser.add_argument("--cycles", type=int, default=None, help="timed cycles of each relay")

@@ -60,7 +60,7 @@ def test_quick_run_produces_every_figure(quick_results):
 def test_the_quick_relay_relays_every_cycle_on_every_topic(quick_results):
     results, _ = quick_results
     graph_agents = str(len(SelectorConfig().agents))    # the relay the graph is a ratio to has the graph's agents
-    relay = results["details"]["graph"]["relay"]["relay"]["single"][graph_agents]
+    relay = results["details"]["graph"]["relay"]["relay"]["h2df"][graph_agents]   # on the graph's executor
     assert relay["recorded"] == dict.fromkeys(("cycle", "candidate", "actuation"), relay["cycles"])
     assert relay["every_cycle_recorded"] and relay["cycles_per_s"] > 0
 

@@ -21,7 +21,7 @@ from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import InvalidParameterTypeException
 from rclpy.duration import Duration
 from rclpy.event_handler import PublisherEventCallbacks, SubscriptionEventCallbacks
-from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor, TimeoutException
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
@@ -29,6 +29,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.timer import Timer
 
 from h2df_common.diagnostics import Health, values_of
+from h2df_common.executor import LeanExecutor
 from h2df_common.recorder_status import DIAGNOSTIC_NAME as RECORDER_DIAGNOSTIC_NAME
 from h2df_common.recorder_status import RecorderStatus, describe_unmatched
 from h2df_common.stop_signals import take_stop_signals
@@ -302,7 +303,7 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     if stopping.requested:   # stopped while it was still being imported: nothing was made
         os._exit(0)
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    executor = SingleThreadedExecutor()
+    executor = LeanExecutor()
     node = None
     status = 0
     try:
@@ -312,8 +313,9 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
         if cycle_critical:
             gc.collect()
             gc.freeze()
-        while not stopping.requested and rclpy.ok():
-            executor.spin_once()
+        stop_requested = lambda: stopping.requested   # noqa: E731
+        while not stop_requested() and rclpy.ok():
+            executor.run_ready(stop=stop_requested)
         wake.cancel()   # the drain below waits for a quiet spell
         if stop_producing is not None:
             stop_producing(node)
@@ -343,9 +345,9 @@ def prepare_to_spin(node: Node) -> Timer:
 
     The default QoS-event handlers of the ``/parameter_events`` publisher that rclpy makes for every node go (the
     waitables :func:`create_subscription` keeps off the graph's own endpoints; the publisher still publishes every
-    parameter change), and a timer of :data:`WAKE_S` on the steady clock wakes the executor, so that
-    ``spin_once()`` without a timeout returns at least that often to look for a stop signal: with a timeout,
-    ``spin_once`` makes and destroys an rcl timer at every wait."""
+    parameter change), and a timer of :data:`WAKE_S` on the steady clock wakes the executor, so that a wait
+    without a timeout returns at least that often to look for a stop signal (with a timeout, rclpy's
+    ``spin_once`` makes and destroys an rcl timer at every wait)."""
     for publisher in node.publishers:
         if publisher.topic_name == PARAMETER_EVENTS_TOPIC:
             for handler in publisher.event_handlers:
@@ -356,7 +358,7 @@ def prepare_to_spin(node: Node) -> Timer:
 
 
 def _no_work() -> None:
-    """The wake-up timer's callback: the loop around ``spin_once`` does the looking."""
+    """The wake-up timer's callback: the loop around the executor does the looking."""
 
 
 def finish(node: Node) -> None:
@@ -374,15 +376,11 @@ def wait_for_acks(node: Node, timeout_s: float) -> None:
         publisher.wait_for_all_acked(Duration(seconds=max(0.0, end_s - time.monotonic())))
 
 
-def _settle(node: Node, executor: SingleThreadedExecutor | None) -> None:
+def _settle(node: Node, executor: LeanExecutor | None) -> None:
     """After a stop signal: the node's publishers acknowledged, and with an ``executor`` the messages on their way
     to the node taken (see :func:`run_node`)."""
     wait_for_acks(node, ACK_TIMEOUT_S)
     end_s = time.monotonic() + DRAIN_LIMIT_S
     while executor is not None and time.monotonic() < end_s:
-        try:
-            handler, _, _ = executor.wait_for_ready_callbacks(timeout_sec=DRAIN_QUIET_S)
-        except TimeoutException:
+        if not executor.run_ready(timeout_sec=DRAIN_QUIET_S):
             return
-        handler()
-        handler.result()   # raises what the callback raised

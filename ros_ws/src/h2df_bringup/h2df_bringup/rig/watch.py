@@ -20,13 +20,13 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray
 from h2df_msgs.msg import EngineCycle, SelectorStatus
 from h2df_common.diagnostics import values_of
+from h2df_common.executor import LeanExecutor
 from h2df_common.graph import CYCLE_QOS, DIAGNOSTICS_QOS_DEPTH, create_subscription
 from h2df_common.recorder_status import DIAGNOSTIC_NAME as RECORDER_DIAGNOSTIC
 from h2df_common.recorder_status import RecorderStatus
 from h2df_common.topics import DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, SELECTOR_STATUS_TOPIC
 from rcl_interfaces.srv import GetParameters, ListParameters
 from rclpy.context import Context
-from rclpy.executors import SingleThreadedExecutor
 from rclpy.parameter import parameter_value_to_python
 
 from h2df_bringup.rig.plan import NodeLaunch
@@ -43,7 +43,7 @@ class GraphWatch:
     def __init__(self, context: Context, namespace: str = "") -> None:
         """Its node ``h2df_rig`` in the graph's ``namespace`` (empty: the root), where it resolves every name."""
         self.node = rclpy.create_node("h2df_rig", namespace=namespace or "/", context=context)
-        self.executor = SingleThreadedExecutor(context=context)
+        self.executor = LeanExecutor(context=context)
         self.executor.add_node(self.node)
         self.cycles_seen = 0
         """Engine cycles received (the progress of the run)."""
