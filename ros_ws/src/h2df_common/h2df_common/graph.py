@@ -302,6 +302,10 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     stopping = take_stop_signals()   # taken already by the executable's entry point, before its imports
     if stopping.requested:   # stopped while it was still being imported: nothing was made
         os._exit(0)
+
+    def stop_requested() -> bool:   # asked before each callback: the first signal ends the spin after it
+        return stopping.requested
+
     rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
     executor = LeanExecutor()
     node = None
@@ -313,7 +317,6 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
         if cycle_critical:
             gc.collect()
             gc.freeze()
-        stop_requested = lambda: stopping.requested   # noqa: E731
         while not stop_requested() and rclpy.ok():
             executor.run_ready(stop=stop_requested)
         wake.cancel()   # the drain below waits for a quiet spell
