@@ -141,7 +141,8 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
             if not state["started"] and listening and node.count_publishers("actuation") >= 1:
                 state["started"] = True
                 send(0.0)
-            elif state["started"] and state["next"] < WARMUP_CYCLES and time.perf_counter() - state["sent_s"] > RESEND_S:
+            elif (state["started"] and state["next"] < WARMUP_CYCLES
+                  and time.perf_counter() - state["sent_s"] > RESEND_S):
                 state["resent"] += 1
                 send(float(state["next"]))
             elif (state["next"] > WARMUP_CYCLES and state["stalled_at"] is None and "seconds" not in state
