@@ -17,6 +17,7 @@ ROOT = pathlib.Path(__file__).resolve().parent.parent
 PACKAGES = (*sorted((ROOT / "ros_ws" / "src").glob("*/h2df_*")), ROOT / "training" / "h2df_training")
 ROS_EDGES = {
     "h2df_common.graph": "what the nodes share: QoS, parameters, diagnostics, the main loop",
+    "h2df_common.executor": "the executor the main loop spins",
     "h2df_bringup.rig.run": "starts the graph and watches it",
     "h2df_bringup.rig.watch": "watches the graph as a node of it",
     "h2df_training.sysid": "drives the rig as a node of the graph",

@@ -1,8 +1,9 @@
 """What every h2df node shares: topic names (from :mod:`h2df_common.topics`), the QoS of cycle-level topics,
 parameter declaration and checking, the ``/diagnostics`` publisher, the sources' start gate and the node main loop.
 
-This is the only module of the pure packages that imports rclpy; the cores
-(signals, plant models, objective, codec) never do.
+With :mod:`h2df_common.executor`, the executor its main loop spins, it is the
+only module of the pure packages that imports rclpy; the cores (signals, plant
+models, objective, codec) never do.
 """
 
 from __future__ import annotations
