@@ -9,13 +9,15 @@ message a node takes costs a second wait-set build before the executor sleeps.
 In a bare lockstep relay with the graph's topology that Python is most of each
 process's CPU (``bench/bench_relay.py``: docs/graph.md has the figures).
 
-:class:`LeanExecutor` waits once on a wait set it keeps (made anew only when the
-number of entities changes) and then runs every callback that was ready, in
-rclpy's order: waitables, timers, subscriptions, guard conditions, clients,
-services. Timers and subscriptions, which carry each cycle, are called
-directly; the rest (the parameter services among them) go through rclpy's own
-handlers. It is for nodes spun from one thread whose callbacks are plain
-functions (every h2df node): callback groups order nothing here.
+:class:`LeanExecutor` gathers its nodes' entities once (again when a node makes
+or destroys one, which rclpy tells it through ``Executor.wake``), waits on a
+wait set it keeps, and then runs every callback that was ready, in rclpy's
+order: waitables, timers, subscriptions, guard conditions, clients, services.
+Timers and subscriptions, which carry each cycle, are called directly; the rest
+(the parameter services among them) go through rclpy's own handlers. It is for
+nodes spun from one thread (others may make and destroy their entities) whose
+callbacks are plain functions, not coroutines (every h2df node): callback groups
+order nothing here.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ Due = list[tuple[object, Callable[[object], int]]]
 
 
 def _never() -> bool:
+    """The stop predicate that never stops: every callback ready runs."""
     return False
 
 
