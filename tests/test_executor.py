@@ -12,6 +12,7 @@ from rcl_interfaces.msg import Parameter as ParameterMessage
 from rcl_interfaces.msg import ParameterType, ParameterValue
 from rcl_interfaces.srv import SetParameters
 from rclpy.executors import ExternalShutdownException
+from rclpy.node import Node
 from std_msgs.msg import Int32
 
 from h2df_common.executor import LeanExecutor
@@ -46,6 +47,12 @@ def spin_until(executor: LeanExecutor, condition, timeout_s: float = 10.0) -> bo
     while not condition() and time.monotonic() < end_s:
         executor.run_ready(timeout_sec=0.05)
     return condition()
+
+
+def set_force(value: str) -> SetParameters.Request:
+    """A request to set the string parameter ``force`` to ``value``."""
+    parameter_value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value=value)
+    return SetParameters.Request(parameters=[ParameterMessage(name="force", value=parameter_value)])
 
 
 def test_one_wait_runs_every_callback_that_is_ready(node, executor):
@@ -128,8 +135,7 @@ def test_the_parameter_services_answer_a_client(context, node, executor):
     executor.add_node(caller)
     client = caller.create_client(SetParameters, "/test_lean_executor/set_parameters")
     assert spin_until(executor, client.service_is_ready)
-    value = ParameterValue(type=ParameterType.PARAMETER_STRING, string_value="td3")
-    future = client.call_async(SetParameters.Request(parameters=[ParameterMessage(name="force", value=value)]))
+    future = client.call_async(set_force("td3"))
     assert spin_until(executor, future.done)
     assert future.result().results[0].successful
     assert node.get_parameter("force").value == "td3"
@@ -146,3 +152,30 @@ def test_an_entity_destroyed_before_its_node_woke_the_executor_is_left_out(node,
     guard.trigger()
     assert executor.run_ready(timeout_sec=1.0) == 1
     assert ran == ["guard"]
+
+
+class _NodeChangedWhileGathered(Node):
+    """A node on which another thread makes an entity while the executor reads its last list of entities."""
+
+    change = None
+
+    @property
+    def waitables(self):
+        if self.change is not None:
+            change, self.change = self.change, None
+            change()
+        return super().waitables
+
+
+def test_an_entity_made_by_another_thread_while_the_executor_gathers_is_served(context, node, executor):
+    node.declare_parameter("force", "none")
+    caller = _NodeChangedWhileGathered("test_lean_executor_racing_caller", context=context)
+    clients = []
+    caller.change = lambda: clients.append(caller.create_client(SetParameters, "/test_lean_executor/set_parameters"))
+    executor.add_node(caller)
+    executor.run_ready(timeout_sec=0)   # gathers the caller's entities: its client made meanwhile
+    client, = clients
+    assert spin_until(executor, client.service_is_ready)
+    future = client.call_async(set_force("td3"))
+    assert spin_until(executor, future.done, timeout_s=5.0)
+    caller.destroy_node()

@@ -55,6 +55,8 @@ class _Entities:
     each is served when ready."""
 
     def __init__(self, executor: LeanExecutor) -> None:
+        self.changes = executor._changes
+        """The executor's count of changes when they were gathered (read first)."""
         subscriptions, timers, services, clients, guards, waitables = [], [], [], [], [], []
         for node in executor.get_nodes():
             subscriptions += filter(_usable, node.subscriptions)
@@ -94,21 +96,25 @@ class LeanExecutor(Executor):
 
     def __init__(self, *, context=None) -> None:
         super().__init__(context=context)
+        self._changes = 0
+        """How many times a node or entity was added or removed: the gathered entities hold as long as it stays."""
         self._entities: _Entities | None = None
         self._wait_set = None
         self._wait_set_sizes: list[int] | None = None
 
     def add_node(self, node) -> bool:
-        self._entities = None
-        return super().add_node(node)
+        added = super().add_node(node)
+        self._changes += 1
+        return added
 
     def remove_node(self, node) -> None:
-        self._entities = None
         super().remove_node(node)
+        self._changes += 1
 
     def wake(self) -> None:
-        """What a node calls when it made or destroyed an entity: gather them anew before the next wait."""
-        self._entities = None
+        """What a node calls once it made or destroyed an entity: gather them anew before the next wait (counted
+        after the change, so that a gathering that ran meanwhile, from another thread, is not kept)."""
+        self._changes += 1
         super().wake()
 
     def spin_once(self, timeout_sec: float | None = None) -> None:
@@ -133,7 +139,9 @@ class LeanExecutor(Executor):
     def _wait_for_due(self, timeout_ns: int) -> Due | None:
         """Wait at most ``timeout_ns`` (-1: no limit) on every entity of the nodes; what is ready then, empty when
         only the executor itself was woken, ``None`` when the wait timed out or the executor was shut down."""
-        entities = self._entities or self._gather()
+        entities = self._entities
+        if entities is None or entities.changes != self._changes:
+            entities = self._entities = _Entities(self)
         left_ready = {guard.handle.pointer for guard in entities.guards if guard._executor_triggered}
         entered = 0
         try:   # no entity is destroyed while the wait set holds it
@@ -142,7 +150,7 @@ class LeanExecutor(Executor):
                     in_use.__enter__()
                     entered += 1
             except InvalidHandle:   # destroyed (by another thread) before its node woke the executor
-                self._entities = None
+                self._changes += 1
                 return []
             wait_set = self._fill_wait_set(entities)
             wait_set.wait(0 if left_ready else timeout_ns)   # a guard condition left by a stop is ready already
@@ -174,11 +182,6 @@ class LeanExecutor(Executor):
                 return ran
             ran += serve(entity)
         return ran
-
-    def _gather(self) -> _Entities:
-        """Every entity of the nodes, kept until a node or entity is added or removed (:meth:`wake`)."""
-        self._entities = _Entities(self)
-        return self._entities
 
     def _fill_wait_set(self, entities: _Entities):
         """The kept wait set (made anew when it would hold a different number of entities), holding ``entities``."""
