@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
+from functools import partial
 
 from rclpy.exceptions import InvalidHandle
 from rclpy.executors import Executor, ExternalShutdownException
@@ -84,11 +85,14 @@ class _Entities:
                 sizes[index] += count
         self.wait_set_sizes = sizes
         """The wait set's arguments: how many of each kind it holds."""
+        self.serve_waitable = partial(executor._run_handler, take=executor._take_waitable)
+        """What serves a ready waitable."""
         self.served = [(entity.handle.pointer, entity, serve) for entities, serve in (
             (timers, executor._run_timer), (subscriptions, executor._run_subscription),
-            (guards, executor._run_guard_condition), (clients, executor._run_client),
-            (services, executor._run_service)) for entity in entities]
-        """Each entity but the waitables, in rclpy's order, with its rcl pointer and the method that serves it."""
+            (guards, partial(executor._run_handler, take=executor._take_guard_condition)),
+            (clients, partial(executor._run_handler, take=executor._take_client)),
+            (services, partial(executor._run_handler, take=executor._take_service))) for entity in entities]
+        """Each entity but the waitables, in rclpy's order, with its rcl pointer and what serves it."""
 
 
 class LeanExecutor(Executor):
@@ -158,7 +162,7 @@ class LeanExecutor(Executor):
                 return None
             if not self._context.ok():
                 raise ExternalShutdownException()
-            due: Due = [(waitable, self._run_waitable) for waitable in entities.waitables
+            due: Due = [(waitable, entities.serve_waitable) for waitable in entities.waitables
                         if waitable.is_ready(wait_set)]
             ready = left_ready.union(*(wait_set.get_ready_entities(kind)
                                        for kind in ("subscription", "timer", "service", "client", "guard_condition")))
@@ -234,18 +238,6 @@ class LeanExecutor(Executor):
         else:
             subscription.callback(*taken)
         return 1
-
-    def _run_waitable(self, waitable) -> int:
-        return self._run_handler(waitable, self._take_waitable)
-
-    def _run_guard_condition(self, guard: GuardCondition) -> int:
-        return self._run_handler(guard, self._take_guard_condition)
-
-    def _run_client(self, client) -> int:
-        return self._run_handler(client, self._take_client)
-
-    def _run_service(self, service) -> int:
-        return self._run_handler(service, self._take_service)
 
     def _run_handler(self, entity, take: Callable) -> int:
         """Serve ``entity`` through rclpy's handler (``take`` one of the executor's ``_take_*``): 1, or what the
