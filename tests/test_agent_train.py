@@ -3,9 +3,11 @@ untrained start on fixed episodes), every run directory is complete, the stops w
 
 from __future__ import annotations
 
+import csv
 import importlib.util
 import json
 import re
+import tempfile
 
 import numpy as np
 import pytest
@@ -50,6 +52,11 @@ def test_run_directory_has_policy_curve_bag_and_config(ppo_run, plant_dir):
     run_dir, metrics = ppo_run
     for name in ("learning_curve.png", "sb3_model.zip", "best_model.zip", "metrics.json"):
         assert (run_dir / name).is_file()
+    with (run_dir / "sb3_progress.csv").open() as progress:   # SB3's statistics, a row per rollout of PPO
+        rows = list(csv.DictReader(progress))
+    assert [int(row["time/iterations"]) for row in rows] == list(range(1, 9))
+    # A row has the losses of the update before it (SB3 writes a row before it trains on the rollout).
+    assert all(np.isfinite(float(row["train/value_loss"])) for row in rows[1:])
     config = json.loads((run_dir / "config.json").read_text())
     assert config["algo"] == "ppo" and config["learning_rate"] == 1e-4 and config["plant"] == str(plant_dir)
 
@@ -91,11 +98,16 @@ def test_a_short_run_holds_a_constant_request_with_less_actuator_travel_than_ran
 
 
 @pytest.mark.slow
-def test_td3_run_stops_at_the_mean_return_threshold(plant_dir, tmp_path):
+def test_td3_run_stops_at_the_mean_return_threshold_and_leaves_nothing_outside_its_run_directory(
+        plant_dir, tmp_path, monkeypatch):
+    system_temp = tmp_path / "system_temp"
+    system_temp.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(system_temp))   # what tempfile.gettempdir() answers
     config = TrainConfig(algo="td3", timesteps=100_000, eval_every=1024, stop_mean_return=-1e9,
                          td3=Td3Config(learning_starts=512, gradient_steps=1), **SMALL)
     metrics = train_agent(plant_dir, config, tmp_path / "td3")
     assert metrics["env_steps"] < 2048 and metrics["stopped_because"].startswith("mean return")
+    assert list(system_temp.iterdir()) == []
     assert load_policy(tmp_path / "td3" / "policy").spec["network"]["activations"] == ["relu", "relu", "tanh"]
 
 

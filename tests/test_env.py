@@ -216,9 +216,10 @@ def test_vec_env_equals_single_envs_with_the_same_seeds_and_actions(plant):
             np.testing.assert_allclose(observations[i], observation, rtol=1e-6, atol=1e-9)
 
 
-def test_stable_baselines3_trains_on_the_vec_env(plant):
+def test_stable_baselines3_trains_on_the_vec_env(plant, tmp_path, monkeypatch):
     from stable_baselines3 import PPO
 
+    monkeypatch.setenv("SB3_LOGDIR", str(tmp_path))   # SB3's own logger makes a folder there, not in the system's
     vec = H2dfVecEnv(2, plant, episode_cycles=SHORT)
     model = PPO("MlpPolicy", vec, n_steps=16, batch_size=16, n_epochs=1, seed=0, device="cpu")
     model.learn(total_timesteps=64)

@@ -36,8 +36,9 @@ def add_train(commands: argparse._SubParsersAction) -> None:
         description="Train a Stable-Baselines3 PPO or TD3 agent on H2DF-v0 over the GRU plant artifact, with the "
                     "paper's Table 2 defaults, evaluating it on fixed episodes for the learning curve, and write "
                     "the run directory: policy/ (the NumPy policy artifact), learning_curve.json/.png, "
-                    "metrics.json, config.json, bag/ (MCAP), checkpoints/, best_model.zip (the exported model: "
-                    "the best evaluation) and sb3_model.zip (the last).")
+                    "metrics.json, config.json, bag/ (MCAP), sb3_progress.csv (SB3's statistics of each update), "
+                    "checkpoints/, best_model.zip (the exported model: the best evaluation) and sb3_model.zip "
+                    "(the last).")
     parser.add_argument("--algo", choices=("ppo", "td3"), required=True, help="the algorithm")
     parser.add_argument("--no-augment", action="store_true",
                         help="observe without the GRU's hidden states (8 fewer values)")

@@ -29,7 +29,8 @@ fluctuate by some percent from one evaluation to the next late in training.
 
 A training run is a directory: ``policy/`` (the exported artifact,
 ``h2df_agent.policy``), ``best_model.zip``, ``sb3_model.zip`` (the last
-model) and ``checkpoints/`` (SB3's own format, for further training), ``learning_curve.json`` and ``.png``,
+model) and ``checkpoints/`` (SB3's own format, for further training), ``sb3_progress.csv`` (SB3's statistics of
+its updates: losses, entropy, ...; with ``--tensorboard`` also ``tensorboard/``), ``learning_curve.json`` and ``.png``,
 ``metrics.json``, ``config.json`` (the resolved configuration) and ``bag/``, a
 rosbag2 MCAP bag with the learning curve (``diagnostic_msgs/DiagnosticArray``
 on ``/h2df/learning_curve``, one message per evaluation, stamped with the
@@ -59,6 +60,7 @@ from h2df_common.stamps import stamp_from_ns
 from h2df_common.topics import BAG_DIR
 from stable_baselines3 import PPO, TD3
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+from stable_baselines3.common.logger import CSVOutputFormat, Logger, TensorBoardOutputFormat
 from stable_baselines3.common.noise import NormalActionNoise
 from tqdm import tqdm
 
@@ -218,10 +220,9 @@ class TrainConfig:
         return self.timesteps if self.timesteps is not None else getattr(self, self.algo).timesteps
 
 
-def make_model(config: TrainConfig, env: H2dfVecEnv, tensorboard_dir: pathlib.Path | None) -> PPO | TD3:
+def make_model(config: TrainConfig, env: H2dfVecEnv) -> PPO | TD3:
     """The SB3 model of ``config.algo`` on ``env``, on the CPU."""
-    shared = {"learning_rate": config.learning_rate, "gamma": config.gamma, "seed": config.seed, "device": "cpu",
-              "tensorboard_log": None if tensorboard_dir is None else str(tensorboard_dir)}
+    shared = {"learning_rate": config.learning_rate, "gamma": config.gamma, "seed": config.seed, "device": "cpu"}
     if config.algo == "ppo":
         p = config.ppo
         return PPO("MlpPolicy", env, n_steps=p.n_steps, batch_size=p.batch_size, n_epochs=p.n_epochs,
@@ -341,6 +342,16 @@ def check_tensorboard() -> None:
                                   "in RUN_DIR/learning_curve.json and .png either way")
 
 
+def sb3_logger(run_dir: pathlib.Path, tensorboard: bool) -> Logger:
+    """SB3's logger for a run: its statistics of each update in ``RUN_DIR/sb3_progress.csv``, with ``tensorboard``
+    also in ``RUN_DIR/tensorboard/``; nothing on the screen (the progress bar is there) and nothing outside the run
+    directory (SB3's own logger makes a folder in the system's temporary directory for every run)."""
+    formats = [CSVOutputFormat(str(run_dir / "sb3_progress.csv"))]
+    if tensorboard:
+        formats.append(TensorBoardOutputFormat(str(run_dir / "tensorboard")))
+    return Logger(folder=str(run_dir), output_formats=formats)
+
+
 def train_agent(plant: str | pathlib.Path, config: TrainConfig, run_dir: str | pathlib.Path,
                 tensorboard: bool = False, on_evaluation: Callable[[dict], None] | None = None) -> dict:
     """Train ``config.algo`` on the GRU plant artifact ``plant`` and write the run directory; return its metrics.
@@ -364,13 +375,14 @@ def train_agent(plant: str | pathlib.Path, config: TrainConfig, run_dir: str | p
     env = H2dfVecEnv(config.n_envs, plants, config.env, observer=model_plant)   # all made before the run directory
     env.seed(config.seed)
     evaluator = Evaluator(model_plant, config)
-    model = make_model(config, env, run_dir / "tensorboard" if tensorboard else None)
+    model = make_model(config, env)
     run_dir.mkdir(parents=True)
+    model.set_logger(sb3_logger(run_dir, tensorboard))
     monitor = TrainingMonitor(evaluator, config, run_dir / "best_model.zip", on_evaluation)
     checkpoints = CheckpointCallback(max(config.checkpoint_every // config.n_envs, 1), str(run_dir / "checkpoints"),
                                      name_prefix=config.algo)
     began = time.perf_counter()
-    model.learn(config.total_timesteps, callback=[monitor, checkpoints], tb_log_name=config.algo)
+    model.learn(config.total_timesteps, callback=[monitor, checkpoints])
     training_s = time.perf_counter() - began
     model.save(run_dir / "sb3_model.zip")
 
