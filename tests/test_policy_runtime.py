@@ -137,7 +137,7 @@ def test_export_equals_sb3_deterministic_predict(plant_dir, tmp_path, algo, augm
     from h2df_training.policy_export import actor_modules, export_policy
 
     env = H2dfVecEnv(4, plant_dir, EnvConfig(augment=augment))
-    model = make_model(TrainConfig(algo=algo, n_envs=4), env, None)
+    model = make_model(TrainConfig(algo=algo, n_envs=4), env)
     with torch.no_grad():   # weights far from the initial ones, so that tanh and the clip to [-1, 1] saturate
         for module in actor_modules(model):
             for parameter in module.parameters():

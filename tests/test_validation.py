@@ -30,7 +30,7 @@ CYCLES = 150
 def policy_dir(plant_dir, tmp_path_factory):
     """An (untrained) PPO policy with state augmentation, exported for the published plant."""
     env = H2dfVecEnv(2, plant_dir)
-    model = make_model(TrainConfig(algo="ppo", n_envs=2), env, None)
+    model = make_model(TrainConfig(algo="ppo", n_envs=2), env)
     trained_on = {"path": str(plant_dir), "sha256": plant_sha256(plant_dir)}
     return export_policy(model, tmp_path_factory.mktemp("policy") / "policy", env.observation_names,
                          *observation_scaling(True), trained_on, {})
