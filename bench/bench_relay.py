@@ -5,11 +5,16 @@ publishing one engine cycle of 16 floats and waiting for its answer, the
 agents (as many as the graph's cascade has, three; one with ``--agents 1``) answering each cycle with a candidate,
 a selector waiting for the cycle and every candidate and answering the
 source, and a recorder subscribed to all three topics. Reliable QoS, depth
-50, as the graph's cycle topics (``h2df_common.graph.CYCLE_QOS``), each endpoint made as the graph's are
+50, as the graph's cycle topics (``h2df_common.graph.CYCLE_QOS``), the recorder's queues 1,000 deep as the graph's
+recorder has them (``h2df_bringup.recorder_node.RECORDER_QOS``: it is not part of the lockstep and may fall behind),
+each endpoint made as the graph's are
 (``h2df_common.graph.create_publisher``: without rclpy's default event handlers), each node on the graph's
 executor spun as ``run_node`` spins the graph's (``h2df_common.graph.prepare_to_spin``, then ``spin_once()``).
-Each relay runs its cycles after 50 warm-up cycles and reports the cycles per second between its first and last
-timed cycle, and whether the recorder heard every cycle on every topic.
+The source sends its first cycle once the recorder has heard every publisher of its topics for
+``START_SETTLE_S``, as the graph's start gate holds it (without that, 2 of 60 quick relays lost the first 155 and
+145 timed answers of the selector: its publisher and the recorder had not found each other yet). Each relay runs its
+cycles after 50 warm-up cycles and reports the cycles per second between its first and last timed cycle, and
+whether the recorder heard every cycle on every topic.
 
 What runs, with the graph's agents and with one: ``h2df``, the executor the
 graph's nodes spin (``h2df_common.executor.LeanExecutor``), rclpy's
@@ -66,6 +71,8 @@ graph's rate."""
 STOP = -1.0
 """The index that ends the relay: each node passes it on and ends."""
 TOPICS = ("cycle", "candidate", "actuation")
+READY_TOPIC = "recorder_ready"
+"""The recorder's word to the source that it hears every publisher (as the graph's recorder says so on /diagnostics)."""
 GRAPH_AGENTS = len(SelectorConfig().agents)
 """The agents of the graph's cascade (the selector's default): the relay the graph is a ratio to has as many."""
 
@@ -99,8 +106,9 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
     """Run one node of the relay until the stop index passed through it; the source and the recorder write what
     they measured as JSON to ``out``."""
     import rclpy
-    from h2df_common.graph import (ACK_TIMEOUT_S, WAKE_S, create_publisher, create_subscription, prepare_to_spin,
-                                   wait_for_acks)
+    from h2df_common.graph import (ACK_TIMEOUT_S, START_CHECK_S, START_SETTLE_S, WAKE_S, create_publisher,
+                                   create_subscription, prepare_to_spin, wait_for_acks)
+    from h2df_bringup.recorder_node import RECORDER_QOS
     from h2df_common.graph import CYCLE_QOS as qos   # the graph's cycle topics' QoS
     from std_msgs.msg import Float64MultiArray
 
@@ -113,7 +121,8 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
 
     if role == "source":
         publisher = create_publisher(node, Float64MultiArray, "cycle", qos)
-        state = {"next": 0, "sent_s": 0.0, "start_s": None, "resent": 0, "started": False, "stalled_at": None}
+        state = {"next": 0, "sent_s": 0.0, "start_s": None, "resent": 0, "started": False, "stalled_at": None,
+                 "recorder_ready": False}
         total = WARMUP_CYCLES + cycles
 
         def send(cycle: float) -> None:
@@ -138,7 +147,8 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
 
         def on_timer() -> None:
             listening = publisher.get_subscription_count() >= agents + 2   # agents, selector, recorder
-            if not state["started"] and listening and node.count_publishers("actuation") >= 1:
+            if (not state["started"] and listening and node.count_publishers("actuation") >= 1
+                    and state["recorder_ready"]):
                 state["started"] = True
                 send(0.0)
             elif (state["started"] and state["next"] < WARMUP_CYCLES
@@ -151,7 +161,11 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
                 state["seconds"] = state["sent_s"] - state["start_s"]
                 send(STOP)
 
+        def on_recorder_ready(_msg: Float64MultiArray) -> None:
+            state["recorder_ready"] = True
+
         create_subscription(node, Float64MultiArray, "actuation", on_actuation, qos)
+        create_subscription(node, Float64MultiArray, READY_TOPIC, on_recorder_ready, qos)
         node.create_timer(0.05, on_timer)
     elif role == "agent":
         publisher = create_publisher(node, Float64MultiArray, "candidate", qos)
@@ -181,9 +195,21 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
     else:   # recorder
         seen = {topic: set() for topic in TOPICS}
         stops: set[str] = set()
+        ready = create_publisher(node, Float64MultiArray, READY_TOPIC, qos)
+        heard_all_since: list[float] = []   # when its subscriptions last came to hear every publisher
+
+        def on_start_check() -> None:   # until the first cycle came: ready once it heard everyone for a while
+            publishers = {topic: subscriptions[topic].get_publisher_count() for topic in TOPICS}
+            if publishers != {"cycle": 1, "candidate": agents, "actuation": 1}:
+                heard_all_since.clear()
+            elif not heard_all_since:
+                heard_all_since.append(time.monotonic())
+            elif time.monotonic() - heard_all_since[0] >= START_SETTLE_S:
+                ready.publish(message([1.0]))
 
         def recorder_callback(topic: str):
             def on_message(msg: Float64MultiArray) -> None:
+                start_check.cancel()
                 if msg.data[0] == STOP:
                     stops.add(topic)
                     if len(stops) == len(TOPICS):
@@ -192,8 +218,9 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
                     seen[topic].add(msg.data[0])
             return on_message
 
-        for topic in TOPICS:
-            create_subscription(node, Float64MultiArray, topic, recorder_callback(topic), qos)
+        subscriptions = {topic: create_subscription(node, Float64MultiArray, topic, recorder_callback(topic),
+                                                    RECORDER_QOS) for topic in TOPICS}
+        start_check = node.create_timer(START_CHECK_S, on_start_check)
 
     # The graph's executor and rclpy's single-threaded one spin as h2df_common.graph.run_node spins. The others wait
     # with spin_once's timeout: on the wake-up timer of prepare_to_spin every process of an EventsExecutor relay
