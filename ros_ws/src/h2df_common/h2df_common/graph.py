@@ -282,7 +282,7 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     counters whenever the last of the periodic ones came. The node then waits
     until its subscribers acknowledged what it published (at most
     :data:`ACK_TIMEOUT_S`), with ``drain`` takes the messages already on their
-    way to it until none came for :data:`DRAIN_QUIET_S` (at most
+    way to it, its timers stopped, until none came for :data:`DRAIN_QUIET_S` (at most
     :data:`DRAIN_LIMIT_S`; the recorder), and ``release`` finishes what the
     node holds (the recorder closes its bag); the process then exits 0,
     without a traceback, and without tearing its DDS participant down: Fast
@@ -382,9 +382,13 @@ def wait_for_acks(node: Node, timeout_s: float) -> None:
 
 def _settle(node: Node, executor: LeanExecutor | None) -> None:
     """After a stop signal: the node's publishers acknowledged, and with an ``executor`` the messages on their way
-    to the node taken (see :func:`run_node`)."""
+    to the node taken (see :func:`run_node`), none of its timers run meanwhile."""
     wait_for_acks(node, ACK_TIMEOUT_S)
+    if executor is None:
+        return
+    for timer in node.timers:   # a timer is no message: the recorder's, every 0.1 s, kept each drain to its limit
+        timer.cancel()
     end_s = time.monotonic() + DRAIN_LIMIT_S
-    while executor is not None and time.monotonic() < end_s:
+    while time.monotonic() < end_s:
         if not executor.run_ready(timeout_sec=DRAIN_QUIET_S):
             return
