@@ -106,9 +106,9 @@ def run_role(role: str, agents: int, cycles: int, executor_name: str, index: int
     """Run one node of the relay until the stop index passed through it; the source and the recorder write what
     they measured as JSON to ``out``."""
     import rclpy
+    from h2df_bringup.recorder_node import RECORDER_QOS
     from h2df_common.graph import (ACK_TIMEOUT_S, START_CHECK_S, START_SETTLE_S, WAKE_S, create_publisher,
                                    create_subscription, prepare_to_spin, wait_for_acks)
-    from h2df_bringup.recorder_node import RECORDER_QOS
     from h2df_common.graph import CYCLE_QOS as qos   # the graph's cycle topics' QoS
     from std_msgs.msg import Float64MultiArray
 
