@@ -16,7 +16,7 @@ from rclpy.node import Node
 from std_msgs.msg import Int32
 
 from h2df_common.executor import LeanExecutor
-from h2df_common.graph import CYCLE_QOS, DRAIN_LIMIT_S, DRAIN_QUIET_S, _settle, create_subscription
+from h2df_common.graph import CYCLE_QOS, DRAIN_QUIET_S, _settle, create_subscription
 
 
 @pytest.fixture
@@ -182,7 +182,7 @@ def test_an_entity_made_by_another_thread_while_the_executor_gathers_is_served(c
 
 
 def test_a_stopping_node_drains_what_is_on_its_way_and_ends_once_no_message_comes_though_it_has_timers(
-        node, executor):
+        node, executor, monkeypatch):
     received, ticks = [], []
     node.create_subscription(Int32, "/test_lean_executor/drained", lambda m: received.append(m.data), CYCLE_QOS)
     publisher = node.create_publisher(Int32, "/test_lean_executor/drained", CYCLE_QOS)
@@ -190,8 +190,16 @@ def test_a_stopping_node_drains_what_is_on_its_way_and_ends_once_no_message_come
     assert spin_until(executor, lambda: publisher.get_subscription_count() == 1 and len(ticks) > 0)
     for k in range(20):
         publisher.publish(Int32(data=k))
+    ran_per_wait = []   # the callbacks each of the drain's waits ran
+    run_ready = executor.run_ready
+
+    def counted_run_ready(**kwargs) -> int:
+        ran_per_wait.append(run_ready(**kwargs))
+        return ran_per_wait[-1]
+
+    monkeypatch.setattr(executor, "run_ready", counted_run_ready)
     began = time.monotonic()
     _settle(node, executor)   # what run_node does after a stop signal, with drain (the recorder)
     assert received == list(range(20))
     assert [t for t in ticks if t >= began] == []   # no timer ran while it drained,
-    assert time.monotonic() - began < DRAIN_LIMIT_S   # so the drain ended when it was quiet, not at its limit
+    assert ran_per_wait[-1] == 0   # so the drain ended on a quiet wait, not at its limit
