@@ -24,6 +24,7 @@ from h2df_msgs.msg import Actuation, EngineCycle, LoadReference
 from h2df_common import signals
 from h2df_common.diagnostics import values_of
 from h2df_common.graph import ACTUATION_TOPIC, CYCLE_QOS, DIAGNOSTICS_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
+from rclpy.duration import Duration
 
 from h2df_mabx_bridge import bridge_node, virtual_mabx
 from h2df_mabx_bridge.codec import ActuationCommand, CycleReport, Heartbeat, Mode, Role, encode
@@ -245,15 +246,27 @@ class ClosedLoop:
         """Latest status by name: (when it arrived, its values)."""
         self.bridge_history: list[tuple[bytes, str, int]] = []
         """Every bridge status: (level, message, engine cycles received by then)."""
-        self._actuations = self.node.create_publisher(Actuation, ACTUATION_TOPIC, CYCLE_QOS)
+        self.answer_delays_s: dict[int, float] = {}
+        """How long the answer to a cycle waits (cycle -> s; none for a cycle not named)."""
+        self.due: list[tuple[float, Actuation]] = []
+        """Answers not published yet: (when, answer)."""
+        self.actuations = self.node.create_publisher(Actuation, ACTUATION_TOPIC, CYCLE_QOS)
         self.node.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, self._on_cycle, CYCLE_QOS)
         self.node.create_subscription(LoadReference, REFERENCE_TOPIC, self.references.append, CYCLE_QOS)
         self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, 50)
 
     def _on_cycle(self, cycle: EngineCycle) -> None:
         self.cycles.append(cycle)
-        self._actuations.publish(Actuation(cycle=cycle.cycle + 1, answers_cycle=cycle.cycle,
-                                           **dict(zip(signals.ACTUATOR_FIELDS, COMMANDED.tolist()))))
+        answer = Actuation(cycle=cycle.cycle + 1, answers_cycle=cycle.cycle,
+                           **dict(zip(signals.ACTUATOR_FIELDS, COMMANDED.tolist())))
+        self.due.append((time.monotonic() + self.answer_delays_s.get(cycle.cycle, 0.0), answer))
+        self._publish_due()
+
+    def _publish_due(self) -> None:
+        now = time.monotonic()
+        for due in [due for due in self.due if due[0] <= now]:
+            self.actuations.publish(due[1])
+            self.due.remove(due)
 
     def _on_diagnostics(self, array: DiagnosticArray) -> None:
         status = array.status[0]
@@ -262,7 +275,8 @@ class ClosedLoop:
             self.bridge_history.append((status.level, status.message, len(self.cycles)))
 
     def spin(self) -> None:
-        rclpy.spin_once(self.node, timeout_sec=0.05)
+        rclpy.spin_once(self.node, timeout_sec=0.005 if self.due else 0.05)
+        self._publish_due()
 
     def status(self, name: str) -> dict[str, str]:
         return self.diagnostics.get(name, (0.0, {}))[1]
@@ -392,6 +406,25 @@ def test_a_silent_mabx_is_a_fault_announced_and_nothing_stale_is_forwarded(loop,
     errors = [(message, seen) for level, message, seen in loop.bridge_history if level == DiagnosticStatus.ERROR]
     assert errors and all("silent" in message for message, _ in errors)
     assert all(loop.cycles[seen - 1].cycle == 59 for _, seen in errors)  # nothing forwarded while silent
+
+
+@pytest.mark.graph
+def test_a_bridge_that_forwarded_its_cycles_sends_the_answer_to_the_last_before_it_exits(loop, tmp_path):
+    # Else the answer never reaches the MABX, and its writer (the selector) waits, to stop, for a reader that is gone.
+    cycles, mabx_port = 40, free_udp_port()
+    loop.answer_delays_s[cycles - 1] = 0.02   # well inside the engine cycle the bridge waits for it
+    logs = f"see {tmp_path}/virtual_mabx.log and {tmp_path}/bridge_node.log"
+    with ros_run("h2df_mabx_bridge", "virtual_mabx", {"port": mabx_port, "clock": "lockstep", "cycles": 2 * cycles,
+                                                      "deadline_s": 0.3, "idle_when_finished": True}, tmp_path):
+        assert wait_until(lambda: virtual_mabx.DIAGNOSTIC_NAME in loop.diagnostics, 60.0, loop.spin), logs
+        with ros_run("h2df_mabx_bridge", "bridge_node", {"mabx_port": mabx_port, "n_cycles": cycles},
+                     tmp_path) as bridge:
+            assert wait_until(lambda: bridge.poll() is not None, 60.0, loop.spin), logs
+        assert bridge.returncode == 0, logs
+        assert loop.actuations.wait_for_all_acked(Duration(seconds=0.5))
+        assert wait_until(lambda: counters(loop.status(bridge_node.DIAGNOSTIC_NAME)).get("commands_sent") == cycles,
+                          2.0, loop.spin), loop.status(bridge_node.DIAGNOSTIC_NAME)
+    assert loop.numbers() == list(range(cycles))
 
 
 @pytest.mark.skipif(not EPHEMERAL_PORTS.exists(), reason="the system's own port range is known on Linux only")

@@ -9,7 +9,7 @@ import sys
 import xml.etree.ElementTree as ElementTree
 
 import pytest
-from h2df_common.dds import FAST_DDS, NETWORK_PROFILE, PROFILE, loopback_environment
+from h2df_common.dds import FAST_DDS, NETWORK_PROFILE, PROFILE, WRITER_HEARTBEAT_S, loopback_environment
 
 NS = {"p": "http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles"}
 
@@ -39,6 +39,14 @@ def test_both_profiles_drop_a_silent_participant_after_2_s(path):
     assert int(config.find("p:leaseDuration/p:sec", NS).text) == 2
     announcement = config.find("p:leaseAnnouncement", NS)
     assert int(announcement.find("p:sec", NS).text) + int(announcement.find("p:nanosec", NS).text) / 1e9 == 0.5
+
+
+def test_a_writer_asks_its_readers_as_often_as_a_finishing_source_counts_on():
+    # h2df_common.graph.finish stays two heartbeats after it took its last message, for its readers to acknowledge it
+    (writer,) = profile(PROFILE).findall("p:data_writer", NS)
+    assert writer.get("is_default_profile") == "true"
+    period = writer.find("p:times/p:heartbeatPeriod", NS)
+    assert int(period.find("p:sec", NS).text) + int(period.find("p:nanosec", NS).text) / 1e9 == WRITER_HEARTBEAT_S
 
 
 def test_fast_dds_takes_the_profile_as_it_is_and_another_middleware_gets_localhost():

@@ -4,6 +4,7 @@ its deadline fallback, replay mode, and refusal of bad input before anything is 
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -13,6 +14,7 @@ from h2df_common import signals
 from h2df_common.bag import BagWriter
 from h2df_common.msgtypes import message_class
 from h2df_common.graph import ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC
+from rclpy.duration import Duration
 
 from ros_processes import ros_run, wait_until
 
@@ -20,13 +22,16 @@ pytestmark = pytest.mark.graph
 
 
 class LoopPartner:
-    """The other end of the loop: records every EngineCycle and answers cycle k with an Actuation for k+1."""
+    """The other end of the loop: records every EngineCycle and answers cycle k with an Actuation for k+1, after
+    ``delay_s(k)`` seconds."""
 
-    def __init__(self, actuation_for):
+    def __init__(self, actuation_for, delay_s=lambda cycle: 0.0):
         rclpy.init()
         self.node = rclpy.create_node("test_plant_partner")
         self.cycles: list[EngineCycle] = []
         self.actuation_for = actuation_for
+        self.delay_s = delay_s
+        self.due: list[tuple[float, Actuation]] = []
         self.publisher = self.node.create_publisher(Actuation, ACTUATION_TOPIC, CYCLE_QOS)
         self.node.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, self._on_cycle, CYCLE_QOS)
 
@@ -37,10 +42,18 @@ class LoopPartner:
             message = Actuation(cycle=cycle.cycle + 1, answers_cycle=cycle.cycle, source=Actuation.SOURCE_AGENT)
             for name, value in zip(signals.ACTUATOR_FIELDS, u):
                 setattr(message, name, float(value))
-            self.publisher.publish(message)
+            self.due.append((time.monotonic() + self.delay_s(cycle.cycle), message))
+            self._publish_due()
+
+    def _publish_due(self) -> None:
+        now = time.monotonic()
+        for due in [due for due in self.due if due[0] <= now]:
+            self.publisher.publish(due[1])
+            self.due.remove(due)
 
     def spin(self) -> None:
-        rclpy.spin_once(self.node, timeout_sec=0.05)
+        rclpy.spin_once(self.node, timeout_sec=0.01 if self.due else 0.05)
+        self._publish_due()
 
     def close(self) -> None:
         self.node.destroy_node()
@@ -82,6 +95,23 @@ def test_gru_lockstep_applies_each_actuation_in_its_cycle(plant_dir, tmp_path):
     assert np.all((imep > 1.0) & (imep < 12.0))
     assert np.corrcoef(imep[10:], diesel[10:])[0, 1] > 0.8   # more diesel, more load
     assert all(c.source == EngineCycle.SOURCE_GRU_PLANT for c in cycles)
+
+
+def test_the_plant_takes_the_answer_to_its_last_cycle_before_it_exits(plant_dir, tmp_path):
+    # Else the answer's writer (the selector) waits for the acknowledgement of a reader that is gone, until the
+    # plant's lease ends, to stop.
+    cycles, delay_s = 30, 0.2
+    partner = LoopPartner(sweep, lambda cycle: delay_s if cycle == cycles - 1 else 0.0)
+    parameters = {"plant": str(plant_dir), "clock": "lockstep", "deadline_s": 2.0, "n_cycles": cycles}
+    try:
+        with ros_run("h2df_plant", "plant_node", parameters, tmp_path) as process:
+            assert wait_until(lambda: process.poll() is not None, 60.0, partner.spin)
+        assert process.returncode == 0 and [c.cycle for c in partner.cycles] == list(range(cycles))
+        assert not partner.due
+        # well inside the plant's lease (2 s, a reader gone is dropped 1.5 to 2 s after its last announcement)
+        assert partner.publisher.wait_for_all_acked(Duration(seconds=0.5))
+    finally:
+        partner.close()
 
 
 def test_gru_lockstep_holds_the_last_actuation_after_a_missed_deadline(plant_dir, tmp_path):

@@ -408,7 +408,7 @@ def test_the_bag_ends_with_every_nodes_final_counters(virtual_mabx):
     assert int(last[VIRTUAL_MABX_STATUS]["cycles"]) == CYCLES
     assert int(last[VIRTUAL_MABX_STATUS]["commands_applied"]) == CYCLES - 1   # every cycle after the first
     assert int(last[LINK_STATUS]["accepted"]) == CYCLES
-    assert int(last[LINK_STATUS]["commands_sent"]) == CYCLES - 1   # it stops before answering its last cycle
+    assert int(last[LINK_STATUS]["commands_sent"]) == CYCLES   # its last cycle answered too, then it stops
 
 
 @pytest.mark.graph

@@ -29,6 +29,7 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.signals import SignalHandlerOptions
 from rclpy.timer import Timer
 
+from h2df_common.dds import WRITER_HEARTBEAT_S
 from h2df_common.diagnostics import Health, values_of
 from h2df_common.executor import LeanExecutor
 from h2df_common.recorder_status import DIAGNOSTIC_NAME as RECORDER_DIAGNOSTIC_NAME
@@ -367,9 +368,11 @@ def _no_work() -> None:
 
 def finish(node: Node) -> None:
     """End a source that ran its cycles: once its subscribers acknowledged what it published (reliable QoS; at most
-    :data:`ACK_TIMEOUT_S`), shut its context down, which ends :func:`run_node` with exit status 0. Callable
-    from any thread."""
+    :data:`ACK_TIMEOUT_S`) and the writers it took from could ask it what it received (two of their heartbeats), so
+    that none of them waits for a reader that is gone when it stops (until the node's lease ends), shut its context
+    down, which ends :func:`run_node` with exit status 0. Callable from any thread."""
     wait_for_acks(node, ACK_TIMEOUT_S)
+    time.sleep(2 * WRITER_HEARTBEAT_S)
     node.context.try_shutdown()
 
 

@@ -4,7 +4,8 @@
 ``mabx_port``, ``local_address``, ``local_port``, ``timeout_s``, ``deadline_s``
 and ``heartbeat_period_s`` (declared and described below), ``n_cycles`` (stop
 after forwarding the report of this many cycles from the first one, counted by
-the MABX's cycle counter, then exit with status 0; 0: run until stopped), and
+the MABX's cycle counter, then exit with status 0, once the answer to that cycle went to the MABX or one engine
+cycle passed; 0: run until stopped), and
 ``min_subscribers``, ``wait_for_recorder``, ``start_timeout_s``: nothing is
 forwarded, and no heartbeat (which starts a virtual MABX) sent, until the
 graph is ready (:class:`h2df_common.graph.StartGate`).
@@ -92,6 +93,8 @@ class BridgeNode(Node):
         check_parameters(self)
         self._last_cycle: int | None = None
         """The cycle whose report ends the run (with ``n_cycles``), once the first one is known."""
+        self._last_answered = threading.Event()
+        """Set once the actuation answering the last cycle was sent."""
         self._core = BridgeCore(config)
         self._cycles = create_publisher(self, EngineCycle, ENGINE_CYCLE_TOPIC, CYCLE_QOS)
         self._references = create_publisher(self, LoadReference, REFERENCE_TOPIC, CYCLE_QOS)
@@ -115,6 +118,8 @@ class BridgeNode(Node):
         except CodecError as error:
             self.get_logger().warning(f"actuation for cycle {actuation.cycle} not sent: {error}",
                                       throttle_duration_sec=1.0)
+        if self._last_cycle is not None and actuation.answers_cycle >= self._last_cycle:
+            self._last_answered.set()
 
     def _serve(self) -> None:
         """The receive thread: the core's loop, publishing what it passes on."""
@@ -126,17 +131,20 @@ class BridgeNode(Node):
             # Ctrl-C shut the context down while this thread published: the node is going away.
 
     def _publish_cycle(self, report: CycleReport) -> None:
+        if self._n_cycles and self._last_cycle is None:
+            self._last_cycle = report.cycle + self._n_cycles - 1
         cycle, reference = cycle_messages(report, self.get_clock().now().to_msg())
         self._cycles.publish(cycle)
         if reference is not None:
             self._references.publish(reference)
-        if self._n_cycles and self._last_cycle is None:
-            self._last_cycle = report.cycle + self._n_cycles - 1
         if self._last_cycle is not None and report.cycle >= self._last_cycle:
             self._finish()
 
     def _finish(self) -> None:
-        """The last cycle is out: every subscriber acknowledged it, the receive loop ends, the node shuts down."""
+        """The last cycle is out: its answer is taken (for at most one engine cycle; its writer is then not left
+        waiting for an acknowledgement from a reader that is gone), every subscriber acknowledged the cycle, the
+        receive loop ends, the node shuts down."""
+        self._last_answered.wait(signals.CYCLE_TIME_S)
         self.get_logger().info(f"forwarded cycle {self._last_cycle}, the last of {self._n_cycles}; done")
         self._stop.set()
         self.publish_status()

@@ -14,7 +14,11 @@
 - ``noise_std``: standard deviation of measurement noise on [IMEP, NOx, soot,
   MPRR] in message units (gru mode), ``seed`` its seed.
 - ``n_cycles``: stop after this many cycles (0: run until stopped); the node
-  then exits with status 0.
+  then exits with status 0, once the answer to its last cycle came (the
+  actuation for the cycle after it, which it does not run) or that cycle's
+  time passed (lockstep: ``deadline_s``; real time: one tick), so that the
+  one who answered is not left waiting for its acknowledgement (a replay ends
+  the same way, at the cycle the bag does not have).
 - ``min_subscribers``, ``wait_for_recorder``, ``start_timeout_s``: the first
   cycle waits until this many subscribers listen to ``h2df/engine_cycle`` and,
   with ``wait_for_recorder`` (``config/rig.yaml`` sets it), until the recorder
@@ -135,11 +139,20 @@ class PlantNode(Node):
     def _on_tick(self) -> None:
         """Real time: the cycle ends now. Lockstep: the deadline passed without an actuation."""
         u = self._take_pending()
-        if u is None and self._last_cycle is not None:
+        if u is None and self._last_cycle is not None and not self._ran_all_cycles():
             self._fallback_cycles += 1
         self._run_cycle(u)
 
+    def _ran_all_cycles(self) -> bool:
+        return bool(self._n_cycles) and self._published >= self._n_cycles
+
     def _run_cycle(self, u: np.ndarray | None) -> None:
+        """Run the next cycle with the actuation ``u`` (``None``: hold the last one) and publish it; after the
+        last cycle (``n_cycles`` run, or the bag's end) finish instead."""
+        if self._ran_all_cycles():
+            self.get_logger().info(f"published {self._published} cycles; done")
+            self._finish()
+            return
         if u is not None and not np.all(np.isfinite(u)):
             self.get_logger().warning(f"non-finite actuation {u} ignored; holding the last one")
             self._ignored_actuations += 1
@@ -153,9 +166,6 @@ class PlantNode(Node):
                                                      self.get_clock().now().to_msg()))
         self._last_cycle = record.cycle
         self._published += 1
-        if self._n_cycles and self._published >= self._n_cycles:
-            self.get_logger().info(f"published {self._published} cycles; done")
-            self._finish()
 
     def _finish(self) -> None:
         self.publish_status()
