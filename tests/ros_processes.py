@@ -22,3 +22,22 @@ def wait_until(condition: Callable[[], bool], timeout_s: float, spin: Callable[[
         else:
             time.sleep(0.01)
     return condition()
+
+
+class LatePublisher:
+    """A publisher whose messages may wait: each goes out at the first :meth:`publish_due` after its delay passed."""
+
+    def __init__(self, publisher) -> None:
+        self.publisher = publisher
+        self.waiting: list[tuple[float, object]] = []
+        """Messages not published yet: (when each is due, the message)."""
+
+    def publish(self, message, delay_s: float = 0.0) -> None:
+        self.waiting.append((time.monotonic() + delay_s, message))
+        self.publish_due()
+
+    def publish_due(self) -> None:
+        now = time.monotonic()
+        for entry in [entry for entry in self.waiting if entry[0] <= now]:
+            self.publisher.publish(entry[1])
+            self.waiting.remove(entry)

@@ -30,7 +30,7 @@ from h2df_mabx_bridge import bridge_node, virtual_mabx
 from h2df_mabx_bridge.codec import ActuationCommand, CycleReport, Heartbeat, Mode, Role, encode
 from h2df_mabx_bridge.link import LinkConfig, ReceiveLink
 from h2df_mabx_bridge.mabx_server import VirtualMabx, VirtualMabxConfig
-from ros_processes import free_udp_port, ros_run, wait_until
+from ros_processes import LatePublisher, free_udp_port, ros_run, wait_until
 
 COMMANDED = np.array([0.40, 1100.0, -1.0, 3.0])
 """What the host commands in these tests: inside the bounds, different from the base calibration."""
@@ -248,9 +248,7 @@ class ClosedLoop:
         """Every bridge status: (level, message, engine cycles received by then)."""
         self.answer_delays_s: dict[int, float] = {}
         """How long the answer to a cycle waits (cycle -> s; none for a cycle not named)."""
-        self.due: list[tuple[float, Actuation]] = []
-        """Answers not published yet: (when, answer)."""
-        self.actuations = self.node.create_publisher(Actuation, ACTUATION_TOPIC, CYCLE_QOS)
+        self.answers = LatePublisher(self.node.create_publisher(Actuation, ACTUATION_TOPIC, CYCLE_QOS))
         self.node.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, self._on_cycle, CYCLE_QOS)
         self.node.create_subscription(LoadReference, REFERENCE_TOPIC, self.references.append, CYCLE_QOS)
         self.node.create_subscription(DiagnosticArray, DIAGNOSTICS_TOPIC, self._on_diagnostics, 50)
@@ -259,14 +257,7 @@ class ClosedLoop:
         self.cycles.append(cycle)
         answer = Actuation(cycle=cycle.cycle + 1, answers_cycle=cycle.cycle,
                            **dict(zip(signals.ACTUATOR_FIELDS, COMMANDED.tolist())))
-        self.due.append((time.monotonic() + self.answer_delays_s.get(cycle.cycle, 0.0), answer))
-        self._publish_due()
-
-    def _publish_due(self) -> None:
-        now = time.monotonic()
-        for due in [due for due in self.due if due[0] <= now]:
-            self.actuations.publish(due[1])
-            self.due.remove(due)
+        self.answers.publish(answer, self.answer_delays_s.get(cycle.cycle, 0.0))
 
     def _on_diagnostics(self, array: DiagnosticArray) -> None:
         status = array.status[0]
@@ -275,8 +266,8 @@ class ClosedLoop:
             self.bridge_history.append((status.level, status.message, len(self.cycles)))
 
     def spin(self) -> None:
-        rclpy.spin_once(self.node, timeout_sec=0.005 if self.due else 0.05)
-        self._publish_due()
+        rclpy.spin_once(self.node, timeout_sec=0.005 if self.answers.waiting else 0.05)
+        self.answers.publish_due()
 
     def status(self, name: str) -> dict[str, str]:
         return self.diagnostics.get(name, (0.0, {}))[1]
@@ -421,7 +412,7 @@ def test_a_bridge_that_forwarded_its_cycles_sends_the_answer_to_the_last_before_
                      tmp_path) as bridge:
             assert wait_until(lambda: bridge.poll() is not None, 60.0, loop.spin), logs
         assert bridge.returncode == 0, logs
-        assert loop.actuations.wait_for_all_acked(Duration(seconds=0.5))
+        assert loop.answers.publisher.wait_for_all_acked(Duration(seconds=0.5))
         assert wait_until(lambda: counters(loop.status(bridge_node.DIAGNOSTIC_NAME)).get("commands_sent") == cycles,
                           2.0, loop.spin), loop.status(bridge_node.DIAGNOSTIC_NAME)
     assert loop.numbers() == list(range(cycles))

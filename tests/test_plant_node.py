@@ -4,7 +4,6 @@ its deadline fallback, replay mode, and refusal of bad input before anything is 
 from __future__ import annotations
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -16,7 +15,7 @@ from h2df_common.msgtypes import message_class
 from h2df_common.graph import ACTUATION_TOPIC, CYCLE_QOS, ENGINE_CYCLE_TOPIC
 from rclpy.duration import Duration
 
-from ros_processes import ros_run, wait_until
+from ros_processes import LatePublisher, ros_run, wait_until
 
 pytestmark = pytest.mark.graph
 
@@ -31,8 +30,7 @@ class LoopPartner:
         self.cycles: list[EngineCycle] = []
         self.actuation_for = actuation_for
         self.delay_s = delay_s
-        self.due: list[tuple[float, Actuation]] = []
-        self.publisher = self.node.create_publisher(Actuation, ACTUATION_TOPIC, CYCLE_QOS)
+        self.answers = LatePublisher(self.node.create_publisher(Actuation, ACTUATION_TOPIC, CYCLE_QOS))
         self.node.create_subscription(EngineCycle, ENGINE_CYCLE_TOPIC, self._on_cycle, CYCLE_QOS)
 
     def _on_cycle(self, cycle: EngineCycle) -> None:
@@ -42,18 +40,11 @@ class LoopPartner:
             message = Actuation(cycle=cycle.cycle + 1, answers_cycle=cycle.cycle, source=Actuation.SOURCE_AGENT)
             for name, value in zip(signals.ACTUATOR_FIELDS, u):
                 setattr(message, name, float(value))
-            self.due.append((time.monotonic() + self.delay_s(cycle.cycle), message))
-            self._publish_due()
-
-    def _publish_due(self) -> None:
-        now = time.monotonic()
-        for due in [due for due in self.due if due[0] <= now]:
-            self.publisher.publish(due[1])
-            self.due.remove(due)
+            self.answers.publish(message, self.delay_s(cycle.cycle))
 
     def spin(self) -> None:
-        rclpy.spin_once(self.node, timeout_sec=0.01 if self.due else 0.05)
-        self._publish_due()
+        rclpy.spin_once(self.node, timeout_sec=0.005 if self.answers.waiting else 0.05)
+        self.answers.publish_due()
 
     def close(self) -> None:
         self.node.destroy_node()
@@ -107,9 +98,9 @@ def test_the_plant_takes_the_answer_to_its_last_cycle_before_it_exits(plant_dir,
         with ros_run("h2df_plant", "plant_node", parameters, tmp_path) as process:
             assert wait_until(lambda: process.poll() is not None, 60.0, partner.spin)
         assert process.returncode == 0 and [c.cycle for c in partner.cycles] == list(range(cycles))
-        assert not partner.due
+        assert not partner.answers.waiting
         # well inside the plant's lease (2 s, a reader gone is dropped 1.5 to 2 s after its last announcement)
-        assert partner.publisher.wait_for_all_acked(Duration(seconds=0.5))
+        assert partner.answers.publisher.wait_for_all_acked(Duration(seconds=0.5))
     finally:
         partner.close()
 
