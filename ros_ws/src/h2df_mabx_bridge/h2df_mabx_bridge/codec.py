@@ -30,6 +30,7 @@ import struct
 import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any
 
 from h2df_common import signals
@@ -210,12 +211,12 @@ class MessageType:
     check: Callable[[Message], str | None]
     """Checks across fields: what is wrong, or None."""
 
-    @property
+    @cached_property
     def payload(self) -> struct.Struct:
-        """The payload's ``struct``, network byte order, no padding."""
+        """The payload's ``struct``, network byte order, no padding (made once: each datagram uses it)."""
         return struct.Struct("!" + "".join(f.code for f in self.fields))
 
-    @property
+    @cached_property
     def size(self) -> int:
         """Length of the whole datagram in bytes."""
         return HEADER.size + self.payload.size + CRC.size
