@@ -16,7 +16,16 @@ os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
 # A node that a test has to abort (SIGABRT) writes every thread's Python stack to its log first: where it hung.
 os.environ["PYTHONFAULTHANDLER"] = "1"
 
+from h2df_common.graph import freeze_heap  # noqa: E402
 from h2df_training.data_files import FETCH_COMMAND, TEST_502, default_data_dir, missing_files  # noqa: E402
+
+
+def pytest_collection_finish(session) -> None:
+    """What the collection imported (torch, SB3, rclpy, the packages: 330,000 objects) stays out of the garbage
+    collector's generations, as a cycle-critical node's does (``run_node``). A full collection of it took 0.2 to
+    0.3 s (3 ms after this), which a test that answers the graph's cycles itself cannot afford: one cycle of
+    ``tests/test_bridge_virtual_mabx.py``'s lockstep loop missed the MABX's 0.3 s deadline in a long run."""
+    freeze_heap()
 
 
 @pytest.fixture(scope="session")

@@ -317,8 +317,7 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
         wake = prepare_to_spin(node)
         executor.add_node(node)
         if cycle_critical:
-            gc.collect()
-            gc.freeze()
+            freeze_heap()
         while not stop_requested() and rclpy.ok():
             executor.run_ready(stop=stop_requested)
         wake.cancel()   # the drain below waits for a quiet spell
@@ -343,6 +342,14 @@ def run_node(make_node: Callable[[], Node], args: list[str] | None = None, cycle
     sys.stdout.flush()
     sys.stderr.flush()
     os._exit(status)   # no rclpy or DDS teardown (see above); no signal can land in the interpreter's own exit
+
+
+def freeze_heap() -> None:
+    """Move everything this process made so far (modules, models, rclpy) out of the garbage collector's
+    generations (``gc.freeze``), so that no later collection walks it: a full collection of a process with torch
+    and rclpy loaded (330,000 objects) takes about 0.3 s, a node's deadline or more."""
+    gc.collect()
+    gc.freeze()
 
 
 def prepare_to_spin(node: Node) -> Timer:
