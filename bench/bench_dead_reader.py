@@ -1,6 +1,7 @@
 """What a SIGKILLed subscriber costs the publisher that still sends to it: with ROS's LOCALHOST range and Fast DDS's
-defaults (shared memory and UDP, a 20 s participant lease), the same with a 2 s lease, and with h2df's DDS (UDP on
-loopback only, the 2 s lease; h2df_common/data/fastdds.xml).
+defaults (shared memory and UDP, a 20 s participant lease), the same with h2df's network profile (a 2 s lease, a
+50 ms writer heartbeat; h2df_common/data/fastdds_network.xml), and with h2df's DDS (UDP on loopback only, the same
+lease and heartbeat; h2df_common/data/fastdds.xml).
 
 Per trial, three processes on loopback in a domain of their own: a publisher of ``EngineCycle`` at 100 Hz (the
 graph's engine-cycle writer, reliable, a queue of 50), a subscriber that lives and one that is SIGKILLed
@@ -37,8 +38,8 @@ DDS_SETTINGS = {
     "h2df": loopback_environment(FAST_DDS),
 }
 """Each DDS configuration measured, as environment variables: ROS's LOCALHOST range with Fast DDS's defaults
-(shared memory and UDP, a 20 s lease); the same with h2df's 2 s lease; h2df's (UDP on loopback only, the 2 s
-lease). A variable a configuration leaves out is unset."""
+(shared memory and UDP, a 20 s lease); the same with h2df's network profile (the 2 s lease, the 50 ms heartbeat);
+h2df's (UDP on loopback only, the same lease and heartbeat). A variable a configuration leaves out is unset."""
 TOPIC = "bench/dead_reader"
 DDS_VARIABLES = ("ROS_AUTOMATIC_DISCOVERY_RANGE", "FASTRTPS_DEFAULT_PROFILES_FILE")
 SHM = pathlib.Path("/dev/shm")

@@ -41,9 +41,10 @@ def test_both_profiles_drop_a_silent_participant_after_2_s(path):
     assert int(announcement.find("p:sec", NS).text) + int(announcement.find("p:nanosec", NS).text) / 1e9 == 0.5
 
 
-def test_a_writer_asks_its_readers_as_often_as_a_finishing_source_counts_on():
+@pytest.mark.parametrize("path", [PROFILE, NETWORK_PROFILE])
+def test_a_writer_asks_its_readers_as_often_as_a_finishing_source_counts_on(path):
     # h2df_common.graph.finish stays two heartbeats after it took its last message, for its readers to acknowledge it
-    (writer,) = profile(PROFILE).findall("p:data_writer", NS)
+    (writer,) = profile(path).findall("p:data_writer", NS)
     assert writer.get("is_default_profile") == "true"
     period = writer.find("p:times/p:heartbeatPeriod", NS)
     assert int(period.find("p:sec", NS).text) + int(period.find("p:nanosec", NS).text) / 1e9 == WRITER_HEARTBEAT_S

@@ -14,11 +14,12 @@ import shlex
 PROFILE = pathlib.Path(__file__).resolve().parent / "data" / "fastdds.xml"
 """The participant profile for one computer: UDP on loopback, the 2 s lease."""
 NETWORK_PROFILE = PROFILE.with_name("fastdds_network.xml")
-"""The profile for a graph over several computers: the 2 s lease only (docs/graph.md)."""
+"""The profile for a graph over several computers: the 2 s lease and the writers' heartbeat of :data:`PROFILE`, the
+transports of ROS's discovery range (docs/graph.md)."""
 FAST_DDS = "rmw_fastrtps_cpp"
 WRITER_HEARTBEAT_S = 0.05
-"""How often a reliable writer under :data:`PROFILE` asks its readers what they received (``heartbeatPeriod``): a
-reader acknowledges a message only when its writer asks, not as it takes it."""
+"""How often a reliable writer under either profile asks its readers what they received (``heartbeatPeriod``): a
+reader acknowledges a message, or asks for a lost one again, only when its writer asks, not as it takes it."""
 
 
 def loopback_environment(rmw: str | None = None) -> dict[str, str]:
