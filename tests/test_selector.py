@@ -475,6 +475,28 @@ def test_the_measured_variability_tightens_the_limit_check(plant, fallback):
     assert five.rejections[0].startswith("predicted mprr") and f"> {limit:.4g} bar_per_deg" in five.rejections[0]
 
 
+def test_an_imep_error_at_low_load_leaves_a_mid_load_request_passable(plant, fallback):
+    # The GRU surrogate as the engine, measured 1.2 bar under itself below 4.5 bar (as the virtual engine at 1.5 to
+    # 2 bar against the shipped model), driven by a candidate with the fallback map's actuation for each request:
+    # 2 bar for 300 cycles (the surrogate gives 3.75, measured 2.55), then 6 bar. As a ratio, that error (-0.39 in
+    # logarithm, then none) spread IMEP's measured variability to 0.18, which cut its limit to 5.8 bar: every
+    # candidate at 6 bar was rejected (85 of the 150 cycles on the fallback map). In bar the spread is the error's,
+    # and 6 bar passes.
+    selector = Selector(SelectorConfig(agents=("ppo",), refine=False), plant, fallback)
+    simulation = GruPlantSimulation(plant)
+    record = simulation.advance(None)
+    chosen = []
+    for request in [2.0] * 300 + [6.0] * 150:
+        measured = record.outputs - np.array([1.2 if record.outputs[0] < 4.5 else 0.0, 0.0, 0.0, 0.0])
+        engine = EngineInput(cycle=record.cycle, outputs=measured, applied=record.applied)
+        decision = selector.decide(engine, request, {"ppo": fallback.actuation(request)})
+        chosen.append(decision.chosen)
+        record = simulation.advance(decision.actuation)
+    assert 0.4 < selector.variability[0] < 0.7   # bar: the error's step from -1.2 to 0 in the 200-cycle mean
+    assert selector.limit[0] > 8.0
+    assert chosen[300:].count(FALLBACK) == 0 and abs(record.outputs[0] - 6.0) < 0.2
+
+
 def test_a_decision_prepared_input_by_input_is_the_decision_made_at_once(plant, fallback):
     # the node weighs each input as it arrives (Selector.prepare) and decides when the last is in; validation
     # decides from scratch. On a closed loop with a moving request, scattered MPRR (the variability and the

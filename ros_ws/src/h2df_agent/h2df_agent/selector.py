@@ -14,7 +14,7 @@ k+1 with everything that explains it (:class:`Decision`)::
         a candidate for k+1 that arrived in time?          else "late"        (SHIELD_LATE)
         finite?                                            else "non-finite"  (SHIELD_NON_FINITE)
         the prediction keeps every output <= (1 - margin) x hard limit,
-        and <= hard limit x exp(-variability_z x s) - disturbance
+        and <= hard limit x exp(-variability_z x s) - disturbance (IMEP: hard limit - variability_z x s - ...)
                                                            else "predicted ..." (SHIELD_PREDICTED_VIOLATION)
         -> applied, refined: the cheapest of it and its neighbours that passes the same check
     none passed: the fallback map's actuation for the request, through the same shield and check
@@ -91,7 +91,9 @@ cycle in three would. So a candidate passes only if its prediction corrected
 by the disturbance estimate, times ``exp(variability_z x s)``, stays under
 the hard limit too, ``s`` the standard deviation of each output's
 logarithmic error (measured over predicted, exponential means over
-``variability_cycles``): with ``s`` = 0.25 and z = 3, a mean MPRR of 7.1
+``variability_cycles``); IMEP's, whose scatter in bar does not grow with the
+load (:data:`SCATTER_IN_UNITS`), plus ``variability_z x s``, ``s`` its
+error's standard deviation in bar. With ``s`` = 0.25 and z = 3, a mean MPRR of 7.1
 bar/deg, where one cycle in about 740 would still pass 15 if held there (at
 z = 2, 9.1 and one in 40: two soaks passed the limit so). On a
 plant the model matches (the GRU plant itself) ``s`` and the disturbance are
@@ -172,6 +174,11 @@ DEFAULT_MARGIN = 0.1
 
 LOG_ERROR_FLOOR = 0.1
 """In the measured variability, an output below this fraction of its hard limit counts as that fraction."""
+SCATTER_IN_UNITS = np.array([o.name == "imep" for o in OUTPUTS])
+"""The outputs whose scatter about the model is measured in their own unit, not as a ratio: IMEP, whose
+cycle-to-cycle spread in bar is about the same at every load (its coefficient of variation falls as the load
+rises), so that a ratio measured at 1.5 bar would be several times the one at 9 bar, near its limit. NOx, soot and
+MPRR scatter in proportion to their level (log-normal) and are measured as ratios."""
 
 
 def output_ceiling(margin: float) -> np.ndarray:
@@ -205,11 +212,13 @@ class SelectorConfig:
     variability_z: float = 3.0
     """And only if every predicted output, corrected by the disturbance estimate, times ``exp(variability_z x s)``
     is at most its hard limit, ``s`` the standard deviation of the model's logarithmic error measured on this
-    engine (below): the engine's cycle-to-cycle variability, which no one-step prediction foresees, kept that many
-    of its standard deviations from the hard limit (0: the disturbance estimate alone; see the module docstring)."""
+    engine (below; IMEP's plus ``variability_z x s``, ``s`` in bar): the engine's cycle-to-cycle variability, which no
+    one-step prediction foresees, kept that many of its standard deviations from the hard limit (0: the disturbance
+    estimate alone; see the module docstring)."""
     variability_cycles: float = 200.0
-    """Time constant [cycles] of that standard deviation: of the exponential means of the logarithmic error
-    (measured over predicted output) and of its square, each corrected for its start."""
+    """Time constant [cycles] of that standard deviation: of the exponential means of the error (logarithmic,
+    measured over predicted output; IMEP's measured minus predicted) and of its square, each corrected for its
+    start."""
     transient_step_bar: float = 0.2
     """Transient when the request changes by more than this from cycle k to k+1 [bar]."""
     transient_error_bar: float = 0.6
@@ -472,8 +481,8 @@ class Selector:
         self._objective = Objective(objective)
         self._ceiling = output_ceiling(config.margin)
         self._limit = self._ceiling                    # the ceiling tightened by the measured variability
-        self._log_error_moments = np.zeros((2, len(OUTPUTS)))   # exponential means of the logarithmic error and
-        self._log_error_weight = 0.0                   # its square, and their total weight: 1 - (1 - 1/N)^cycles
+        self._error_moments = np.zeros((2, len(OUTPUTS)))   # exponential means of the error (logarithmic, IMEP's
+        self._error_weight = 0.0                       # in bar) and of its square, their weight: 1 - (1 - 1/N)^cycles
         self._force = ""
         self._synced_cycle: int | None = None         # the engine cycle the observer was last stepped with
         self._last_actuation: np.ndarray | None = None  # what the last decision applied
@@ -573,26 +582,28 @@ class Selector:
             self._offset = np.zeros(len(OUTPUTS))
             self._tracking_error = 0.0
         self._synced_cycle = engine.cycle
-        self._limit = np.minimum(self._ceiling, OUTPUT_HARD_LIMITS * np.exp(-self.config.variability_z *
-                                                                            self.variability) - self._offset)
+        allowance = self.config.variability_z * self.variability
+        self._limit = np.minimum(self._ceiling, np.where(SCATTER_IN_UNITS, OUTPUT_HARD_LIMITS - allowance,
+                                                         OUTPUT_HARD_LIMITS * np.exp(-allowance)) - self._offset)
 
     def _track_variability(self, measured: np.ndarray, predicted: np.ndarray) -> None:
-        """Add cycle k's logarithmic error (measured over predicted) to the measured variability. Outputs below a
-        tenth of their hard limit count as that tenth: far from a limit, a ratio of small numbers says nothing
-        about it."""
+        """Add cycle k's error to the measured variability: logarithmic (measured over predicted), IMEP's measured
+        minus predicted (:data:`SCATTER_IN_UNITS`). In a ratio, outputs below a tenth of their hard limit count as
+        that tenth: far from a limit, a ratio of small numbers says nothing about it."""
         floor = LOG_ERROR_FLOOR * OUTPUT_HARD_LIMITS
-        log_error = np.log(np.maximum(measured, floor) / np.maximum(predicted, floor))
+        error = np.where(SCATTER_IN_UNITS, measured - predicted,
+                         np.log(np.maximum(measured, floor) / np.maximum(predicted, floor)))
         rate = 1.0 / self.config.variability_cycles
-        self._log_error_moments += rate * (np.array([log_error, log_error * log_error]) - self._log_error_moments)
-        self._log_error_weight += rate * (1.0 - self._log_error_weight)
+        self._error_moments += rate * (np.array([error, error * error]) - self._error_moments)
+        self._error_weight += rate * (1.0 - self._error_weight)
 
     @property
     def variability(self) -> np.ndarray:
-        """(4,) the standard deviation of the model's logarithmic error measured so far (zero before a cycle was
-        predicted): the engine's cycle-to-cycle scatter about what the model predicts."""
-        if self._log_error_weight == 0.0:
+        """(4,) the standard deviation of the model's error measured so far (zero before a cycle was predicted),
+        logarithmic, IMEP's in bar: the engine's cycle-to-cycle scatter about what the model predicts."""
+        if self._error_weight == 0.0:
             return np.zeros(len(OUTPUTS))
-        mean, square = self._log_error_moments / self._log_error_weight
+        mean, square = self._error_moments / self._error_weight
         return np.sqrt(np.maximum(square - mean * mean, 0.0))
 
     @property

@@ -74,8 +74,8 @@ CONFIG_PARAMETERS = {
                               (1.0, None)),
     "offset_actuators": ("actuators whose change is discounted while an offset is held", None),
     "variability_z": ("a candidate's prediction, corrected by the disturbance estimate, times exp(variability_z x "
-                      "the measured spread of the model's logarithmic error) must stay under each hard limit; "
-                      "0: the disturbance alone", (0.0, None)),
+                      "the measured spread of the model's logarithmic error) must stay under each hard limit "
+                      "(IMEP's plus variability_z x its spread in bar); 0: the disturbance alone", (0.0, None)),
     "variability_cycles": ("time constant of that measured spread, cycles", (1.0, None)),
 }
 """Description and bounds of each parameter that is a field of SelectorConfig (besides agents)."""
