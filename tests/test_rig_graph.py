@@ -17,7 +17,7 @@ import pathlib
 import numpy as np
 import pytest
 import rclpy
-from h2df_agent.reference import read_bag_reference
+from h2df_agent.reference import LoadCycleNote, read_bag_reference
 from h2df_agent.selector import FALLBACK, OPERATING_STATES, SelectorConfig
 from h2df_agent.selector_node import DIAGNOSTIC_NAME as SELECTOR_STATUS
 from h2df_mabx_bridge.bridge_node import DIAGNOSTIC_NAME as LINK_STATUS
@@ -169,6 +169,14 @@ def test_shipped_yaml_is_the_validation_reference_and_names_only_graph_nodes(tmp
 def test_plan_refuses_what_cannot_run(config, message, tmp_path):
     with pytest.raises((ValueError, FileNotFoundError), match=message):
         plan_graph(config, tmp_path / "run")
+
+
+def test_a_load_cycle_beyond_the_trained_loads_is_planned_with_a_note(tmp_path):
+    beyond = tmp_path / "beyond.csv"
+    beyond.write_text("imep_ref_bar\n" + "5.0\n" * 12 + "9.6\n" * 4)
+    with pytest.warns(LoadCycleNote, match=r"5\.00 to 9\.60 bar, 0% of its cycles below and 25% above the 3 to 9"):
+        plan = plan_graph(RigConfig(reference=str(beyond)), tmp_path / "run")
+    assert plan.cycles == 16
 
 
 def test_plan_gives_each_node_its_role_and_orders_by_role(tmp_path):

@@ -6,12 +6,13 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import warnings
 
 import numpy as np
 import pytest
 from h2df_agent.observation import observation_scaling
 from h2df_agent.policy import PolicyArtifactError, plant_sha256
-from h2df_agent.reference import read_load_cycle_csv
+from h2df_agent.reference import LoadCycleNote, read_load_cycle_csv
 from h2df_common import signals
 from h2df_common.bag import read_messages
 from h2df_common.topics import ACTUATION_TOPIC, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC
@@ -73,6 +74,22 @@ def test_a_load_cycle_saved_by_a_spreadsheet_with_the_decimal_comma_reads_as_wri
     path = tmp_path / "tabs.csv"
     path.write_text("time_s\timep_ref_bar\n0.00\t6.5\n0.08\t6.75\n")
     np.testing.assert_array_equal(read_load_cycle_csv(path), [6.5, 6.75])
+
+
+def test_a_load_cycle_beyond_the_trained_loads_is_run_with_a_note_saying_how_far(policy_dir, load_cycle, tmp_path):
+    """30 cycles at 2 bar and 10 at 9.5: below and above the 3 to 9 bar the shipped policies were trained on; the run
+    goes on, with a note. The fixture's cycle (5 to 7.5 bar) has none."""
+    beyond = tmp_path / "beyond.csv"
+    beyond.write_text("imep_ref_bar\n" + "2.0\n" * 30 + "9.5\n" * 10)
+    with pytest.warns(LoadCycleNote) as notes:
+        metrics = validate(policy_dir, "virtual", beyond, ValidationConfig(), tmp_path / "beyond", progress=False)
+    assert metrics["cycles"] == 40
+    assert [str(n.message) for n in notes] == [
+        "the load cycle asks for 2.00 to 9.50 bar, 75% of its cycles below and 25% above the 3 to 9 bar the shipped "
+        "policies were trained on; near the IMEP limit the selector holds such requests back (docs/selector.md)"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", LoadCycleNote)
+        validate(policy_dir, "virtual", load_cycle[0], ValidationConfig(), tmp_path / "within", progress=False)
 
 
 def test_validation_run_writes_bag_metrics_config_and_plot(plant_dir, policy_dir, load_cycle, tmp_path):

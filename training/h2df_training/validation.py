@@ -40,7 +40,8 @@ from h2df_agent.fallback_map import load_fallback_map
 from h2df_agent.nmpc import GruNmpc, NmpcConfig
 from h2df_agent.observation import observation_scaling
 from h2df_agent.policy import load_policy, observer_model, plant_sha256, policy_layout
-from h2df_agent.reference import ReferenceConfig, generate_load_reference, read_load_cycle_csv
+from h2df_agent.reference import (ReferenceConfig, generate_load_reference, note_outside_trained_range,
+                                  read_load_cycle_csv)
 from h2df_agent.selector import FALLBACK, HOLD, OPERATING_STATES, Decision, EngineInput, Selector, SelectorConfig
 from h2df_agent.shield import ABSOLUTE, actuation_to_action
 from h2df_common.bag import BagWriter
@@ -80,11 +81,14 @@ class ValidationConfig:
 
 
 def validation_reference(reference: str | pathlib.Path, config: ValidationConfig) -> tuple[np.ndarray, int]:
-    """The load cycle [bar] and its ``LoadReference.ORIGIN_*``: ``"generated"`` or a CSV file's."""
+    """The load cycle [bar] and its ``LoadReference.ORIGIN_*``: ``"generated"`` or a CSV file's (with a
+    :class:`~h2df_agent.reference.LoadCycleNote` if it leaves the range the shipped policies were trained on)."""
     if str(reference) == "generated":
         return (generate_load_reference(config.n_cycles, np.random.default_rng(config.reference_seed),
                                         config.reference), LoadReference.ORIGIN_GENERATED)
-    return read_load_cycle_csv(reference), LoadReference.ORIGIN_CSV
+    load_cycle = read_load_cycle_csv(reference)
+    note_outside_trained_range(load_cycle)
+    return load_cycle, LoadReference.ORIGIN_CSV
 
 
 NO_VARIABILITY = (0.0, 0.0, 0.0, 0.0)

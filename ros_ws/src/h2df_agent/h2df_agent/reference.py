@@ -11,6 +11,7 @@ import csv
 import io
 import math
 import pathlib
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -47,6 +48,30 @@ class ReferenceConfig:
     steps of any size, the small ones as often as a bench makes them."""
     small_change_bar: float = 0.8
     """Largest small change of level [bar]."""
+
+
+class LoadCycleNote(UserWarning):
+    """What :func:`note_outside_trained_range` says of a load cycle (``h2df`` prints it as ``note: ...``)."""
+
+
+def note_outside_trained_range(reference: np.ndarray) -> None:
+    """Warn (:class:`LoadCycleNote`) with :func:`outside_trained_range`'s words, if it has any for ``reference``."""
+    if note := outside_trained_range(reference):
+        warnings.warn(note, LoadCycleNote, stacklevel=2)
+
+
+def outside_trained_range(reference: np.ndarray, config: ReferenceConfig = ReferenceConfig()) -> str:
+    """A note, in words, for a load cycle ``reference`` [bar] that asks for loads outside ``config``'s range, the
+    generated references' that the shipped policies were trained on; ``""`` when every request lies in it."""
+    reference = np.asarray(reference, dtype=float)
+    below, above = reference < config.imep_min_bar, reference > config.imep_max_bar
+    if not (below.any() or above.any()):
+        return ""
+    note = (f"the load cycle asks for {reference.min():.2f} to {reference.max():.2f} bar, {below.mean():.0%} of its "
+            f"cycles below and {above.mean():.0%} above the {config.imep_min_bar:g} to {config.imep_max_bar:g} bar "
+            f"the shipped policies were trained on")
+    return note + ("; near the IMEP limit the selector holds such requests back (docs/selector.md)" if above.any()
+                   else "")
 
 
 def generate_load_reference(n_cycles: int, rng: np.random.Generator,

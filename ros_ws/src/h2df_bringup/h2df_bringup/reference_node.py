@@ -20,13 +20,16 @@
   wait for this node each cycle (the first engine cycle gets k+1 and k+2 at once;
   a counter that jumps or goes back starts again from k+1).
 
-After the last cycle of the reference it keeps requesting the last value.
+After the last cycle of the reference it keeps requesting the last value. A reference that asks for loads outside
+the 3 to 9 bar the shipped policies were trained on is warned about as the node starts
+(:func:`h2df_agent.reference.outside_trained_range`).
 """
 
 from __future__ import annotations
 
 import numpy as np
-from h2df_agent.reference import generate_load_reference, read_bag_reference, read_load_cycle_csv
+from h2df_agent.reference import (generate_load_reference, outside_trained_range, read_bag_reference,
+                                  read_load_cycle_csv)
 from h2df_msgs.msg import EngineCycle, LoadReference
 from h2df_common.graph import (CYCLE_QOS, ENGINE_CYCLE_TOPIC, REFERENCE_TOPIC, check_parameters, create_publisher,
                                create_subscription, declare_parameter, run_node)
@@ -75,6 +78,8 @@ class ReferenceNode(Node):
         self.get_logger().info(
             f"{source} reference of {len(self._reference)} cycles, "
             f"{self._reference.min():.2f}..{self._reference.max():.2f} bar")
+        if warning := outside_trained_range(self._reference):
+            self.get_logger().warning(warning)
 
     def _publish(self, cycle: int) -> None:
         message = LoadReference()

@@ -25,7 +25,7 @@ import re
 from dataclasses import dataclass, field
 
 from ament_index_python.packages import get_package_share_directory
-from h2df_agent.reference import read_bag_reference, read_load_cycle_csv
+from h2df_agent.reference import note_outside_trained_range, read_bag_reference, read_load_cycle_csv
 from h2df_agent.selector import FALLBACK, SelectorConfig
 from h2df_mabx_bridge.mabx_server import VirtualMabxConfig
 from h2df_common.config import CLI, HELP, OPTION
@@ -228,7 +228,9 @@ def _reference_node(config: RigConfig, yaml_params: dict[str, object]) -> tuple[
         length = len(read_bag_reference(reference))
     elif pathlib.Path(reference).is_file():
         parameters = {"source": "csv", "csv_path": str(pathlib.Path(reference).resolve())}
-        length = len(read_load_cycle_csv(reference))
+        load_cycle = read_load_cycle_csv(reference)
+        note_outside_trained_range(load_cycle)
+        length = len(load_cycle)
     else:
         raise FileNotFoundError(f"reference {reference!r} is neither 'generated', '{BENCH}', a CSV file "
                                 "(column imep_ref_bar) nor a bag directory")
