@@ -36,6 +36,13 @@ class LatePublisher:
         self.waiting.append((time.monotonic() + delay_s, message))
         self.publish_due()
 
+    def spin(self, node) -> None:
+        """Spin ``node`` once, briefly while a message waits, then publish the messages due."""
+        import rclpy   # here: the cores' tests use this module in a Python without rclpy
+
+        rclpy.spin_once(node, timeout_sec=0.005 if self.waiting else 0.05)
+        self.publish_due()
+
     def publish_due(self) -> None:
         now = time.monotonic()
         for entry in [entry for entry in self.waiting if entry[0] <= now]:

@@ -266,8 +266,7 @@ class ClosedLoop:
             self.bridge_history.append((status.level, status.message, len(self.cycles)))
 
     def spin(self) -> None:
-        rclpy.spin_once(self.node, timeout_sec=0.005 if self.answers.waiting else 0.05)
-        self.answers.publish_due()
+        self.answers.spin(self.node)
 
     def status(self, name: str) -> dict[str, str]:
         return self.diagnostics.get(name, (0.0, {}))[1]

@@ -43,8 +43,7 @@ class LoopPartner:
             self.answers.publish(message, self.delay_s(cycle.cycle))
 
     def spin(self) -> None:
-        rclpy.spin_once(self.node, timeout_sec=0.005 if self.answers.waiting else 0.05)
-        self.answers.publish_due()
+        self.answers.spin(self.node)
 
     def close(self) -> None:
         self.node.destroy_node()
