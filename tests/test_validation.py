@@ -5,7 +5,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import pathlib
 import shutil
+import subprocess
+import sys
 import warnings
 
 import numpy as np
@@ -25,6 +28,7 @@ from h2df_training.policy_export import export_policy
 from h2df_training.validation import ValidationConfig, validate
 
 CYCLES = 150
+LOAD_CYCLES = pathlib.Path(__file__).resolve().parents[1] / "docs" / "load_cycles"
 
 
 @pytest.fixture(scope="module")
@@ -90,6 +94,20 @@ def test_a_load_cycle_beyond_the_trained_loads_is_run_with_a_note_saying_how_far
     with warnings.catch_warnings():
         warnings.simplefilter("error", LoadCycleNote)
         validate(policy_dir, "virtual", load_cycle[0], ValidationConfig(), tmp_path / "within", progress=False)
+
+
+def test_the_shipped_load_cycles_are_what_their_script_writes_and_read_as_load_cycles(tmp_path):
+    """docs/load_cycles/ holds the bench-shaped cycle and the cycles of other shapes as ``bench/make_load_cycles.py``
+    writes them (its segments are their source), each a load cycle the reference node and compare read."""
+    subprocess.run([sys.executable, str(LOAD_CYCLES.parents[1] / "bench" / "make_load_cycles.py"), "--out-dir",
+                    str(tmp_path)], check=True, capture_output=True)
+    written = sorted(path.relative_to(tmp_path) for path in tmp_path.rglob("*.csv"))
+    assert written == sorted(path.relative_to(LOAD_CYCLES) for path in LOAD_CYCLES.rglob("*.csv"))
+    assert len(written) == 6
+    for name in written:
+        assert (tmp_path / name).read_bytes() == (LOAD_CYCLES / name).read_bytes(), name
+        reference = read_load_cycle_csv(LOAD_CYCLES / name)
+        assert len(reference) >= 1800 and np.all(reference > 0), name
 
 
 def test_validation_run_writes_bag_metrics_config_and_plot(plant_dir, policy_dir, load_cycle, tmp_path):

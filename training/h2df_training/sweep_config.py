@@ -40,7 +40,7 @@ from h2df_training.config import overridden
 from h2df_training.validation import ValidationConfig
 
 BENCH_CYCLE = pathlib.Path(__file__).resolve().parents[2] / "docs" / "load_cycles" / "bench_cycle.csv"
-"""The bench-shaped validation load cycle of the repository (``bench/make_bench_cycle.py``)."""
+"""The bench-shaped validation load cycle of the repository (``bench/make_load_cycles.py``)."""
 DEFAULT_REFERENCES = {"generated": "generated", "bench": str(BENCH_CYCLE)}
 VALIDATION_SCORES = ("imep_rmse_bar", "imep_rmse_steady_bar", "imep_rmse_transient_bar", "doi_h2_travel",
                      "cycles_above_any_hard_limit")
