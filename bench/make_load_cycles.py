@@ -66,6 +66,8 @@ SHAPES: dict[str, tuple[Segment, ...]] = {
     "triangle": (("hold", 3.0, 200), ("ramp", 9.0, 1500), ("ramp", 3.0, 1500), ("hold", 3.0, 200)),
     # 0.25 bar steps, 40 cycles (3.2 s) each, 3 to 9 bar and back
     "staircase": staircase(3.0, 9.0, 0.25, 40),
+    # holds of minutes, as a bench's steady-state points: 4, 2 and 2 minutes at 5, 7 and 3.5 bar
+    "long_holds": (("hold", 5.0, 3000), ("step", 7.0, 1500), ("step", 3.5, 1500)),
     # holds beyond the 3 to 9 bar the policies were trained on, below it and above the IMEP soft limit
     "beyond_range": (("hold", 5.0, 200), ("step", 2.0, 300), ("step", 2.5, 200), ("step", 1.5, 200),
                      ("step", 6.0, 200), ("step", 9.5, 300), ("step", 10.5, 200), ("step", 4.0, 300)),

@@ -103,7 +103,7 @@ def test_the_shipped_load_cycles_are_what_their_script_writes_and_read_as_load_c
                     str(tmp_path)], check=True, capture_output=True)
     written = sorted(path.relative_to(tmp_path) for path in tmp_path.rglob("*.csv"))
     assert written == sorted(path.relative_to(LOAD_CYCLES) for path in LOAD_CYCLES.rglob("*.csv"))
-    assert len(written) == 6
+    assert len(written) == 7
     for name in written:
         assert (tmp_path / name).read_bytes() == (LOAD_CYCLES / name).read_bytes(), name
         reference = read_load_cycle_csv(LOAD_CYCLES / name)
