@@ -96,6 +96,7 @@ def test_scaling_in_message_units_is_the_published_scaling(imported):
         assert (entry["offset"], entry["scale"]) == pytest.approx((signal.scale_mean, signal.scale_std), rel=1e-6)
     assert (spec["inputs"][4]["offset"], spec["inputs"][4]["scale"]) == (spec["outputs"][0]["offset"],
                                                                          spec["outputs"][0]["scale"])
+    assert GruPlant(*imported).fitted_input_range is None   # mean and std: not the range it was trained on
 
 
 def test_model_without_imep_feedback_ignores_the_previous_imep(model_dir):

@@ -61,6 +61,8 @@ def test_artifact_carries_scaling_and_provenance(run, bag):
     assert spec["provenance"]["config"] == json.loads((run / "config.json").read_text())
     assert spec["provenance"]["seed"] == SMALL["seed"]
     assert spec["metrics"] == json.loads((run / "metrics.json").read_text())
+    inputs = data.train.inputs()   # the range a selector keeps its model's actuation in (in_model_range)
+    np.testing.assert_allclose(load_plant(run / "plant").fitted_input_range, (inputs.min(axis=0), inputs.max(axis=0)))
 
 
 @pytest.mark.slow

@@ -282,6 +282,30 @@ def test_every_decision_is_finite_inside_the_bounds_and_rate_limits(plant, fallb
         assert decision.reason and len(decision.rejections) == len(decision.candidates)
 
 
+def test_p2m_is_kept_within_the_data_the_model_was_fitted_on(plant, fallback, engine):
+    # the agents walk P2M down in long holds; under the least P2M of the shipped plant's data (695 us) its
+    # predictions are extrapolations (docs/control.md), so the selector's bounds stop it there
+    least_p2m = plant.fitted_input_range[0][1]
+    assert 690.0 < least_p2m < 700.0 and signals.ACTUATOR_LOWER[1] == 430.0
+    applied = engine.applied.copy()
+    applied[1] = least_p2m + 0.5
+    asked = applied - np.array([0.0, 1.5, 0.0, 0.0])                # P2M a microsecond under the data
+    config = SelectorConfig(agents=("ppo",), refine=False)
+    decision = Selector(config, plant, fallback).decide(EngineInput(0, engine.outputs, applied), steady_request(engine),
+                                                        {"ppo": asked})
+    assert decision.chosen == "ppo" and decision.actuation[1] == least_p2m
+    assert decision.shield_flags & Actuation.SHIELD_CLIPPED_BOUNDS
+    np.testing.assert_array_equal(decision.actuation[[0, 2, 3]], asked[[0, 2, 3]])
+    unbounded = Selector(dataclasses.replace(config, in_model_range=()), plant, fallback)
+    decision = unbounded.decide(EngineInput(0, engine.outputs, applied), steady_request(engine), {"ppo": asked})
+    np.testing.assert_array_equal(decision.actuation, asked)
+    # an engine running under the range (a bench's own calibration) is brought into it at the rate limit
+    applied[1] = 600.0
+    decision = Selector(config, plant, fallback).decide(EngineInput(0, engine.outputs, applied), steady_request(engine),
+                                                        {"ppo": applied})
+    assert decision.actuation[1] == pytest.approx(600.0 + STEP[1])
+
+
 def cheapest_passing(decision: Decision) -> str:
     """The agent with the lowest predicted cost among those the decision did not reject."""
     passing = {name: cost for name, cost, why in zip(decision.candidates, decision.costs, decision.rejections)

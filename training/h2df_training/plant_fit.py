@@ -50,7 +50,7 @@ import numpy as np
 import torch
 from h2df_common.bag import bag_custom_data
 from h2df_common.artifact import provenance
-from h2df_plant.gru import DEFAULT_ARCHITECTURE, GruPlant, plant_spec, save_plant
+from h2df_plant.gru import DEFAULT_ARCHITECTURE, FIT_TRAINER, GruPlant, plant_spec, save_plant
 from h2df_common.signals import OUTPUTS
 from torch import nn
 from tqdm import tqdm
@@ -297,7 +297,7 @@ def fit_plant(bag: str | pathlib.Path, config: FitConfig, run_dir: str | pathlib
     spec = plant_spec(data.scaling.input_offset, data.scaling.input_scale,
                       data.scaling.output_offset, data.scaling.output_scale,
                       provenance({"samples": data.sha256, **_source_hash(data.bag)}, dataclasses.asdict(config),
-                                 config.seed, data=str(data.bag), trainer="h2df plant fit"))
+                                 config.seed, data=str(data.bag), trainer=FIT_TRAINER))
     scored = evaluate(GruPlant(weights, spec), data)
     metrics = {"data": str(data.bag), "method": EVALUATION_METHOD,
                "samples": {split: len(data.split(split)) for split in scored},

@@ -81,6 +81,18 @@ held: discounting every steady cycle's change let the cascade drift to less
 diesel at part load, and the next step up then waited for the diesel's rate
 limit (docs/control.md).
 
+The model's range (``in_model_range``). Every actuation the selector weighs
+and applies keeps P2M within the range of the data its observer model was
+fitted on (the shipped plant's data begins at 695 us, the actuator's bound
+at 430), as bounds of the shield (``SHIELD_CLIPPED_BOUNDS`` where they cut a
+candidate). The reward's effort term is least at the lower bound and the
+model predicts less NOx at shorter separations, so in steady state PPO walks
+P2M down, and the cascade followed it under the data, where the model's
+predictions, which rank the candidates and check the limits, are
+extrapolations (at 430 us the GRU plant and the virtual engine, both fitted
+to the same data, part by up to 0.6 bar of IMEP). The injectors are not
+bounded so: the lowest loads asked for lie below the data too.
+
 The variability (``variability_z``, ``variability_cycles``). The margin is
 on the one-step prediction, the engine's mean response as the model sees
 it; a real engine's cycles scatter about it, MPRR most (the virtual
@@ -144,8 +156,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 from h2df_common.msgtypes import message_class
 from h2df_plant.gru import GruPlant
-from h2df_common.signals import (ACTUATOR_MAX_STEP, ACTUATOR_NAMES, BASE_CALIBRATION, OUTPUT_HARD_LIMITS,
-                                 OUTPUT_SOFT_LIMITS, OUTPUTS, clip_to_bounds, limit_rate)
+from h2df_common.signals import (ACTUATOR_LOWER, ACTUATOR_MAX_STEP, ACTUATOR_NAMES, ACTUATOR_UPPER, BASE_CALIBRATION,
+                                 OUTPUT_HARD_LIMITS, OUTPUT_SOFT_LIMITS, OUTPUTS, clip_to_bounds, limit_rate)
 
 from h2df_agent.fallback_map import FallbackMap
 from h2df_agent.objective import Objective, ObjectiveConfig
@@ -249,6 +261,12 @@ class SelectorConfig:
     offset_actuators: tuple[str, ...] = ("doi_main", "p2m", "soi_main")
     """The actuators whose change is discounted while an offset is held; hydrogen's is not (its change weight is
     what keeps the hydrogen injector from chattering)."""
+    in_model_range: tuple[str, ...] = ("p2m",)
+    """The actuators every applied actuation keeps within the range of the data the observer model was fitted on
+    (:attr:`GruPlant.fitted_input_range <h2df_plant.gru.GruPlant.fitted_input_range>`; none for a model whose range
+    is not known), as bounds inside the actuators' own: outside it the model's predictions, which the ranking and
+    the limit check trust, are extrapolations. P2M, which the agents otherwise walk below the data (see the module
+    docstring); the injectors leave it at the lowest loads asked for, which lie below the data too."""
 
     def __post_init__(self) -> None:
         for state in OPERATING_STATES:
@@ -272,7 +290,7 @@ class SelectorConfig:
                                  f"[{', '.join(self.agents)}]: name configured agents only, or add it to agents")
         if self.arbitration not in ARBITRATIONS:
             raise ValueError(f"arbitration is {self.arbitration!r}; choose one of {', '.join(ARBITRATIONS)}")
-        for name in ("refine_actuators", "offset_actuators"):
+        for name in ("refine_actuators", "offset_actuators", "in_model_range"):
             object.__setattr__(self, name, _actuator_names(name, getattr(self, name)))
         object.__setattr__(self, "refine_steps", tuple(float(step) for step in self.refine_steps))
         if not all(math.isfinite(step) and step > 0.0 for step in self.refine_steps):
@@ -387,6 +405,18 @@ def operating_state(config: SelectorConfig, measured: np.ndarray, predicted_hold
     return STEADY
 
 
+def model_range_bounds(actuators: tuple[str, ...], model: GruPlant) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) (4,): the actuators' bounds, those of ``actuators`` narrowed to ``model``'s fitted range
+    where it has one (:attr:`SelectorConfig.in_model_range`)."""
+    lower, upper = ACTUATOR_LOWER.copy(), ACTUATOR_UPPER.copy()
+    fitted = model.fitted_input_range
+    if fitted is not None:
+        narrowed = np.array([name in actuators for name in ACTUATOR_NAMES])
+        lower[narrowed] = np.maximum(lower, fitted[0][:len(lower)])[narrowed]
+        upper[narrowed] = np.minimum(upper, fitted[1][:len(upper)])[narrowed]
+    return lower, upper
+
+
 def refinement_moves(config: SelectorConfig) -> np.ndarray:
     """(m, 4) the moves from the chosen agent's candidate that the refinement tries (message units): each of
     ``config.refine_actuators`` alone, then all of them together, by each of ``config.refine_steps`` rate limits,
@@ -493,6 +523,7 @@ class Selector:
         self._offset_change_scale = np.array([1.0 / config.offset_horizon_cycles if name in config.offset_actuators
                                               else 1.0 for name in ACTUATOR_NAMES])
         self._prepared: _Cycle | None = None           # the pending cycle weighed ahead of its decision (prepare)
+        self.bounds = model_range_bounds(config.in_model_range, observer_model)   # (lower, upper) of what is applied
 
     @property
     def force(self) -> str:
@@ -655,7 +686,7 @@ class Selector:
         if base is None:
             actuation, flags = wanted, 0
         else:
-            shielded = bound_and_rate_limit(wanted, base)
+            shielded = bound_and_rate_limit(wanted, base, self.bounds)
             actuation, flags = shielded.actuation, int(shielded.flags)
         flags |= Actuation.SHIELD_STALE_INPUT
         return Decision(cycle=engine.cycle + 1, answers_cycle=engine.cycle, actuation=actuation,
@@ -670,9 +701,8 @@ class Selector:
         if cycle is not None and cycle.engine is engine and cycle.reference == reference and \
                 cycle.force == self._force:
             return cycle
-        wanted = np.array([base, self.fallback_map.actuation(reference)])
-        shielded = bound_and_rate_limit(wanted, base)   # the held one passes unchanged
-        predicted = self._predict(shielded.actuation)
+        fallback = bound_and_rate_limit(self.fallback_map.actuation(reference), base, self.bounds)
+        predicted = self._predict(np.array([base, fallback.actuation]))   # holding, and the fallback
         reference_now = self._last_reference if self._last_reference is not None else reference
         state = operating_state(self.config, engine.outputs, predicted[0], reference, reference_now)
         costs_decide = self.config.arbitration == PREDICTED_COST or len(self._neighbours) > 0
@@ -680,7 +710,7 @@ class Selector:
                        and abs(self._tracking_error) > self.config.offset_error_bar
                        and self.config.offset_horizon_cycles > 1.0 and bool(self.config.offset_actuators))
         self._prepared = _Cycle(engine=engine, reference=reference, force=self._force, base=base,
-                                fallback=shielded.actuation[1], fallback_flags=int(shielded.flags[1]),
+                                fallback=fallback.actuation, fallback_flags=int(fallback.flags),
                                 predicted_fallback=predicted[1], state=state,
                                 held_offset=held_offset,
                                 change_scale=self._offset_change_scale if held_offset else None)
@@ -695,12 +725,14 @@ class Selector:
         if not np.isfinite(offered).all():
             evaluation = _Evaluation(offered, None, 0, _NO_PREDICTION, math.inf, "", None)
         else:
-            shielded = bound_and_rate_limit(offered, cycle.base)
+            shielded = bound_and_rate_limit(offered, cycle.base, self.bounds)
             actuation = shielded.actuation
             # The candidate and its neighbours (each within the bounds and the rate limit from the applied
             # actuation) in one prediction, costed with the change from the candidate, which its neighbours are
             # weighed against; the cost that ranks the agents adds the candidate's change from the applied one.
-            tried = np.vstack([actuation, limit_rate(clip_to_bounds(actuation + self._neighbours), cycle.base)])
+            lower, upper = self.bounds
+            tried = np.vstack([actuation, limit_rate(np.minimum(np.maximum(actuation + self._neighbours, lower),
+                                                                upper), cycle.base)])
             predicted = self._predict(tried)
             costs = self._cost(tried, predicted, actuation[None], cycle.reference, cycle.change_scale)
             cost = costs[0] - self._objective.change_term(actuation[None], cycle.base[None], cycle.change_scale)[0]

@@ -73,6 +73,8 @@ CONFIG_PARAMETERS = {
     "offset_horizon_cycles": ("while an offset is held, the change of offset_actuators is charged 1/this; 1: never",
                               (1.0, None)),
     "offset_actuators": ("actuators whose change is discounted while an offset is held", None),
+    "in_model_range": ("actuators kept within the range of the data the observer model was fitted on (bounds "
+                       "inside the actuators' own; none for a model whose range is not known)", None),
     "variability_z": ("a candidate's prediction, corrected by the disturbance estimate, times exp(variability_z x "
                       "the measured spread of the model's logarithmic error) must stay under each hard limit "
                       "(IMEP's plus variability_z x its spread in bar); 0: the disturbance alone", (0.0, None)),

@@ -124,11 +124,12 @@ class ShieldResult:
         return (self.flags & NON_FINITE) != 0
 
 
-def bound_and_rate_limit(candidate: np.ndarray, last_applied: np.ndarray) -> ShieldResult:
+def bound_and_rate_limit(candidate: np.ndarray, last_applied: np.ndarray,
+                         bounds: tuple[np.ndarray, np.ndarray] | None = None) -> ShieldResult:
     """The candidate actuation (..., 4) made safe to apply after ``last_applied`` (..., 4), message units.
 
-    ``last_applied`` must itself be within the bounds (an earlier result of
-    this function, or the plant's starting actuation).
+    ``bounds`` (lower, upper), each (4,) and within the actuators' own, narrow them (the selector's range of its
+    model's data); by default the actuators' bounds. A ``last_applied`` outside them is left at the rate limit.
     """
     candidate = np.asarray(candidate, dtype=float)
     all_finite = np.isfinite(candidate).all()
@@ -137,7 +138,7 @@ def bound_and_rate_limit(candidate: np.ndarray, last_applied: np.ndarray) -> Shi
     else:
         finite = np.isfinite(candidate).all(axis=-1)
         wanted = np.where(finite[..., None], candidate, last_applied)
-    bounded = clip_to_bounds(wanted)
+    bounded = clip_to_bounds(wanted) if bounds is None else np.minimum(np.maximum(wanted, bounds[0]), bounds[1])
     clipped = (bounded != wanted).any(axis=-1)
     too_fast = (np.abs(bounded - last_applied) > _FLAGGED_STEP).any(axis=-1)
     flags = clipped * CLIPPED_BOUNDS

@@ -86,6 +86,7 @@
     observer: ""              # plant artifact of the one-step prediction; "" = the shipped GRU
     fallback_map: ""          # "" = the shipped fallback map
     refine: true              # apply the cheapest of the chosen candidate and its neighbours (docs/selector.md)
+    in_model_range: [p2m]     # actuators kept within the range of the observer's data; []: none (docs/selector.md)
 
 # The recorder (h2df_bringup recorder_node): every /h2df topic and /diagnostics into <run_dir>/bag/.
 /**/recorder:

@@ -50,6 +50,8 @@ INPUT_SIGNALS: tuple[tuple[str, str], ...] = (*((a.name, a.unit) for a in ACTUAT
 """(name, unit) of the model inputs, in order: the actuation and the IMEP of the previous cycle."""
 OUTPUT_SIGNALS: tuple[tuple[str, str], ...] = tuple((o.name, o.unit) for o in OUTPUTS)
 """(name, unit) of the model outputs, in order."""
+FIT_TRAINER = "h2df plant fit"
+"""The ``provenance.trainer`` of a plant h2df fitted: its input scaling is its training data's minimum and range."""
 
 DEFAULT_ARCHITECTURE = {
     "input_size": len(INPUT_SIGNALS),
@@ -219,6 +221,16 @@ class GruPlant:
         self.hidden_size: int = self.architecture["hidden_size"]
         self._fold()
         self._workspaces: dict[int, _Workspace] = {}
+
+    @property
+    def fitted_input_range(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """``(lowest, highest)`` (5,) of each input in the data the model was fitted on, in message units, for a
+        plant of ``h2df plant fit`` (it scales each input by its training data's minimum and range); ``None`` for
+        another (the imported MATLAB model is scaled by mean and standard deviation), whose range is not known."""
+        if self.spec.get("provenance", {}).get("trainer") != FIT_TRAINER:
+            return None
+        offset, scale = (np.array([s[f] for s in self.spec["inputs"]]) for f in ("offset", "scale"))
+        return offset, offset + scale
 
     def _fold(self) -> None:
         """The layers as augmented matrices, with the input and output scalings folded in."""
