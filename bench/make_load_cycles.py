@@ -46,7 +46,7 @@ LEVELS_SEED = 2026
 
 
 def drawn_steps(first: Segment, levels: int, cycles: int, seed: int) -> tuple[Segment, ...]:
-    """``first``, then steps to ``levels`` levels drawn uniformly in 3 to 9 bar (0.01 bar apart), ``cycles`` each."""
+    """``first``, then steps to ``levels`` levels drawn uniformly in 3 to 9 bar (to 0.01 bar), ``cycles`` each."""
     drawn = np.random.default_rng(seed).uniform(3.0, 9.0, levels).round(2)
     return (first, *(("step", float(level), cycles) for level in drawn))
 
