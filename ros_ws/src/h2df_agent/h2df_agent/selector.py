@@ -730,9 +730,8 @@ class Selector:
             # The candidate and its neighbours (each within the bounds and the rate limit from the applied
             # actuation) in one prediction, costed with the change from the candidate, which its neighbours are
             # weighed against; the cost that ranks the agents adds the candidate's change from the applied one.
-            lower, upper = self.bounds
-            tried = np.vstack([actuation, limit_rate(np.minimum(np.maximum(actuation + self._neighbours, lower),
-                                                                upper), cycle.base)])
+            tried = np.vstack([actuation, limit_rate(clip_to_bounds(actuation + self._neighbours, *self.bounds),
+                                                     cycle.base)])
             predicted = self._predict(tried)
             costs = self._cost(tried, predicted, actuation[None], cycle.reference, cycle.change_scale)
             cost = costs[0] - self._objective.change_term(actuation[None], cycle.base[None], cycle.change_scale)[0]

@@ -125,11 +125,11 @@ class ShieldResult:
 
 
 def bound_and_rate_limit(candidate: np.ndarray, last_applied: np.ndarray,
-                         bounds: tuple[np.ndarray, np.ndarray] | None = None) -> ShieldResult:
+                         bounds: tuple[np.ndarray, np.ndarray] = (ACTUATOR_LOWER, ACTUATOR_UPPER)) -> ShieldResult:
     """The candidate actuation (..., 4) made safe to apply after ``last_applied`` (..., 4), message units.
 
-    ``bounds`` (lower, upper), each (4,) and within the actuators' own, narrow them (the selector's range of its
-    model's data); by default the actuators' bounds. A ``last_applied`` outside them is left at the rate limit.
+    ``bounds`` (lower, upper), each (4,): the actuators' own, or narrower (the selector's range of its model's
+    data). A ``last_applied`` outside them is left at the rate limit.
     """
     candidate = np.asarray(candidate, dtype=float)
     all_finite = np.isfinite(candidate).all()
@@ -138,7 +138,7 @@ def bound_and_rate_limit(candidate: np.ndarray, last_applied: np.ndarray,
     else:
         finite = np.isfinite(candidate).all(axis=-1)
         wanted = np.where(finite[..., None], candidate, last_applied)
-    bounded = clip_to_bounds(wanted) if bounds is None else np.minimum(np.maximum(wanted, bounds[0]), bounds[1])
+    bounded = clip_to_bounds(wanted, *bounds)
     clipped = (bounded != wanted).any(axis=-1)
     too_fast = (np.abs(bounded - last_applied) > _FLAGGED_STEP).any(axis=-1)
     flags = clipped * CLIPPED_BOUNDS

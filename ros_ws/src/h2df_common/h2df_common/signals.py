@@ -127,9 +127,9 @@ def output(name: str) -> Output:
     raise KeyError(f"unknown output {name!r}; known: {', '.join(OUTPUT_NAMES)}")
 
 
-def clip_to_bounds(u: np.ndarray) -> np.ndarray:
-    """Actuation ``u`` (..., 4) clipped into the actuator bounds."""
-    return np.minimum(np.maximum(u, ACTUATOR_LOWER), ACTUATOR_UPPER)   # a third of np.clip's cost on small arrays
+def clip_to_bounds(u: np.ndarray, lower: np.ndarray = ACTUATOR_LOWER, upper: np.ndarray = ACTUATOR_UPPER) -> np.ndarray:
+    """Actuation ``u`` (..., 4) clipped into the actuator bounds (or the narrower ``lower``, ``upper``, each (4,))."""
+    return np.minimum(np.maximum(u, lower), upper)   # a third of np.clip's cost on small arrays
 
 
 def limit_rate(u: np.ndarray, u_prev: np.ndarray) -> np.ndarray:
